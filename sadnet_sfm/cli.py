@@ -1,0 +1,228 @@
+"""Command-line interface: ``sadnet-sfm <command> ...``.
+
+Logging handlers are set up here only. Every command maps its arguments onto the
+frozen configuration dataclass of its stage and calls one public function; user errors
+(missing files, bad shapes, an output folder that would be overwritten) end with a
+one-line message and exit code 2, a run that produced no model with exit code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from . import __version__
+
+logger = logging.getLogger("sadnet_sfm")
+
+
+def _setup_logging(verbose: bool) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("[%(asctime)s %(levelname)s] %(message)s", "%H:%M:%S"))
+    root = logging.getLogger("sadnet_sfm")
+    root.handlers[:] = [handler]
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    root.propagate = False
+
+
+def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "reconstruct",
+        help="object-only SfM: sROI grid features + HOL-Deep matching + pycolmap mapping",
+    )
+    p.add_argument("images", type=Path, help="folder of images")
+    p.add_argument(
+        "--masks", type=Path, required=True, help="object masks, COLMAP naming MASKS/<image>.png"
+    )
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--matcher", choices=["hdm", "sift"], default="hdm")
+    p.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
+    p.add_argument("--max-image-size", type=int, default=None, help="working resolution (px)")
+    p.add_argument("--descriptor", default=None, help="dense descriptor backend (default rootsift)")
+    p.add_argument("--pairs", choices=["auto", "exhaustive", "retrieval", "sequential"],
+                   default=None, help="image pair selection (auto: exhaustive for small sets)")
+    p.add_argument("--num-neighbors", type=int, default=None, help="pairs per image (retrieval)")
+    p.add_argument("--camera", choices=["auto", "single", "per-image"], default=None,
+                   help="share one camera across images (auto: when all sizes agree)")
+    p.add_argument("--remove-outliers", action="store_true", help="statistical outlier removal "
+                   "on the exported point cloud")
+    p.add_argument("--overwrite", action="store_true", help="allow a non-empty OUT")
+
+
+def _add_baseline(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("baseline", help="COLMAP's own SIFT pipeline (full scene or masked)")
+    p.add_argument("images", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--masks", type=Path, default=None, help="restrict SIFT to the masks")
+    p.add_argument("--max-image-size", type=int, default=None)
+    p.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
+    p.add_argument("--overwrite", action="store_true")
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="pose / object metrics of OUT against a reference")
+    p.add_argument("out", type=Path, help="a reconstruct/baseline output folder")
+    p.add_argument("--reference", type=Path, required=True,
+                   help="reference.json, a NeRF transforms*.json, or a COLMAP model folder")
+    p.add_argument("--masks", type=Path, default=None, help="masks for object_fraction")
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="render a synthetic scene, reconstruct it both ways, compare")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--num-views", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+
+
+def _add_register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("register", help="register an infrared image onto a visible one and fuse")
+    p.add_argument("ir", type=Path)
+    p.add_argument("vis", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--ir-mask", type=Path, default=None)
+    p.add_argument("--vis-mask", type=Path, default=None)
+    p.add_argument("--ir-boxes", type=Path, default=None, help="YOLO boxes on the infrared image")
+    p.add_argument("--vis-boxes", type=Path, default=None, help="YOLO boxes on the visible image")
+    p.add_argument("--classes", default="0", help="YOLO classes to keep, comma separated")
+    p.add_argument("--roi", choices=["masks", "boxes", "full"], default=None,
+                   help="sROI source (default: inferred from the given files, else full)")
+    p.add_argument("--transform", choices=["tps", "homography"], default="tps")
+    p.add_argument("--overwrite", action="store_true")
+
+
+def _add_eval_matching(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval-matching", help="Table II protocol on an msrs_flow-like folder")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--roi", choices=["boxes", "full"], default="boxes")
+    p.add_argument("--window-px", type=float, default=None,
+                   help="optional search-window prior for HDM (max misalignment, px)")
+    p.add_argument("--overwrite", action="store_true")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sadnet-sfm",
+        description="Object-only SfM and semantic-region IR/visible registration (SA-DNet).",
+    )
+    parser.add_argument("--version", action="version", version=f"sadnet-sfm {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_reconstruct, _add_baseline, _add_evaluate, _add_demo, _add_register,
+                _add_eval_matching):
+        add(sub)
+    return parser
+
+
+def _options(args: argparse.Namespace, names: dict[str, str]) -> dict:
+    """Options the user actually gave (None = keep the dataclass default)."""
+    return {key: getattr(args, attr) for attr, key in names.items()
+            if getattr(args, attr, None) is not None}
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from .config import from_dict
+    from .sfm.pipeline import ReconstructConfig, reconstruct
+
+    values = _options(args, {
+        "matcher": "matcher", "mapper": "mapper", "max_image_size": "max_image_size",
+        "descriptor": "descriptor", "pairs": "pairs", "num_neighbors": "num_neighbors",
+        "camera": "camera",
+    })
+    if args.remove_outliers:
+        values["remove_outliers"] = True
+    conf = from_dict(ReconstructConfig, values)
+    report = reconstruct(args.images, args.masks, args.out, conf, overwrite=args.overwrite)
+    _print_summary(report)
+    return 0
+
+
+def cmd_baseline(args: argparse.Namespace) -> int:
+    from .sfm.baseline import run_colmap_sift
+
+    report = run_colmap_sift(args.images, args.out, masks_dir=args.masks,
+                             max_image_size=args.max_image_size, mapper=args.mapper,
+                             overwrite=args.overwrite)
+    _print_summary(report)
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .sfm.evaluate import evaluate_output
+
+    result = evaluate_output(args.out, args.reference, masks_dir=args.masks)
+    print(json.dumps(result, indent=2, default=float))
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    run_demo(args.out, num_views=args.num_views, seed=args.seed, overwrite=args.overwrite)
+    print((Path(args.out) / "comparison.md").read_text())
+    return 0
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    from .config import from_dict
+    from .registration.pipeline import RegisterConfig, register
+
+    conf = from_dict(RegisterConfig, {"transform": args.transform})
+    classes = tuple(int(c) for c in args.classes.split(",") if c.strip())
+    report = register(args.ir, args.vis, args.out, ir_mask=args.ir_mask, vis_mask=args.vis_mask,
+                      ir_boxes=args.ir_boxes, vis_boxes=args.vis_boxes, roi=args.roi,
+                      classes=classes, conf=conf, overwrite=args.overwrite)
+    print(json.dumps(report, indent=2, default=float))
+    return 0
+
+
+def cmd_eval_matching(args: argparse.Namespace) -> int:
+    from .registration.eval_matching import eval_matching
+
+    results = eval_matching(args.data, args.out, roi=args.roi, window_px=args.window_px,
+                            overwrite=args.overwrite)
+    print((Path(args.out) / "results.md").read_text())
+    return 0 if results else 1
+
+
+def _print_summary(report) -> None:
+    d = report if isinstance(report, dict) else report.to_dict()
+    keys = ("num_images", "num_registered", "num_points3d", "mean_reprojection_error_px",
+            "mean_track_length", "object_fraction")
+    print(json.dumps({k: d.get(k) for k in keys} | {"total_s": d["timings_s"].get("total")},
+                     indent=2, default=float))
+
+
+COMMANDS = {
+    "reconstruct": cmd_reconstruct,
+    "baseline": cmd_baseline,
+    "evaluate": cmd_evaluate,
+    "demo": cmd_demo,
+    "register": cmd_register,
+    "eval-matching": cmd_eval_matching,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_logging(args.verbose)
+    start = time.perf_counter()
+    try:
+        code = COMMANDS[args.command](args)
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+        print(f"sadnet-sfm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        print(f"sadnet-sfm {args.command}: failed: {exc}", file=sys.stderr)
+        return 1
+    logger.info("%s finished in %.1f s", args.command, time.perf_counter() - start)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""The built-in demo: a synthetic scene, object-only SfM vs COLMAP's full-scene SIFT.
+
+Needs no external data: the scene (a textured object inside a textured room, exact masks
+and cameras) is rendered by ``datasets.synthetic``. Both reconstructions are evaluated
+against the scene's ground truth and set side by side in ``OUT/comparison.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from .io.outputs import prepare_output_dir
+
+logger = logging.getLogger("sadnet_sfm")
+
+ROWS = (
+    ("registered images", "num_registered", "{:d}"),
+    ("3D points", "num_points3d", "{:d}"),
+    ("object fraction", "object_fraction", "{:.3f}"),
+    ("surface error / bbox diagonal (median)", "surface_error_rel_median", "{:.4f}"),
+    ("rotation error median (deg)", ("pose_error", "rotation_deg_median"), "{:.3f}"),
+    ("rotation error max (deg)", ("pose_error", "rotation_deg_max"), "{:.3f}"),
+    ("centre error / scene radius (median)", ("pose_error", "center_rel_median"), "{:.4f}"),
+    ("mean reprojection error (px)", "mean_reprojection_error_px", "{:.3f}"),
+    ("mean track length", "mean_track_length", "{:.2f}"),
+    ("models", "num_models", "{:d}"),
+    ("wall time (s)", ("timings_s", "total"), "{:.1f}"),
+)
+
+
+def _get(section: dict[str, Any], key: str | tuple[str, ...]) -> Any:
+    if isinstance(key, str):
+        return section.get(key)
+    value: Any = section
+    for k in key:
+        value = value.get(k) if isinstance(value, dict) else None
+    return value
+
+
+def comparison_table(sections: dict[str, dict[str, Any]]) -> str:
+    """Markdown table with one column per reconstruction."""
+    names = list(sections)
+    lines = ["| metric | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for label, key, fmt in ROWS:
+        cells = []
+        for name in names:
+            value = _get(sections[name], key)
+            if value is None:
+                cells.append("–")
+            else:
+                cells.append(fmt.format(int(value) if "d}" in fmt else float(value)))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_demo(
+    out_dir: Path,
+    num_views: int | None = None,
+    seed: int = 0,
+    overwrite: bool = False,
+    masked_baseline: bool = True,
+) -> dict[str, Any]:
+    """Render the synthetic scene, run object-only SfM and the COLMAP baselines, compare.
+
+    Writes ``OUT/scene`` (images, masks, reference.json, object.ply), ``OUT/object``
+    (our reconstruction), ``OUT/baseline`` (COLMAP SIFT, full scene), optionally
+    ``OUT/baseline_masked``, then ``OUT/report.json`` with one section per run and
+    ``OUT/comparison.md``.
+    """
+    from datasets.synthetic import SceneConfig, render_scene, write_scene
+
+    from .sfm.baseline import run_colmap_sift
+    from .sfm.evaluate import evaluate_output
+    from .sfm.pipeline import ReconstructConfig, reconstruct
+
+    out_dir = prepare_output_dir(out_dir, overwrite)
+    start = time.perf_counter()
+    conf = SceneConfig(seed=seed) if num_views is None else SceneConfig(
+        seed=seed, num_views=num_views)
+    logger.info("rendering the synthetic scene (%d views)", conf.num_views)
+    scene_dir = write_scene(render_scene(conf), out_dir / "scene")
+    images, masks, reference = scene_dir / "images", scene_dir / "masks", scene_dir / "reference.json"
+
+    sections: dict[str, dict[str, Any]] = {}
+    logger.info("object-only SfM (HDM)")
+    reconstruct(images, masks, out_dir / "object", ReconstructConfig(), overwrite=True)
+    logger.info("COLMAP SIFT, full scene")
+    run_colmap_sift(images, out_dir / "baseline", overwrite=True)
+    runs = ["object", "baseline"]
+    if masked_baseline:
+        logger.info("COLMAP SIFT, masked")
+        try:
+            run_colmap_sift(images, out_dir / "baseline_masked", masks_dir=masks, overwrite=True)
+            runs.append("baseline_masked")
+        except RuntimeError as exc:  # masked SIFT may produce no model: report it, go on
+            logger.warning("masked COLMAP SIFT produced no model: %s", exc)
+            sections["baseline_masked"] = {"failed": str(exc)}
+    for name in runs:
+        evaluate_output(out_dir / name, reference, masks_dir=masks)
+        sections[name] = json.loads((out_dir / name / "report.json").read_text())
+
+    report = {"scene": {"num_views": conf.num_views, "seed": seed,
+                        "width": conf.width, "height": conf.height},
+              **sections, "demo_total_s": time.perf_counter() - start}
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    table = comparison_table({k: v for k, v in sections.items() if "failed" not in v})
+    header = (
+        "# sadnet-sfm demo: object-only SfM vs COLMAP SIFT\n\n"
+        f"Synthetic scene: {conf.num_views} views, {conf.width}x{conf.height}, seed {seed}; "
+        "metrics against the rendered ground truth. `object` = sROI grid + HOL-Deep matching "
+        "inside the masks; `baseline` = COLMAP's SIFT on the full images"
+        + ("; `baseline_masked` = COLMAP's SIFT restricted to the masks" if masked_baseline
+           else "") + ".\n\n")
+    (out_dir / "comparison.md").write_text(header + table)
+    logger.info("demo finished in %.1f s", report["demo_total_s"])
+    return report
