@@ -2,11 +2,14 @@
 
 A dense descriptor samples one L2-normalised descriptor per keypoint of a grey image.
 Backends register themselves by name with :func:`register_descriptor` and are built with
-:func:`get_descriptor`; a learned backbone plugs in the same way later.
+:func:`get_descriptor`; every module of this package is a candidate backend and is imported
+on the first look-up, so a learned backbone plugs in by adding one module.
 """
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
 from collections.abc import Callable
 from typing import Protocol, TypeVar, runtime_checkable
 
@@ -45,8 +48,16 @@ _REGISTRY: dict[str, Callable[..., DenseDescriptor]] = {}
 
 
 def _load_builtins() -> None:
-    """Import the built-in backends so that they register themselves."""
-    from sadnet_sfm.features import rootsift  # noqa: F401
+    """Import every backend module of ``sadnet_sfm.features`` so that it registers itself.
+
+    Backends are plain modules of the package that apply :func:`register_descriptor`; a
+    module that fails to import raises (no silent skip).
+    """
+    import sadnet_sfm.features as package
+
+    for info in pkgutil.iter_modules(package.__path__):
+        if info.name != "base" and not info.name.startswith("_"):
+            importlib.import_module(f"{package.__name__}.{info.name}")
 
 
 def register_descriptor(name: str) -> Callable[[_T], _T]:

@@ -161,14 +161,6 @@ def write_two_view_geometries(
         _write_tvgs(db, name_to_id, two_view_geometries)
 
 
-def write_pairs_txt_for_matches(pairs: list[Pair], path: str | Path) -> Path:
-    """Write ``name0 name1`` lines (the format of ``pycolmap.verify_matches``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    return path
-
-
 def verify_matches(
     database_path: str | Path,
     pairs_txt: str | Path,
@@ -201,7 +193,7 @@ def verify_matches(
 class VerificationConfig:
     """Our own two-view verification (OpenCV MAGSAC++)."""
 
-    max_error_px: float = 4.0  # inlier threshold (Sampson / epipolar), pixels
+    max_error_px: float = 2.0  # inlier threshold (epipolar / Sampson), original-image pixels
     confidence: float = 0.9999
     max_iters: int = 10000
     min_num_inliers: int = 15
@@ -352,12 +344,12 @@ def read_database(database_path: str | Path, ours: bool = False) -> DatabaseCont
             keypoints[im.name] = kps - COLMAP_PIXEL_OFFSET if ours else kps
         matches: dict[Pair, np.ndarray] = {}
         pair_ids, ms = db.read_all_matches()
-        for pid, m in zip(pair_ids, ms):
+        for pid, m in zip(pair_ids, ms, strict=True):
             i0, i1 = pycolmap.pair_id_to_image_pair(pid)
             matches[(id_to_name[int(i0)], id_to_name[int(i1)])] = np.asarray(m, dtype=np.int64)
         tvgs: dict[Pair, pycolmap.TwoViewGeometry] = {}
         pair_ids, gs = db.read_two_view_geometries()
-        for pid, g in zip(pair_ids, gs):
+        for pid, g in zip(pair_ids, gs, strict=True):
             i0, i1 = pycolmap.pair_id_to_image_pair(pid)
             tvgs[(id_to_name[int(i0)], id_to_name[int(i1)])] = g
     return DatabaseContents(image_ids, cameras, keypoints, matches, tvgs)

@@ -9,11 +9,28 @@ Difference-of-Gaussians extremum inside the cell, refined to sub-pixel accuracy.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from sadnet_sfm.types import ImageFeatures
 
 __all__ = ["cell_mask_from_mask", "sroi_grid_keypoints", "cell_centers"]
+
+
+def _check_mask(mask: np.ndarray, stride: int) -> np.ndarray:
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be bool (H, W), got shape {mask.shape}")
+    if int(stride) != stride or stride < 1:
+        raise ValueError(f"stride must be a positive integer, got {stride}")
+    return mask.astype(bool, copy=False)
+
+
+def _cell_blocks(a: np.ndarray, stride: int) -> np.ndarray:
+    """(Hc, Wc, stride * stride) view-copy of the full cells of a (H, W) array (row-major)."""
+    hc, wc = a.shape[0] // stride, a.shape[1] // stride
+    a = a[: hc * stride, : wc * stride]
+    return a.reshape(hc, stride, wc, stride).transpose(0, 2, 1, 3).reshape(hc, wc, stride * stride)
 
 
 def cell_mask_from_mask(mask: np.ndarray, stride: int = 8, min_coverage: float = 0.5) -> np.ndarray:
@@ -27,7 +44,13 @@ def cell_mask_from_mask(mask: np.ndarray, stride: int = 8, min_coverage: float =
     Returns:
         bool (Hc, Wc) with Hc = H // stride, Wc = W // stride (partial border cells dropped).
     """
-    raise NotImplementedError
+    mask = _check_mask(mask, stride)
+    if not 0.0 < min_coverage <= 1.0:
+        raise ValueError(f"min_coverage must be in (0, 1], got {min_coverage}")
+    counts = _cell_blocks(mask, stride).sum(axis=2)
+    # Integer comparison avoids float round-off at exactly min_coverage.
+    need = int(np.ceil(min_coverage * stride * stride - 1e-9))
+    return counts >= max(need, 1)
 
 
 def cell_centers(cells: np.ndarray, stride: int) -> np.ndarray:
@@ -43,25 +66,142 @@ def cell_centers(cells: np.ndarray, stride: int) -> np.ndarray:
     return (np.asarray(cells, np.float32) * stride + (stride - 1) / 2.0).astype(np.float32)
 
 
+def dog_response(image: np.ndarray, stride: int = 8) -> np.ndarray:
+    """Fixed-scale |DoG| blob response used to place the grid keypoints.
+
+    The scale follows the cell size: sigma = stride / 4 (2 px for stride 8) against
+    1.6 * sigma (SIFT's ratio), so that a cell holds about one blob.
+
+    Args:
+        image: float32 (H, W) in [0, 1].
+        stride: grid cell side in px.
+
+    Returns:
+        float32 (H, W) >= 0.
+    """
+    img = np.asarray(image, np.float32)
+    s1 = stride / 4.0
+    s2 = 1.6 * s1
+    g1 = cv2.GaussianBlur(img, (0, 0), s1, borderType=cv2.BORDER_REFLECT)
+    g2 = cv2.GaussianBlur(img, (0, 0), s2, borderType=cv2.BORDER_REFLECT)
+    return np.abs(g1 - g2)
+
+
 def sroi_grid_keypoints(
     image: np.ndarray,
     mask: np.ndarray,
     stride: int = 8,
     refine: str = "dog",
     min_coverage: float = 0.5,
+    contrast_threshold: float = 1e-4,
 ) -> ImageFeatures:
     """One keypoint per sROI cell, refined inside its cell.
+
+    ``refine="dog"``: the keypoint of a cell is the strongest 3 x 3 local maximum of the
+    fixed-scale |DoG| response (:func:`dog_response`) among the cell's in-mask pixels; when the
+    cell holds no local maximum (the blob peak lies in a neighbouring cell) the cell's strongest
+    in-mask pixel is used. The integer peak is refined by a 2-D quadratic (Newton) step on its
+    3 x 3 neighbourhood (separable 1-D fits where that is degenerate); the offset is clipped
+    to +-0.49 px so that the keypoint's nearest pixel stays the (in-cell, in-mask) peak pixel.
+    Cells whose peak response is below ``contrast_threshold`` (no texture) fall back to the
+    cell centre (see ``"center"``). Every sROI cell keeps exactly one keypoint, so the number
+    of points equals the sROI area of eq. 15.
+
+    ``refine="center"``: the cell centre ``cell * stride + (stride - 1) / 2``; when the centre
+    pixel ``cell * stride + stride // 2`` is outside the mask, the in-mask pixel of the cell
+    nearest to the centre is used instead.
+
+    "Inside the mask" means ``mask[floor(y + 0.5), floor(x + 0.5)]`` (nearest pixel).
 
     Args:
         image: float32 (H, W) grey image in [0, 1].
         mask: bool (H, W) sROI.
         stride: grid cell side in px (8 = the paper's 1/8 coarse level).
-        refine: ``"dog"`` (strongest fixed-scale DoG extremum inside the cell, sub-pixel) or
-            ``"center"`` (cell centre).
+        refine: ``"dog"`` or ``"center"``.
         min_coverage: see :func:`cell_mask_from_mask`.
+        contrast_threshold: minimum |DoG| peak for ``"dog"`` (image in [0, 1]).
 
     Returns:
         ImageFeatures with keypoints float32 (N, 2), cells int32 (N, 2) (col, row) in row-major
-        cell order, cell_mask bool (Hc, Wc), ``descriptors`` and ``hol`` None.
+        cell order, cell_mask bool (Hc, Wc), stride, ``descriptors`` and ``hol`` None.
     """
-    raise NotImplementedError
+    image = np.asarray(image)
+    mask = _check_mask(mask, stride)
+    if image.ndim != 2 or image.shape != mask.shape:
+        raise ValueError(
+            f"image must be grey (H, W) with the mask's shape {mask.shape}, got {image.shape}"
+        )
+    if refine not in ("dog", "center"):
+        raise ValueError(f"refine must be 'dog' or 'center', got {refine!r}")
+    cell_mask = cell_mask_from_mask(mask, stride, min_coverage)
+    rows, cols = np.nonzero(cell_mask)  # row-major order
+    cells = np.stack([cols, rows], axis=1).astype(np.int32)
+    n = cells.shape[0]
+    if n == 0:
+        return ImageFeatures(
+            keypoints=np.zeros((0, 2), np.float32),
+            cells=cells.reshape(0, 2),
+            cell_mask=cell_mask,
+            stride=stride,
+        )
+    s2 = stride * stride
+    # In-cell pixel offsets (dy, dx) of the flattened stride*stride block.
+    oy, ox = np.divmod(np.arange(s2), stride)
+    mblk = _cell_blocks(mask, stride)[rows, cols]  # (N, s2) bool
+
+    # Centre keypoints (also the texture-less fallback of "dog").
+    centre = cell_centers(cells, stride)
+    cidx = (stride // 2) * stride + stride // 2
+    d2 = (oy - (stride - 1) / 2.0) ** 2 + (ox - (stride - 1) / 2.0) ** 2
+    near = np.argmin(np.where(mblk, d2[None], np.inf), axis=1)  # in-mask pixel nearest centre
+    off_centre = ~mblk[:, cidx]
+    centre[off_centre, 0] = cols[off_centre] * stride + ox[near[off_centre]]
+    centre[off_centre, 1] = rows[off_centre] * stride + oy[near[off_centre]]
+    if refine == "center":
+        kps = centre
+    else:
+        resp = dog_response(image, stride)
+        local_max = resp >= cv2.dilate(resp, np.ones((3, 3), np.uint8))
+        rblk = _cell_blocks(resp, stride)[rows, cols]
+        lblk = _cell_blocks(local_max, stride)[rows, cols] & mblk
+        score = np.where(mblk, rblk, -np.inf)
+        best_any = np.argmax(score, axis=1)
+        best_lm = np.argmax(np.where(lblk, rblk, -np.inf), axis=1)
+        has_lm = lblk.any(axis=1)
+        best = np.where(has_lm, best_lm, best_any)
+        peak = rblk[np.arange(n), best]
+        px = cols * stride + ox[best]
+        py = rows * stride + oy[best]
+        h, w = resp.shape
+        rp = np.pad(resp, 1, mode="edge")
+
+        # 2-D quadratic (Newton) step on the 3 x 3 neighbourhood, as in SIFT: H d = -g.
+        c = rp[py + 1, px + 1].astype(np.float64)
+        xm, xp = rp[py + 1, px], rp[py + 1, px + 2]
+        ym, yp = rp[py, px + 1], rp[py + 2, px + 1]
+        gx, gy = 0.5 * (xp - xm), 0.5 * (yp - ym)
+        hxx, hyy = xp - 2.0 * c + xm, yp - 2.0 * c + ym
+        hxy = 0.25 * (rp[py + 2, px + 2] - rp[py + 2, px] - rp[py, px + 2] + rp[py, px])
+        det = hxx * hyy - hxy * hxy
+        ok = (det > 1e-12) & (hxx < 0)  # a proper maximum
+        safe = np.where(ok, det, 1.0)
+        dx = np.where(ok, -(hyy * gx - hxy * gy) / safe, 0.0)
+        dy = np.where(ok, -(hxx * gy - hxy * gx) / safe, 0.0)
+        # Fall back to separable 1-D fits where the 2-D fit is degenerate or leaves the pixel.
+        far = ~ok | (np.abs(dx) > 0.6) | (np.abs(dy) > 0.6)
+        dx1 = np.divide(-gx, hxx, out=np.zeros_like(c), where=hxx < -1e-12)
+        dy1 = np.divide(-gy, hyy, out=np.zeros_like(c), where=hyy < -1e-12)
+        dx = np.clip(np.where(far, dx1, dx), -0.49, 0.49)
+        dy = np.clip(np.where(far, dy1, dy), -0.49, 0.49)
+        # Peaks on the image border have a replicated neighbour: keep them integer.
+        dx[(px == 0) | (px == w - 1)] = 0.0
+        dy[(py == 0) | (py == h - 1)] = 0.0
+        kps = np.stack([px + dx, py + dy], axis=1).astype(np.float32)
+        flat = peak < contrast_threshold
+        kps[flat] = centre[flat]
+    return ImageFeatures(
+        keypoints=kps.astype(np.float32),
+        cells=cells,
+        cell_mask=cell_mask,
+        stride=stride,
+    )

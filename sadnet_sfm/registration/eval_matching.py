@@ -1,0 +1,475 @@
+"""Table II evaluation: feature matching inside the semantic region (paper Sec. IV-B).
+
+On a folder laid out like ``ir_vis/msrs_flow`` (see ``datasets/msrs.py``: ``vi/``,
+``ir_warp/``, ``flow/``, ``boxes_vi/``, ``boxes_ir/``) every method matches the distorted
+infrared image (``ir_warp``) to the visible one; only matches with both points inside the
+sROIs count; a match is correct when its visible point lies < 8 px from the ground-truth
+correspondence (the paper's rule). Per method we report
+
+- ``mean_matches``, ``mean_correct``: per-pair means over the evaluated pairs;
+- ``accuracy``: pooled, total correct / total matches (``accuracy_mean_per_pair`` is the mean
+  of the per-pair ratios over pairs with matches);
+- ``pairs_without_matches``;
+- ``epe_median_px``: median over pairs of the median end-point error inside the visible sROI of
+  a TPS (eq. 21, reg 0.05 as in the registration pipeline) fitted on the RANSAC inliers
+  (homography, 10 px, ``registration/ransac.py``) of that method's matches;
+  ``epe_homography_median_px``: the same with a least-squares homography on the same inliers.
+  A pair with too few inliers (< 4) is scored as unregistered (identity map) and counted in
+  ``epe_fallback_pairs``.
+
+sROIs (``roi="boxes"``): the protocol of ``datasets/msrs.py`` (person boxes; the infrared box
+moved into ``ir_warp`` as the bounding box of the warped box region); ``roi="full"``: the
+whole image on both sides. The sROI grid has one point per 8 px cell (>= 50 % covered),
+the cell centre; ``grid_points_per_pair`` (the infrared grid, the most matches a pair can
+have) is reported beside the numbers, with ``grid_points_vi_per_pair``.
+
+Methods:
+
+- ``hdm``: HDM (eqs. 12-16) on the ``folded_orient_ms`` descriptor (``features/orient_ms.py``)
+  in two stages: (1) one-stage HDM (delta 0.003, mutual nearest neighbours, no threshold,
+  optional window prior), (2) a local-consistency check of those matches (the displacement of
+  each agrees within 8 px with the median displacement of its neighbours within 48 px; >= 2
+  neighbours), a smooth displacement field interpolated from the survivors (Gaussian weights,
+  sigma 24 px, up to 64 px away), and guided HDM: every infrared point is matched (mutual NN of
+  eq. 13 with delta 0.001) among the visible points within one cell (8 px) of its predicted
+  position. Only the method's own matches guide stage 2; the ground truth only scores.
+- ``hdm_plain``: stage (1) alone (the paper's one-shot HDM on the same descriptor).
+- ``identity``: each infrared grid point matched to the same pixel of the visible image
+  (kept when that pixel is in the visible sROI): what no registration scores.
+- ``dense_sift``: folded dense SIFT (``features/crossmodal.py``) at the grid points, mutual NN.
+- ``sift_roi`` / ``orb_roi`` / ``akaze_roi``: OpenCV keypoints detected inside the sROI only,
+  brute-force mutual-NN matching; ``*_full``: detected and matched on the whole images, then
+  the matches outside the sROIs dropped.
+
+``window_px`` (a search-window prior: maximal misalignment of the rig) applies to ``hdm``,
+``hdm_plain`` and ``dense_sift``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sadnet_sfm.features import get_descriptor
+from sadnet_sfm.features import orient_ms as _orient_ms  # noqa: F401  (registers the backend)
+from sadnet_sfm.io.outputs import prepare_output_dir
+from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
+from sadnet_sfm.registration.ransac import ransac_inliers
+from sadnet_sfm.registration.warp import homography_backward_map, tps_backward_map
+from sadnet_sfm.types import ImageFeatures
+
+logger = logging.getLogger("sadnet_sfm")
+
+__all__ = [
+    "METHODS",
+    "PAPER_ROWS",
+    "GuidedConfig",
+    "eval_matching",
+    "guided_hdm_match",
+    "local_consistency",
+]
+
+#: every method, in report order
+METHODS = (
+    "hdm", "hdm_plain", "identity", "dense_sift",
+    "sift_roi", "orb_roi", "akaze_roi", "sift_full", "orb_full", "akaze_full",
+)
+#: the paper's Table II (38 registered MSRS pairs): mean matches, mean correct, accuracy
+PAPER_ROWS = {
+    "SA-DNet": (105.9, 72.4, 0.684),
+    "MatchFormer": (58.4, 35.6, 0.610),
+    "LoFTR": (26.7, 10.5, 0.393),
+    "SP+SG": (16.9, 11.4, 0.675),
+    "RIFT": (18.7, 14.5, 0.775),
+    "R2D2": (0.9, 0.4, 0.444),
+}
+STRIDE = 8
+CORRECT_PX = 8.0
+TPS_REG = 0.05
+RANSAC_PX = 10.0
+HDM_DESCRIPTOR = "folded_orient_ms"
+
+
+@dataclass(frozen=True)
+class GuidedConfig:
+    """Two-stage (guided) HDM options; see the module docstring.
+
+    Attributes:
+        stage1: HDM options of stage 1 (delta of eq. 13, window prior, ...).
+        delta2: delta of eq. 13 in the guided stage (HOL matters less once positions are known).
+        radius_px: guided search radius around the predicted position (one cell).
+        consistency_radius_px, consistency_tol_px, consistency_min_neighbours: the local
+            consistency check of stage-1 matches (:func:`local_consistency`).
+        sigma_px: Gaussian width of the displacement interpolation.
+        max_dist_px: points farther than this from every consistent match get no prediction.
+    """
+
+    stage1: HDMConfig = HDMConfig(delta=0.003, theta=None, mutual=True)
+    delta2: float = 0.001
+    radius_px: float = 8.0
+    consistency_radius_px: float = 48.0
+    consistency_tol_px: float = 8.0
+    consistency_min_neighbours: int = 2
+    sigma_px: float = 24.0
+    max_dist_px: float = 64.0
+
+
+def local_consistency(
+    pts0: np.ndarray, pts1: np.ndarray, radius: float = 48.0, tol: float = 8.0,
+    min_neighbours: int = 2,
+) -> np.ndarray:
+    """bool (K,): match k's displacement pts1 - pts0 lies within ``tol`` px of the median
+    displacement of the other matches whose pts0 is within ``radius`` px of pts0[k]
+    (at least ``min_neighbours`` of them; isolated matches fail).
+
+    Args:
+        pts0, pts1: float (K, 2) matched points (x, y).
+    """
+    pts0 = np.asarray(pts0, np.float64).reshape(-1, 2)
+    disp = np.asarray(pts1, np.float64).reshape(-1, 2) - pts0
+    keep = np.zeros(len(pts0), dtype=bool)
+    if len(pts0) == 0:
+        return keep
+    near = np.linalg.norm(pts0[:, None] - pts0[None], axis=2) <= radius
+    np.fill_diagonal(near, False)
+    for k in range(len(pts0)):
+        if near[k].sum() < min_neighbours:
+            continue
+        med = np.median(disp[near[k]], axis=0)
+        keep[k] = np.linalg.norm(disp[k] - med) < tol
+    return keep
+
+
+def _interpolate_displacement(
+    anchors: np.ndarray, disp: np.ndarray, query: np.ndarray, sigma: float, max_dist: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian-weighted mean displacement at ``query`` (M, 2) from ``anchors`` (K, 2) ->
+    (displacements (M, 2), valid bool (M,): some anchor within ``max_dist``)."""
+    d = np.linalg.norm(query[:, None] - anchors[None], axis=2)
+    w = np.exp(-(d**2) / (2.0 * sigma**2)) * (d <= max_dist)
+    ws = w.sum(axis=1)
+    ok = ws > 1e-8
+    out = (w @ disp) / np.maximum(ws, 1e-12)[:, None]
+    return out, ok
+
+
+def guided_hdm_match(
+    f0: ImageFeatures, f1: ImageFeatures, conf: GuidedConfig = GuidedConfig()
+) -> tuple[np.ndarray, dict[str, int]]:
+    """Two-stage HDM: one-shot HDM, consistency check, then guided HDM around the prediction.
+
+    Args:
+        f0: infrared sROI features (keypoints, cells, cell_mask, descriptors, hol).
+        f1: visible sROI features.
+        conf: options.
+
+    Returns:
+        matches int64 (K, 2) into f0 / f1 and counts ``{"stage1", "consistent"}``.
+    """
+    m1, _ = hdm_match(f0, f1, conf.stage1)
+    stats = {"stage1": int(len(m1)), "consistent": 0}
+    if len(m1) < 3:
+        return m1, stats
+    x0, x1 = f0.keypoints[m1[:, 0]], f1.keypoints[m1[:, 1]]
+    keep = local_consistency(x0, x1, conf.consistency_radius_px, conf.consistency_tol_px,
+                             conf.consistency_min_neighbours)
+    stats["consistent"] = int(keep.sum())
+    if keep.sum() < 3:
+        return m1[keep], stats
+    disp, ok = _interpolate_displacement(x0[keep].astype(np.float64),
+                                         (x1[keep] - x0[keep]).astype(np.float64),
+                                         f0.keypoints.astype(np.float64), conf.sigma_px,
+                                         conf.max_dist_px)
+    pred = f0.keypoints.astype(np.float64) + disp
+    pred[~ok] = -1e7  # no candidate within the radius -> unmatched
+    moved = replace(f0, keypoints=pred.astype(np.float32))
+    conf2 = replace(conf.stage1, delta=conf.delta2, window_px=conf.radius_px)
+    m2, _ = hdm_match(moved, f1, conf2)
+    return m2, stats
+
+
+# ----------------------------------------------------------------------------- baselines
+
+
+def _mutual_bf(d0: np.ndarray, d1: np.ndarray, norm: int) -> np.ndarray:
+    if d0 is None or d1 is None or len(d0) == 0 or len(d1) == 0:
+        return np.zeros((0, 2), np.int64)
+    bf = cv2.BFMatcher(norm, crossCheck=True)
+    ms = bf.match(d0, d1)
+    return np.asarray([(m.queryIdx, m.trainIdx) for m in ms], np.int64).reshape(-1, 2)
+
+
+def _opencv_detector(name: str):
+    if name == "sift":
+        return cv2.SIFT_create(), cv2.NORM_L2
+    if name == "orb":
+        return cv2.ORB_create(nfeatures=5000), cv2.NORM_HAMMING
+    if name == "akaze":
+        return cv2.AKAZE_create(threshold=1e-4), cv2.NORM_HAMMING
+    raise ValueError(f"unknown OpenCV method {name!r}")
+
+
+def _opencv_match(name: str, ir: np.ndarray, vi: np.ndarray, mask0: np.ndarray,
+                  mask1: np.ndarray, restrict: bool) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV keypoints + mutual NN; (pts0 (K, 2), pts1 (K, 2)) inside the sROIs."""
+    det, norm = _opencv_detector(name)
+    u0 = np.ascontiguousarray(np.clip(ir * 255.0 + 0.5, 0, 255).astype(np.uint8))
+    u1 = np.ascontiguousarray(np.clip(vi * 255.0 + 0.5, 0, 255).astype(np.uint8))
+    mk0 = mask0.astype(np.uint8) * 255 if restrict else None
+    mk1 = mask1.astype(np.uint8) * 255 if restrict else None
+    k0, d0 = det.detectAndCompute(u0, mk0)
+    k1, d1 = det.detectAndCompute(u1, mk1)
+    m = _mutual_bf(d0, d1, norm)
+    if len(m) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
+    p0 = np.asarray([k0[i].pt for i in m[:, 0]], np.float32)
+    p1 = np.asarray([k1[j].pt for j in m[:, 1]], np.float32)
+    inside = _in_mask(mask0, p0) & _in_mask(mask1, p1)
+    return p0[inside], p1[inside]
+
+
+def _in_mask(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    h, w = mask.shape
+    xi = np.floor(pts[:, 0] + 0.5).astype(np.int64)
+    yi = np.floor(pts[:, 1] + 0.5).astype(np.int64)
+    ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    out = np.zeros(len(pts), dtype=bool)
+    out[ok] = mask[yi[ok], xi[ok]]
+    return out
+
+
+# ----------------------------------------------------------------------------- scoring
+
+
+def _epe_after(p0: np.ndarray, p1: np.ndarray, inv_gt: np.ndarray, vi_mask: np.ndarray,
+               none_epe: float) -> tuple[float, float, bool]:
+    """(TPS median EPE, homography median EPE, fell back) inside the visible sROI."""
+    from sadnet_sfm.fusion.metrics import epe
+
+    if len(p0) < 4:
+        return none_epe, none_epe, True
+    inl = ransac_inliers(p0, p1, model="homography", threshold=RANSAC_PX)
+    if inl.sum() < 4:
+        return none_epe, none_epe, True
+    vis, irp = p1[inl].astype(np.float64), p0[inl].astype(np.float64)
+    try:
+        bmap, _ = tps_backward_map(vis, irp, vi_mask.shape, reg=TPS_REG)
+        e_tps = epe(bmap, inv_gt, vi_mask)["median"]
+    except ValueError as exc:
+        logger.info("TPS fit failed (%s); scored as unregistered", exc)
+        e_tps = none_epe
+    hom, _ = cv2.findHomography(vis, irp, 0)
+    e_hom = (epe(homography_backward_map(hom, vi_mask.shape), inv_gt, vi_mask)["median"]
+             if hom is not None else none_epe)
+    return float(e_tps), float(e_hom), False
+
+
+def _summarise(rows: list[dict]) -> dict:
+    n = len(rows)
+    tm = sum(r["matches"] for r in rows)
+    tc = sum(r["correct"] for r in rows)
+    ratios = [r["correct"] / r["matches"] for r in rows if r["matches"]]
+
+    def med(key: str) -> float | None:
+        v = [r[key] for r in rows if r[key] is not None and math.isfinite(r[key])]
+        return float(np.median(v)) if v else None
+
+    return {
+        "mean_matches": tm / n if n else 0.0,
+        "mean_correct": tc / n if n else 0.0,
+        "accuracy": tc / tm if tm else 0.0,
+        "accuracy_mean_per_pair": float(np.mean(ratios)) if ratios else 0.0,
+        "pairs_without_matches": int(sum(1 for r in rows if r["matches"] == 0)),
+        "epe_median_px": med("epe_tps"),
+        "epe_homography_median_px": med("epe_hom"),
+        "epe_fallback_pairs": int(sum(1 for r in rows if r["epe_fallback"])),
+        "seconds_per_pair": float(np.mean([r["seconds"] for r in rows])) if n else 0.0,
+    }
+
+
+def _fmt(v: float | None, nd: int = 1) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def _markdown(res: dict) -> str:
+    lines = [
+        f"# Table II protocol: matching inside the sROI ({res['roi']})",
+        "",
+        f"Data: `{res['data_dir']}`; {res['num_pairs']} pairs evaluated, "
+        f"{res['num_skipped']} skipped (no person box on both sides). sROI grid points per "
+        f"pair (infrared, = most matches possible): {res['grid_points_per_pair']:.1f} "
+        f"(visible: {res['grid_points_vi_per_pair']:.1f}). Window prior: "
+        f"{res['window_px'] if res['window_px'] is not None else 'none'}. Correct = < 8 px. "
+        "Accuracy = total correct / total matches (pooled). EPE: median over pairs of the "
+        "median end-point error in the visible sROI after TPS (homography on the same RANSAC "
+        f"inliers beside it); no registration: {_fmt(res['epe_none_median_px'])} px.",
+        "",
+        "| method | matches | correct | accuracy | pairs w/o matches | EPE TPS px | EPE hom. px |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, r in res["methods"].items():
+        lines.append(
+            f"| {name} | {r['mean_matches']:.1f} | {r['mean_correct']:.1f} | "
+            f"{r['accuracy']:.3f} | {r['pairs_without_matches']} | "
+            f"{_fmt(r['epe_median_px'])} | {_fmt(r['epe_homography_median_px'])} |")
+    lines += ["", "Paper, Table II (38 registered MSRS pairs, learned sROI, not this data):", "",
+              "| method | matches | correct | accuracy |", "|---|---:|---:|---:|"]
+    for name, (m, c, a) in PAPER_ROWS.items():
+        lines.append(f"| {name} (paper) | {m:.1f} | {c:.1f} | {a:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def eval_matching(
+    data_dir: str | Path,
+    out_dir: str | Path,
+    roi: str = "boxes",
+    window_px: float | None = None,
+    overwrite: bool = False,
+    methods: Sequence[str] | None = None,
+    classes: Sequence[int] = (0,),
+) -> dict:
+    """Run the Table II protocol on an msrs_flow-like folder and write OUT/results.{json,md}.
+
+    Args:
+        data_dir: folder with ``vi/``, ``ir_warp/``, ``flow/``, ``boxes_vi/``, ``boxes_ir/``.
+        out_dir: output folder (must be empty unless ``overwrite``).
+        roi: ``"boxes"`` (the sROI protocol) or ``"full"`` (whole images).
+        window_px: optional search-window prior (px) for hdm / hdm_plain / dense_sift.
+        overwrite: replace previous results in ``out_dir``.
+        methods: subset of :data:`METHODS` (default all).
+        classes: box classes forming the sROI (default person).
+
+    Returns:
+        The results dict written to ``OUT/results.json`` (see the module docstring).
+
+    Raises:
+        ValueError: bad ``roi`` / ``methods`` / ``window_px``; FileNotFoundError: bad folder;
+        FileExistsError: non-empty ``out_dir`` without ``overwrite``.
+    """
+    from datasets.msrs import evaluation_pairs, invert_map, is_correct, list_pairs, load_pair
+    from datasets.msrs import sroi_masks
+
+    if roi not in ("boxes", "full"):
+        raise ValueError(f"roi must be 'boxes' or 'full', got {roi!r}")
+    methods = tuple(METHODS if methods is None else methods)
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise ValueError(f"unknown methods {bad}; choose from {METHODS}")
+    if window_px is not None and not window_px > 0:
+        raise ValueError(f"window_px must be > 0 or None, got {window_px}")
+    data_dir = Path(data_dir)
+    for sub in ("vi", "ir_warp", "flow"):
+        if not (data_dir / sub).is_dir():
+            raise FileNotFoundError(f"{data_dir / sub} does not exist; is {data_dir} laid out "
+                                    "like ir_vis/msrs_flow (vi/, ir_warp/, flow/, boxes_*/)?")
+    out_dir = prepare_output_dir(out_dir, overwrite=overwrite)
+    if roi == "boxes":
+        names, skipped = evaluation_pairs(data_dir, classes=classes)
+    else:
+        names, skipped = list_pairs(data_dir), []
+    hdm_desc = get_descriptor(HDM_DESCRIPTOR)
+    sift_desc = get_descriptor("dense_sift_folded")
+    gconf = GuidedConfig(stage1=replace(GuidedConfig().stage1, window_px=window_px))
+    plain_conf = gconf.stage1
+    sift_conf = HDMConfig(delta=0.0, use_hol=False, theta=None, mutual=True, window_px=window_px)
+
+    rows: dict[str, list[dict]] = {m: [] for m in methods}
+    grid0, grid1, none_epes, used = [], [], [], []
+    for name in names:
+        pair = load_pair(data_dir, name)
+        h, w = pair.ir_warp.shape
+        if roi == "boxes":
+            masks = sroi_masks(pair, classes=classes)
+            if masks is None:
+                skipped.append(name)
+                continue
+            mask0, mask1 = masks
+        else:
+            mask0 = mask1 = np.ones((h, w), dtype=bool)
+        ir = pair.ir_warp.astype(np.float32) / 255.0
+        vi = cv2.cvtColor(pair.vi, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+        base0 = extract_features(ir, mask0, hdm_desc, stride=STRIDE, refine="center")
+        base1 = extract_features(vi, mask1, hdm_desc, stride=STRIDE, refine="center")
+        if len(base0) == 0 or len(base1) == 0:
+            skipped.append(name)
+            continue
+        used.append(name)
+        grid0.append(len(base0))
+        grid1.append(len(base1))
+        inv_gt = invert_map(pair.gt)
+        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+        ident = np.stack([xs, ys], axis=-1)
+        from sadnet_sfm.fusion.metrics import epe
+
+        none_epe = float(epe(ident, inv_gt, mask1)["median"])
+        none_epes.append(none_epe)
+
+        runners: dict[str, Callable[[], tuple[np.ndarray, np.ndarray]]] = {}
+
+        def _pts(m: np.ndarray, f0=base0, f1=base1) -> tuple[np.ndarray, np.ndarray]:
+            return f0.keypoints[m[:, 0]], f1.keypoints[m[:, 1]]
+
+        runners["hdm"] = lambda: _pts(guided_hdm_match(base0, base1, gconf)[0])
+        runners["hdm_plain"] = lambda: _pts(hdm_match(base0, base1, plain_conf)[0])
+
+        def _identity(f0=base0, m1=mask1):
+            p = f0.keypoints[_in_mask(m1, f0.keypoints)]
+            return p, p.copy()
+
+        runners["identity"] = _identity
+
+        def _dense_sift(f0=base0, f1=base1, ir=ir, vi=vi):
+            a = replace(f0, descriptors=sift_desc(ir, f0.keypoints))
+            b = replace(f1, descriptors=sift_desc(vi, f1.keypoints))
+            return _pts(hdm_match(a, b, sift_conf)[0], a, b)
+
+        runners["dense_sift"] = _dense_sift
+        for det in ("sift", "orb", "akaze"):
+            for restrict, tag in ((True, "roi"), (False, "full")):
+                runners[f"{det}_{tag}"] = (
+                    lambda det=det, restrict=restrict, ir=ir, vi=vi, m0=mask0, m1=mask1:
+                    _opencv_match(det, ir, vi, m0, m1, restrict))
+        for meth in methods:
+            t0 = time.perf_counter()
+            p0, p1 = runners[meth]()
+            secs = time.perf_counter() - t0
+            ok = is_correct(p0, p1, pair.gt, CORRECT_PX) if len(p0) else np.zeros(0, bool)
+            e_tps, e_hom, fb = _epe_after(p0, p1, inv_gt, mask1, none_epe)
+            rows[meth].append({"name": name, "matches": int(len(p0)), "correct": int(ok.sum()),
+                               "epe_tps": e_tps, "epe_hom": e_hom, "epe_fallback": fb,
+                               "seconds": secs})
+        logger.info("eval-matching %s: %s", name, {m: (rows[m][-1]["matches"],
+                                                        rows[m][-1]["correct"])
+                                                    for m in methods})
+    results = {
+        "data_dir": str(data_dir),
+        "roi": roi,
+        "num_pairs": len(used),
+        "num_skipped": len(skipped),
+        "skipped": sorted(skipped),
+        "grid_points_per_pair": float(np.mean(grid0)) if grid0 else 0.0,
+        "grid_points_vi_per_pair": float(np.mean(grid1)) if grid1 else 0.0,
+        "window_px": window_px,
+        "correct_px": CORRECT_PX,
+        "accuracy_averaging": "pooled: total correct / total matches over all pairs",
+        "epe_none_median_px": float(np.median(none_epes)) if none_epes else None,
+        "hdm_descriptor": HDM_DESCRIPTOR,
+        "methods": {m: _summarise(rows[m]) for m in methods},
+        "per_pair": {m: rows[m] for m in methods},
+        "paper": {k: dict(zip(("mean_matches", "mean_correct", "accuracy"), v))
+                  for k, v in PAPER_ROWS.items()},
+    }
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    (out_dir / "results.md").write_text(_markdown(results))
+    return results

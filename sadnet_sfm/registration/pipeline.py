@@ -1,0 +1,623 @@
+"""Semantic-region IR -> visible registration and fusion (paper Sec. III-B/C, Fig. 2).
+
+Stages: sROI of each image -> resize to a working size (+ CLAHE) -> sROI grid features, HOL-Deep
+matching (``sadnet_sfm.matching.hdm``) -> optional fine search of the infrared match
+position -> RANSAC gate -> TPS (eq. 21, or a homography for the ablation) fitted in
+ORIGINAL pixel coordinates from visible to infrared -> backward warp of the infrared image
+into the visible frame -> fusion -> metrics.
+
+Input handling (different sizes, fields of view, grey or colour):
+- both images are read as RGB (grey files are replicated), matched on grey;
+- ``resize="height"`` (default): each image is resized (area interpolation, aspect kept)
+  to ``working_height`` px high; ``resize="roi"``: the visible image goes to
+  ``working_height`` and the infrared is scaled so that its sROI has the same area as the
+  visible sROI (compensates a different field of view / focal length when the object is
+  the same); ``resize="none"``: original sizes;
+- matching happens in working coordinates; matches are converted back to each image's
+  original pixels (per-axis scale, pixel centres at integers) and the transform is fitted
+  there, so the output (``warped_ir.png``) has the visible image's original size.
+
+Outputs in ``out_dir``: ``warped_ir.png`` (infrared in visible coordinates), ``fused.png``
+(RGB if the visible image is colour), ``matches.png`` (side by side, working resolution,
+inliers green, outliers red as in the paper's Fig. 9), ``report.json`` and ``config.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from sadnet_sfm.config import to_dict, write_config
+from sadnet_sfm.fusion.classical import fuse
+from sadnet_sfm.fusion.metrics import fusion_metrics
+from sadnet_sfm.matching.hdm import HDMConfig
+from sadnet_sfm.registration.ransac import ransac_inliers
+from sadnet_sfm.registration.warp import (
+    fit_homography,
+    homography_backward_map,
+    tps_backward_map,
+    valid_region,
+    warp_image,
+)
+
+logger = logging.getLogger("sadnet_sfm")
+
+__all__ = ["RegisterConfig", "SroiSpec", "RegistrationResult", "register_images", "register",
+           "resolve_sroi", "cli_sroi_specs", "draw_matches"]
+
+TRANSFORMS = ("tps", "homography")
+RESIZE_POLICIES = ("height", "roi", "none")
+
+
+@dataclass(frozen=True)
+class SroiSpec:
+    """Where an image's sROI comes from: a source of ``sadnet_sfm.sroi.sources`` by name
+    (``"mask"``, ``"boxes"``, ``"full"``) and its options (e.g. ``{"path": ...,
+    "tighten": "hot"}``)."""
+
+    source: str = "full"
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RegisterConfig:
+    """Options of :func:`register`.
+
+    Attributes:
+        transform: ``"tps"`` (paper) or ``"homography"`` (ablation (ii)).
+        tps_reg: TPS regularisation lambda (K + lambda I, eq. 21) in normalised units
+            (scale-invariant, see ``registration.tps``); 0 interpolates every inlier.
+        tps_step: TPS dense evaluation step (px), bilinear in between.
+        tps_max_points: at most this many inliers are TPS control points (a fixed-seed
+            random subset; the TPS solve is O(N^3) and its evaluation O(N) per pixel).
+        tps_fallback: when the TPS cannot be fitted (too few / collinear inliers) use a
+            homography instead of failing.
+        ransac_model: outlier gate model (``registration.ransac.MODELS``).
+        ransac_threshold: gate threshold in working-resolution px (loose: the object's
+            non-rigid residual must pass).
+        homography_threshold: MAGSAC threshold (original px) of the homography transform.
+        working_height: working image height in px (``resize`` policy).
+        resize: ``"height"``, ``"roi"`` or ``"none"`` (module docstring).
+        descriptor: dense descriptor name (``sadnet_sfm.features.get_descriptor``).
+        patch_size: descriptor window side (working px).
+        stride: sROI grid stride (the paper's 1/8).
+        grid_refine: keypoint placement in a cell (``"center"`` or ``"dog"``); ``"center"``
+            is modality-agnostic.
+        fine_radius: fine search of each infrared match point over +-radius working px
+            (1 px steps, sub-pixel by a quadratic fit) maximising the descriptor cosine
+            with the visible point; 0 = off (positions stay on the coarse grid).
+        guided_window_px: optional second, guided matching pass: HDM again with a search
+            window of this radius (working px) around the position predicted by a
+            homography of the first pass's inliers. None = one pass.
+        clahe: equalise both working images (CLAHE, 8 x 8 tiles, clip 2) before
+            description (default on: it lifts dark night-time visible images; on
+            msrs_flow it turned 3 catastrophic night pairs (EPE 75-177 px) into 11-34 px).
+        hdm: HOL-Deep matching options (eqs. 13-16).
+        fusion: fusion method (``sadnet_sfm.fusion.classical.list_fusers()``).
+        metrics_region: ``"bbox"`` or ``"pixels"`` (``fusion.metrics``).
+        min_inliers: fewer inlier matches -> ValueError (registration failed).
+        ir_box_tighten, vis_box_tighten: how YOLO boxes given to :func:`register` become
+            sROIs (``sroi.sources``: ``"none"``, ``"hot"`` / ``"cold"`` for infrared,
+            ``"grabcut"`` for visible).
+    """
+
+    transform: str = "tps"
+    tps_reg: float = 0.05
+    tps_step: int = 4
+    tps_max_points: int = 1000
+    tps_fallback: bool = True
+    ransac_model: str = "homography"
+    ransac_threshold: float = 10.0
+    homography_threshold: float = 3.0
+    working_height: int = 480
+    resize: str = "height"
+    descriptor: str = "dense_sift_folded"
+    patch_size: float = 32.0
+    stride: int = 8
+    grid_refine: str = "center"
+    fine_radius: int = 4
+    guided_window_px: float | None = None
+    clahe: bool = True
+    hdm: HDMConfig = HDMConfig()
+    fusion: str = "laplacian"
+    metrics_region: str = "bbox"
+    min_inliers: int = 4
+    ir_box_tighten: str = "none"
+    vis_box_tighten: str = "none"
+
+    def __post_init__(self) -> None:
+        if self.transform not in TRANSFORMS:
+            raise ValueError(f"transform must be one of {TRANSFORMS}, got {self.transform!r}")
+        if self.resize not in RESIZE_POLICIES:
+            raise ValueError(f"resize must be one of {RESIZE_POLICIES}, got {self.resize!r}")
+        if self.working_height < 16:
+            raise ValueError(f"working_height must be >= 16 px, got {self.working_height}")
+        if self.tps_reg < 0:
+            raise ValueError(f"tps_reg must be >= 0, got {self.tps_reg}")
+        if self.tps_max_points < 3:
+            raise ValueError(f"tps_max_points must be >= 3, got {self.tps_max_points}")
+        if self.fine_radius < 0:
+            raise ValueError(f"fine_radius must be >= 0, got {self.fine_radius}")
+        from sadnet_sfm.sroi.sources import TIGHTEN_MODES
+
+        for name in ("ir_box_tighten", "vis_box_tighten"):
+            if getattr(self, name) not in TIGHTEN_MODES:
+                raise ValueError(f"{name} must be one of {TIGHTEN_MODES}, got "
+                                 f"{getattr(self, name)!r}")
+        if isinstance(self.hdm, dict):  # from JSON / from_dict
+            from sadnet_sfm.config import from_dict
+
+            object.__setattr__(self, "hdm", from_dict(HDMConfig, self.hdm))
+
+
+@dataclass
+class RegistrationResult:
+    """In-memory result of :func:`register_images` (all coordinates original pixels).
+
+    Attributes:
+        backward_map: float32 (H_vis, W_vis, 2): visible pixel -> infrared pixel.
+        warped_ir: infrared warped into the visible frame (ir's dtype/channels).
+        valid: bool (H_vis, W_vis): where the warped infrared is defined.
+        pts_ir, pts_vis: float32 (K, 2) matched points (original px), inliers: bool (K,).
+        transform: the transform actually used (``"tps"``, ``"homography"``, or
+            ``"homography (tps fallback)"``).
+        scales: working/original scales ``{"ir": (sx, sy), "vis": (sx, sy)}``.
+        work_pts_ir, work_pts_vis: the matches in working px (for drawing).
+        timings_s: seconds per stage.
+    """
+
+    backward_map: np.ndarray
+    warped_ir: np.ndarray
+    valid: np.ndarray
+    pts_ir: np.ndarray
+    pts_vis: np.ndarray
+    inliers: np.ndarray
+    transform: str
+    scales: dict[str, tuple[float, float]]
+    work_pts_ir: np.ndarray
+    work_pts_vis: np.ndarray
+    work_ir: np.ndarray
+    work_vis: np.ndarray
+    timings_s: dict[str, float]
+
+
+def _grey01(img: np.ndarray) -> np.ndarray:
+    if img.ndim == 3:
+        img = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_RGB2GRAY)
+    if img.dtype == np.uint8:
+        return img.astype(np.float32) / 255.0
+    return img.astype(np.float32)
+
+
+def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    w, h = size
+    if (img.shape[1], img.shape[0]) == (w, h):
+        return img
+    interp = cv2.INTER_AREA if w < img.shape[1] else cv2.INTER_LINEAR
+    return cv2.resize(img, (w, h), interpolation=interp)
+
+
+def _resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    w, h = size
+    if (mask.shape[1], mask.shape[0]) == (w, h):
+        return mask
+    return cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+
+
+def _working_sizes(ir_shape, vis_shape, ir_mask, vis_mask, conf: RegisterConfig):
+    def by_scale(shape, s):
+        return max(8, round(shape[1] * s)), max(8, round(shape[0] * s))
+
+    if conf.resize == "none":
+        return (ir_shape[1], ir_shape[0]), (vis_shape[1], vis_shape[0])
+    s_vis = conf.working_height / vis_shape[0]
+    if conf.resize == "height":
+        s_ir = conf.working_height / ir_shape[0]
+    else:  # roi: equal sROI areas
+        a_ir, a_vis = float(ir_mask.sum()), float(vis_mask.sum())
+        if a_ir <= 0 or a_vis <= 0:
+            raise ValueError("resize='roi' needs non-empty sROIs on both images")
+        s_ir = s_vis * np.sqrt(a_vis / a_ir)
+    return by_scale(ir_shape, s_ir), by_scale(vis_shape, s_vis)
+
+
+def _clahe(grey: np.ndarray) -> np.ndarray:
+    """Contrast-limited adaptive histogram equalisation (8 x 8 tiles, clip 2) of a float
+    [0, 1] grey image: lifts dark (night-time) regions before description."""
+    u8 = np.clip(np.rint(grey * 255.0), 0, 255).astype(np.uint8)
+    return cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(u8).astype(np.float32) / 255
+
+
+def _to_original(pts: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
+    """Working px -> original px, per axis (pixel centres at integers)."""
+    s = np.asarray(scale, dtype=np.float64)
+    return ((np.asarray(pts, np.float64) + 0.5) / s - 0.5).astype(np.float32)
+
+
+def _fine_search(descriptor, ir: np.ndarray, pts_ir: np.ndarray, d_vis: np.ndarray,
+                 radius: int) -> np.ndarray:
+    """Move each infrared point within +-radius px to the best descriptor cosine with its
+    visible descriptor; sub-pixel by a separable quadratic fit around the best offset."""
+    k = pts_ir.shape[0]
+    if k == 0 or radius <= 0:
+        return pts_ir
+    offs = np.arange(-radius, radius + 1, dtype=np.float32)
+    oy, ox = np.meshgrid(offs, offs, indexing="ij")
+    n = offs.size
+    cand = pts_ir[:, None, :] + np.stack([ox.ravel(), oy.ravel()], 1)[None]  # (K, n*n, 2)
+    h, w = ir.shape
+    cand[..., 0] = np.clip(cand[..., 0], 0, w - 1)
+    cand[..., 1] = np.clip(cand[..., 1], 0, h - 1)
+    d = descriptor(ir, cand.reshape(-1, 2).astype(np.float32)).reshape(k, n * n, -1)
+    score = np.einsum("knd,kd->kn", d, d_vis).reshape(k, n, n)
+    best = score.reshape(k, -1).argmax(1)
+    by, bx = np.divmod(best, n)
+    rows = np.arange(k)
+    sub = np.zeros((k, 2), np.float32)
+    for axis, b in ((0, bx), (1, by)):
+        def at(delta: int, b=b, axis=axis) -> np.ndarray:
+            j = np.clip(b + delta, 0, n - 1)
+            return score[rows, by, j] if axis == 0 else score[rows, j, bx]
+
+        sm, s0, sp = at(-1), at(0), at(1)
+        den = sm - 2 * s0 + sp
+        inner = (b > 0) & (b < n - 1) & (den < 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dlt = np.where(inner, 0.5 * (sm - sp) / den, 0.0)
+        sub[:, axis] = offs[b] + np.clip(dlt, -0.5, 0.5)
+    return (pts_ir + sub).astype(np.float32)
+
+
+def _guided_rematch(f_ir, f_vis, matches: np.ndarray, conf: RegisterConfig, hdm_match):
+    """Second, guided HDM pass: a homography (visible -> infrared, working px) from the
+    first pass's RANSAC inliers predicts where each visible point lies in the infrared
+    image; HDM is re-run with its search window (``guided_window_px``) around that
+    prediction. Keeps the first pass when the homography cannot be estimated."""
+    p_ir = f_ir.keypoints[matches[:, 0]].astype(np.float64)
+    p_vis = f_vis.keypoints[matches[:, 1]].astype(np.float64)
+    inl = ransac_inliers(p_vis, p_ir, "homography", conf.ransac_threshold)
+    if inl.sum() < 4:
+        return matches
+    hom, _ = cv2.findHomography(p_vis[inl], p_ir[inl], 0)
+    if hom is None:
+        return matches
+    pred = cv2.perspectiveTransform(f_vis.keypoints.reshape(-1, 1, 2).astype(np.float64), hom)
+    if not np.isfinite(pred).all():
+        return matches
+    moved = dataclasses.replace(f_vis, keypoints=pred.reshape(-1, 2).astype(np.float32))
+    guided, _ = hdm_match(f_ir, moved,
+                          dataclasses.replace(conf.hdm, window_px=conf.guided_window_px))
+    return guided if len(guided) >= 4 else matches
+
+
+def register_images(
+    ir: np.ndarray,
+    vis: np.ndarray,
+    ir_mask: np.ndarray,
+    vis_mask: np.ndarray,
+    conf: RegisterConfig = RegisterConfig(),
+) -> RegistrationResult:
+    """Register ``ir`` onto ``vis`` inside their sROIs (in memory; see :func:`register`).
+
+    Args:
+        ir: infrared image, uint8/float (H_ir, W_ir) or (H_ir, W_ir, 3) RGB.
+        vis: visible image, uint8/float (H_vis, W_vis) or (H_vis, W_vis, 3) RGB.
+        ir_mask: bool (H_ir, W_ir) infrared sROI; vis_mask: bool (H_vis, W_vis).
+        conf: options.
+
+    Returns:
+        :class:`RegistrationResult`.
+
+    Raises:
+        ValueError: empty sROI, or fewer than ``conf.min_inliers`` inlier matches (the
+            registration failed; the message says what to try).
+    """
+    import sadnet_sfm.features.crossmodal  # noqa: F401  (registers "dense_sift_folded")
+    from sadnet_sfm.features.base import get_descriptor
+    from sadnet_sfm.matching.hdm import extract_features, hdm_match
+
+    t: dict[str, float] = {}
+    t0 = time.perf_counter()
+    ir_mask = np.asarray(ir_mask, bool)
+    vis_mask = np.asarray(vis_mask, bool)
+    if ir_mask.shape != ir.shape[:2] or vis_mask.shape != vis.shape[:2]:
+        raise ValueError(f"sROI sizes {ir_mask.shape}, {vis_mask.shape} differ from the images "
+                         f"{ir.shape[:2]}, {vis.shape[:2]}")
+    if not ir_mask.any() or not vis_mask.any():
+        raise ValueError(f"an sROI is empty (infrared: {int(ir_mask.sum())} px, visible: "
+                         f"{int(vis_mask.sum())} px); check the masks / boxes, or use the "
+                         "'full' source")
+    size_ir, size_vis = _working_sizes(ir.shape, vis.shape, ir_mask, vis_mask, conf)
+    scales = {"ir": (size_ir[0] / ir.shape[1], size_ir[1] / ir.shape[0]),
+              "vis": (size_vis[0] / vis.shape[1], size_vis[1] / vis.shape[0])}
+    g_ir = _resize(_grey01(ir), size_ir)
+    g_vis = _resize(_grey01(vis), size_vis)
+    if conf.clahe:
+        g_ir, g_vis = _clahe(g_ir), _clahe(g_vis)
+    m_ir = _resize_mask(ir_mask, size_ir)
+    m_vis = _resize_mask(vis_mask, size_vis)
+    t["prepare"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    desc = get_descriptor(conf.descriptor, patch_size=conf.patch_size)
+    f_ir = extract_features(g_ir, m_ir, desc, stride=conf.stride, refine=conf.grid_refine)
+    f_vis = extract_features(g_vis, m_vis, desc, stride=conf.stride, refine=conf.grid_refine)
+    t["features"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if len(f_ir) == 0 or len(f_vis) == 0:
+        matches = np.zeros((0, 2), np.int64)
+    else:
+        matches, _ = hdm_match(f_ir, f_vis, conf.hdm)
+    if conf.guided_window_px is not None and len(matches) >= 4:
+        matches = _guided_rematch(f_ir, f_vis, matches, conf, hdm_match)
+    w_ir = f_ir.keypoints[matches[:, 0]].astype(np.float32)
+    w_vis = f_vis.keypoints[matches[:, 1]].astype(np.float32)
+    t["matching"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if conf.fine_radius > 0 and len(matches):
+        w_ir = _fine_search(desc, g_ir, w_ir, f_vis.descriptors[matches[:, 1]],
+                            conf.fine_radius)
+    t["fine"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    inl = ransac_inliers(w_vis, w_ir, conf.ransac_model, conf.ransac_threshold)
+    t["ransac"] = time.perf_counter() - t0
+    n_in = int(inl.sum())
+    if n_in < conf.min_inliers:
+        raise ValueError(
+            f"registration failed: {len(matches)} matches, {n_in} inliers < min_inliers="
+            f"{conf.min_inliers}; check that both sROIs show the same object, try a larger "
+            "sROI, resize='roi' for different fields of view, or a lower hdm.theta")
+    p_ir = _to_original(w_ir, scales["ir"])
+    p_vis = _to_original(w_vis, scales["vis"])
+
+    t0 = time.perf_counter()
+    transform = conf.transform
+    bmap = None
+    if transform == "tps":
+        try:
+            sel = np.flatnonzero(inl)
+            if sel.size > conf.tps_max_points:
+                rng = np.random.default_rng(0)
+                sel = np.sort(rng.choice(sel, conf.tps_max_points, replace=False))
+            bmap, _ = tps_backward_map(p_vis[sel], p_ir[sel], vis.shape, reg=conf.tps_reg,
+                                       step=conf.tps_step)
+        except ValueError as exc:
+            if not conf.tps_fallback:
+                raise
+            logger.warning("TPS fit failed (%s); falling back to a homography", exc)
+            transform = "homography (tps fallback)"
+    if bmap is None:
+        hom, _ = fit_homography(p_vis[inl], p_ir[inl], conf.homography_threshold)
+        bmap = homography_backward_map(hom, vis.shape)
+    warped = warp_image(ir, bmap)
+    valid = valid_region(bmap, ir.shape)
+    t["transform"] = time.perf_counter() - t0
+    return RegistrationResult(
+        backward_map=bmap, warped_ir=warped, valid=valid, pts_ir=p_ir, pts_vis=p_vis,
+        inliers=inl, transform=transform, scales=scales, work_pts_ir=w_ir, work_pts_vis=w_vis,
+        work_ir=g_ir, work_vis=g_vis, timings_s=t)
+
+
+def draw_matches(ir: np.ndarray, vis: np.ndarray, pts_ir: np.ndarray, pts_vis: np.ndarray,
+                 inliers: np.ndarray, ir_mask: np.ndarray | None = None,
+                 vis_mask: np.ndarray | None = None, max_lines: int = 400) -> np.ndarray:
+    """Side-by-side RGB uint8 picture (infrared left, visible right), inlier lines green,
+    outliers red (paper Fig. 9); sROI outlines in yellow when masks are given.
+
+    Args:
+        ir, vis: grey float [0, 1] or uint8 images (any sizes); pts_*: float (K, 2) in
+            those images' pixels; inliers: bool (K,).
+        max_lines: draw at most this many matches (an evenly spaced subset, so that a
+            dense match set stays readable); every match when K <= max_lines.
+    """
+    def rgb8(img):
+        img = (np.clip(img, 0, 1) * 255).astype(np.uint8) if img.dtype != np.uint8 else img
+        return np.repeat(img[..., None], 3, 2) if img.ndim == 2 else img[..., :3].copy()
+
+    a, b = rgb8(ir), rgb8(vis)
+    for img, m in ((a, ir_mask), (b, vis_mask)):
+        if m is not None:
+            contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                           cv2.CHAIN_APPROX_SIMPLE)
+            cv2.drawContours(img, contours, -1, (255, 255, 0), 1)
+    h = max(a.shape[0], b.shape[0])
+    canvas = np.zeros((h, a.shape[1] + b.shape[1], 3), np.uint8)
+    canvas[: a.shape[0], : a.shape[1]] = a
+    canvas[: b.shape[0], a.shape[1]:] = b
+    off = np.array([a.shape[1], 0], np.float32)
+    idx = np.arange(len(inliers))
+    if len(idx) > max_lines:
+        idx = idx[np.linspace(0, len(idx) - 1, max_lines).round().astype(int)]
+    order = idx[np.argsort(inliers[idx], kind="stable")]  # outliers first, inliers on top
+    for i in order:
+        p = tuple(int(round(v)) for v in pts_ir[i])
+        q = tuple(int(round(v)) for v in pts_vis[i] + off)
+        colour = (0, 255, 0) if inliers[i] else (255, 0, 0)
+        cv2.line(canvas, p, q, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, p, 2, colour, -1)
+        cv2.circle(canvas, q, 2, colour, -1)
+    return canvas
+
+
+def resolve_sroi(spec: SroiSpec | np.ndarray | str | Path | None, image: np.ndarray) -> np.ndarray:
+    """sROI bool (H, W) of ``image`` from a spec: None -> whole image; bool array -> itself
+    (resized nearest when its size differs); ``*.txt`` path -> YOLO person boxes; other
+    path -> mask file; :class:`SroiSpec` -> that source."""
+    from sadnet_sfm.sroi.sources import get_sroi
+
+    if spec is None:
+        return get_sroi("full", image)
+    if isinstance(spec, np.ndarray):
+        h, w = image.shape[:2]
+        return _resize_mask(spec.astype(bool), (w, h))
+    if isinstance(spec, (str, Path)):
+        path = Path(spec)
+        if path.suffix.lower() == ".txt":
+            return get_sroi("boxes", image, path=path)
+        return get_sroi("mask", image, path=path)
+    return get_sroi(spec.source, image, **spec.options)
+
+
+def _write_rgb(path: Path, img: np.ndarray) -> None:
+    out = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(path), out):
+        raise ValueError(f"could not write {path}")
+
+
+def cli_sroi_specs(
+    roi: str | None,
+    ir_mask: str | Path | None = None,
+    vis_mask: str | Path | None = None,
+    ir_boxes: str | Path | None = None,
+    vis_boxes: str | Path | None = None,
+    classes: tuple[int, ...] | None = (0,),
+    ir_tighten: str = "none",
+    vis_tighten: str = "none",
+) -> tuple[SroiSpec, SroiSpec]:
+    """The two sROI specs of the command line (``--roi``, ``--ir-mask`` ...).
+
+    ``roi``: ``"masks"`` (both mask files required), ``"boxes"`` (both YOLO files
+    required), ``"full"``, or None = inferred per image: its mask if given, else its boxes,
+    else the whole image (giving both a mask and boxes for one image is ambiguous).
+
+    Raises:
+        ValueError: a required file is missing, or the choice is ambiguous.
+    """
+    if roi not in (None, "masks", "boxes", "full"):
+        raise ValueError(f"roi must be 'masks', 'boxes', 'full' or None, got {roi!r}")
+
+    def one(side: str, mask, boxes, tighten) -> SroiSpec:
+        box_opts = {"path": boxes, "classes": classes, "tighten": tighten}
+        if roi == "full":
+            return SroiSpec("full")
+        if roi == "masks":
+            if mask is None:
+                raise ValueError(f"roi='masks' needs the {side} mask (--{side}-mask)")
+            return SroiSpec("mask", {"path": mask})
+        if roi == "boxes":
+            if boxes is None:
+                raise ValueError(f"roi='boxes' needs the {side} boxes (--{side}-boxes)")
+            return SroiSpec("boxes", box_opts)
+        if mask is not None and boxes is not None:
+            raise ValueError(f"both a mask and boxes were given for the {side} image; choose "
+                             "one with roi='masks' or roi='boxes' (--roi)")
+        if mask is not None:
+            return SroiSpec("mask", {"path": mask})
+        if boxes is not None:
+            return SroiSpec("boxes", box_opts)
+        return SroiSpec("full")
+
+    return (one("ir", ir_mask, ir_boxes, ir_tighten),
+            one("vis", vis_mask, vis_boxes, vis_tighten))
+
+
+def register(
+    ir_path: str | Path,
+    vis_path: str | Path,
+    out_dir: str | Path,
+    ir_roi: SroiSpec | np.ndarray | str | Path | None = None,
+    vis_roi: SroiSpec | np.ndarray | str | Path | None = None,
+    conf: RegisterConfig = RegisterConfig(),
+    overwrite: bool = False,
+    *,
+    ir_mask: str | Path | None = None,
+    vis_mask: str | Path | None = None,
+    ir_boxes: str | Path | None = None,
+    vis_boxes: str | Path | None = None,
+    roi: str | None = None,
+    classes: tuple[int, ...] | None = (0,),
+) -> dict[str, Any]:
+    """Register the infrared image onto the visible one on the object, fuse, report.
+
+    Args:
+        ir_path, vis_path: image files (any sizes; grey or colour).
+        out_dir: output folder (must be empty unless ``overwrite``).
+        ir_roi, vis_roi: sROI of each image for Python callers (see :func:`resolve_sroi`:
+            an :class:`SroiSpec`, a bool array, a mask / ``.txt`` box file); None = use
+            the command-line style arguments below (or the whole image).
+        conf: options.
+        overwrite: replace this tool's previous products in ``out_dir``.
+        ir_mask, vis_mask, ir_boxes, vis_boxes, roi, classes: the command line's sROI
+            arguments (see :func:`cli_sroi_specs`); boxes are tightened per
+            ``conf.ir_box_tighten`` / ``conf.vis_box_tighten``. Not combinable with
+            ``ir_roi`` / ``vis_roi``.
+
+    Returns:
+        The report (also written to ``out_dir/report.json``): ``num_matches``,
+        ``num_inliers``, ``inlier_ratio``, ``transform``, ``metrics`` (Table III on the
+        visible sROI), ``timings_s``, sizes, scales and output names.
+
+    Raises:
+        FileNotFoundError: missing input; FileExistsError: non-empty ``out_dir``;
+        ValueError: bad sROI arguments or registration failed (see :func:`register_images`).
+    """
+    cli_args = (ir_mask, vis_mask, ir_boxes, vis_boxes, roi)
+    if any(a is not None for a in cli_args):
+        if ir_roi is not None or vis_roi is not None:
+            raise ValueError("give the sROIs either as ir_roi/vis_roi or as ir_mask/vis_mask/"
+                             "ir_boxes/vis_boxes/roi, not both")
+    if ir_roi is None and vis_roi is None:
+        ir_roi, vis_roi = cli_sroi_specs(roi, ir_mask, vis_mask, ir_boxes, vis_boxes, classes,
+                                         conf.ir_box_tighten, conf.vis_box_tighten)
+    from sadnet_sfm.io.images import read_image
+    from sadnet_sfm.io.outputs import prepare_output_dir
+
+    t_start = time.perf_counter()
+    ir = read_image(ir_path)
+    vis = read_image(vis_path)
+    out = prepare_output_dir(out_dir, overwrite=overwrite)
+    logger.info("register %s -> %s with %s", ir_path, vis_path, to_dict(conf))
+    write_config(conf, out / "config.json")
+    t0 = time.perf_counter()
+    ir_mask = resolve_sroi(ir_roi, ir)
+    vis_mask = resolve_sroi(vis_roi, vis)
+    t_sroi = time.perf_counter() - t0
+    ir_grey_u8 = cv2.cvtColor(ir, cv2.COLOR_RGB2GRAY)  # infrared is one channel
+    res = register_images(ir_grey_u8, vis, ir_mask, vis_mask, conf)
+    if res.inliers.sum() < 10 or res.inliers.mean() < 0.5:
+        logger.warning("weak registration: %d inliers of %d matches; check matches.png",
+                       int(res.inliers.sum()), res.inliers.size)
+    t0 = time.perf_counter()
+    fused = fuse(res.warped_ir, vis, conf.fusion, valid=res.valid)
+    t_fuse = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    metrics_mask = vis_mask & res.valid
+    metrics = (fusion_metrics(fused, res.warped_ir, vis, metrics_mask, conf.metrics_region)
+               if metrics_mask.any() else {})
+    t_metrics = time.perf_counter() - t0
+    _write_rgb(out / "warped_ir.png", res.warped_ir)
+    _write_rgb(out / "fused.png", fused)
+    m_ir = _resize_mask(ir_mask, (res.work_ir.shape[1], res.work_ir.shape[0]))
+    m_vis = _resize_mask(vis_mask, (res.work_vis.shape[1], res.work_vis.shape[0]))
+    _write_rgb(out / "matches.png", draw_matches(res.work_ir, res.work_vis, res.work_pts_ir,
+                                                 res.work_pts_vis, res.inliers, m_ir, m_vis))
+    timings = {"sroi": t_sroi, **res.timings_s, "fusion": t_fuse, "metrics": t_metrics}
+    timings["total"] = time.perf_counter() - t_start
+    report = {
+        "ir": str(ir_path),
+        "vis": str(vis_path),
+        "ir_size": [int(ir.shape[1]), int(ir.shape[0])],
+        "vis_size": [int(vis.shape[1]), int(vis.shape[0])],
+        "working_scales": {k: [float(v[0]), float(v[1])] for k, v in res.scales.items()},
+        "sroi_pixels": {"ir": int(ir_mask.sum()), "vis": int(vis_mask.sum())},
+        "num_matches": int(res.inliers.size),
+        "num_inliers": int(res.inliers.sum()),
+        "inlier_ratio": round(float(res.inliers.mean()), 4),
+        "transform": res.transform,
+        "metrics": metrics,
+        "metrics_region": f"{conf.metrics_region} of the visible sROI (inside the warp domain)",
+        "timings_s": {k: round(float(v), 4) for k, v in timings.items()},
+        "outputs": ["warped_ir.png", "fused.png", "matches.png", "report.json", "config.json"],
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
+

@@ -1,0 +1,161 @@
+"""Thin-plate spline (paper eq. 21) in numpy.
+
+The TPS maps a point x to ``f(x) = a0 + A x + sum_i w_i U(|x - c_i|)`` with the kernel
+``U(r) = r^2 log r^2`` (U(0) = 0) and control points c_i. Its parameters solve eq. 21,
+
+    [ K + reg * I   P ] [ w ]   [ dst ]
+    [ P^T           0 ] [ a ] = [  0  ],     K_ij = U(|c_i - c_j|),  P = [1, x, y],
+
+``reg = 0`` interpolates the control points exactly; ``reg > 0`` smooths (a least-squares
+trade-off between bending and fit). Coordinates are normalised before the solve (centred
+on the control points' mean, divided by their RMS radius) for conditioning, so ``reg`` is
+scale-invariant: the same value behaves the same at any image resolution. (Scaling the
+coordinates only adds an affine term to the kernel, which the side conditions remove.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["TPS", "fit_tps", "tps_kernel"]
+
+#: at most this many kernel entries (M x N) are held in memory at once
+_CHUNK_ENTRIES = 1 << 22
+
+
+def tps_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """U(|a_i - b_j|) = r^2 log r^2 for float (M, 2) ``a`` and (N, 2) ``b`` -> (M, N)."""
+    d2 = np.sum((a[:, None, :] - b[None, :, :]) ** 2, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = d2 * np.log(d2)
+    k[d2 <= 0.0] = 0.0
+    return k
+
+
+@dataclass(frozen=True)
+class TPS:
+    """A fitted 2-D thin-plate spline ``src -> dst`` (eq. 21).
+
+    Attributes:
+        centres: float64 (N, 2) control points, normalised coordinates.
+        weights: float64 (N, 2) kernel weights w.
+        affine: float64 (3, 2) affine part a (rows: 1, x, y), normalised coordinates.
+        mean: float64 (2,) normalisation centre (pixels).
+        scale: normalisation scale (pixels per normalised unit).
+        reg: the regularisation used.
+    """
+
+    centres: np.ndarray
+    weights: np.ndarray
+    affine: np.ndarray
+    mean: np.ndarray
+    scale: float
+    reg: float
+
+    def __call__(self, pts: np.ndarray) -> np.ndarray:
+        """Map float (M, 2) points (x, y) in source pixels to (M, 2) float64 target pixels.
+
+        Evaluated in chunks so that dense grids (millions of points) fit in memory.
+        """
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        out = np.empty_like(pts)
+        n = max(1, self.centres.shape[0])
+        chunk = max(1, _CHUNK_ENTRIES // n)
+        for s in range(0, pts.shape[0], chunk):
+            p = (pts[s : s + chunk] - self.mean) / self.scale
+            k = tps_kernel(p, self.centres)
+            q = k @ self.weights + self.affine[0] + p @ self.affine[1:]
+            out[s : s + chunk] = q * self.scale + self.mean
+        return out
+
+    def grid(self, height: int, width: int, step: int = 1) -> np.ndarray:
+        """Dense map: float32 (height, width, 2), entry [y, x] = f((x, y)).
+
+        With ``step > 1`` the TPS is evaluated every ``step`` pixels and bilinearly
+        interpolated in between (the TPS is smooth; step 4 changes the map by well under
+        0.1 px for typical warps and is ~16x faster).
+        """
+        if step <= 1:
+            ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+            pts = np.stack([xs.ravel(), ys.ravel()], axis=1)
+            return self(pts).reshape(height, width, 2).astype(np.float32)
+        import cv2
+
+        xs = np.arange(0, width - 1 + step, step, dtype=np.float64)
+        ys = np.arange(0, height - 1 + step, step, dtype=np.float64)
+        gx, gy = np.meshgrid(xs, ys)
+        coarse = self(np.stack([gx.ravel(), gy.ravel()], 1)).reshape(len(ys), len(xs), 2)
+        coarse = coarse.astype(np.float32)
+        fy, fx = np.mgrid[0:height, 0:width].astype(np.float32) / float(step)
+        return np.stack(
+            [cv2.remap(coarse[..., c], fx, fy, cv2.INTER_LINEAR) for c in range(2)], axis=-1
+        )
+
+
+def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float = 0.0) -> TPS:
+    """Fit the TPS mapping ``src`` to ``dst`` (eq. 21).
+
+    Args:
+        src: float (N, 2) control points (x, y), pixels.
+        dst: float (N, 2) their targets, pixels.
+        reg: regularisation lambda >= 0 added to the kernel diagonal (K + reg I), in
+            normalised units (see module docstring); 0 = exact interpolation.
+
+    Returns:
+        The fitted :class:`TPS`.
+
+    Raises:
+        ValueError: shapes differ or are not (N, 2); non-finite values; reg < 0; fewer
+            than 3 distinct points; collinear points (an affine map is undetermined); a
+            singular system. The caller can then fall back to a homography / affine.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 2 or src.shape != dst.shape:
+        raise ValueError(f"fit_tps needs src and dst of equal shape (N, 2); got {src.shape} "
+                         f"and {dst.shape}")
+    if not (np.isfinite(src).all() and np.isfinite(dst).all()):
+        raise ValueError("fit_tps: src/dst contain NaN or inf")
+    if reg < 0 or not np.isfinite(reg):
+        raise ValueError(f"fit_tps: reg must be a finite number >= 0, got {reg}")
+    # merge duplicated source points (their targets averaged): they make K singular
+    uniq, inverse = np.unique(src, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    if uniq.shape[0] < src.shape[0]:
+        counts = np.bincount(inverse, minlength=uniq.shape[0]).astype(np.float64)
+        dst = np.stack([np.bincount(inverse, dst[:, c], uniq.shape[0]) for c in range(2)], 1)
+        dst /= counts[:, None]
+        src = uniq
+    n = src.shape[0]
+    if n < 3:
+        raise ValueError(f"fit_tps needs at least 3 distinct control points, got {n}; "
+                         "fall back to a translation/homography")
+    mean = src.mean(axis=0)
+    centred = src - mean
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[0] <= 0 or sv[1] / sv[0] < 1e-6:
+        raise ValueError(f"fit_tps: the {n} control points are collinear (singular values "
+                         f"{sv[0]:.3g}, {sv[1]:.3g}); the TPS is undetermined, fall back to a "
+                         "homography or similarity")
+    scale = float(np.sqrt(np.mean(np.sum(centred**2, axis=1))))
+    c = centred / scale
+    d = (dst - mean) / scale
+    k = tps_kernel(c, c) + reg * np.eye(n)
+    p = np.concatenate([np.ones((n, 1)), c], axis=1)
+    a = np.zeros((n + 3, n + 3))
+    a[:n, :n] = k
+    a[:n, n:] = p
+    a[n:, :n] = p.T
+    b = np.zeros((n + 3, 2))
+    b[:n] = d
+    try:
+        sol = np.linalg.solve(a, b)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError(f"fit_tps: singular TPS system with {n} points ({exc}); try reg > 0 "
+                         "or a homography") from exc
+    if not np.isfinite(sol).all():
+        raise ValueError("fit_tps: the TPS solve gave non-finite parameters; try reg > 0")
+    return TPS(centres=c, weights=sol[:n], affine=sol[n:], mean=mean, scale=scale,
+               reg=float(reg))

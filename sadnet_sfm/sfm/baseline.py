@@ -1,0 +1,191 @@
+"""Baseline: COLMAP's own SIFT pipeline (extraction, exhaustive matching, mapping).
+
+Writes the same outputs as our pipeline (``sfm/pipeline.py``) so that both can be
+compared with the same tools: ``database.db``, ``sparse/0`` (largest model; others in
+``sparse/1..``), ``points.ply``, ``points.glb``, ``report.json``, ``config.json``.
+
+Masks: COLMAP reads ``<mask_path>/<image name>.png`` (e.g. ``masks/img.jpg.png``) and
+ignores features where the mask is 0. To accept both naming styles of
+:func:`sadnet_sfm.io.images.mask_path_for` (and RGBA / grey masks), the masks are
+re-written as 0/255 PNGs in COLMAP's naming under ``out_dir/colmap_masks``.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pycolmap
+from PIL import Image
+
+from sadnet_sfm.config import write_config
+from sadnet_sfm.io.images import image_size, list_images, mask_path_for, read_mask
+from sadnet_sfm.sfm.export import export_points
+from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
+from sadnet_sfm.sfm.report import Report, report_from_reconstruction
+
+logger = logging.getLogger("sadnet_sfm")
+
+
+@dataclass(frozen=True)
+class SiftBaselineConfig:
+    """The resolved configuration of one baseline run (written to ``config.json``)."""
+
+    images_dir: str
+    masks_dir: str | None
+    max_image_size: int | None
+    mapper: str
+    camera_mode: str
+    max_num_features: int = 8192
+    num_threads: int = -1
+    mapping: MappingConfig = MappingConfig()
+
+
+def check_out_dir(out_dir: Path, overwrite: bool) -> None:
+    """Refuse a non-empty ``out_dir`` unless ``overwrite`` (then empty it)."""
+    if out_dir.exists() and any(out_dir.iterdir()):
+        if not overwrite:
+            raise FileExistsError(
+                f"output directory {out_dir} is not empty; choose another one or pass "
+                "overwrite=True (--overwrite) to replace its contents"
+            )
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _stage_masks(
+    images_dir: Path, masks_dir: Path, names: list[str], out: Path
+) -> dict[str, np.ndarray]:
+    masks = {}
+    for name in names:
+        w, h = image_size(images_dir / name)
+        mask = read_mask(mask_path_for(masks_dir, name), (h, w))
+        dst = out / f"{name}.png"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(mask.astype(np.uint8) * 255).save(dst)
+        masks[name] = mask
+    return masks
+
+
+def run_colmap_sift(
+    images_dir: str | Path,
+    out_dir: str | Path,
+    masks_dir: str | Path | None = None,
+    max_image_size: int | None = None,
+    mapper: Literal["incremental", "global"] = "incremental",
+    overwrite: bool = False,
+    mapping: MappingConfig | None = None,
+    num_threads: int = -1,
+) -> Report:
+    """COLMAP SIFT baseline on ``images_dir`` (optionally restricted to masks).
+
+    Args:
+        images_dir: folder of images (recursively listed).
+        out_dir: output folder; must be empty unless ``overwrite``.
+        masks_dir: optional object masks (``<image name>.png`` or ``<stem>.png``,
+            nonzero = object); SIFT features outside are dropped by COLMAP.
+        max_image_size: SIFT extraction resizes so max(W, H) <= this (None = full size).
+        mapper: "incremental" (COLMAP) or "global" (GLOMAP).
+        mapping: mapper options (``MappingConfig()`` when None).
+
+    Returns:
+        the :class:`Report` (also in ``out_dir/report.json``); a run where no model could
+        be built returns a report with ``num_registered == 0`` and the error in
+        ``extra["error"]``.
+    """
+    t_start = time.perf_counter()
+    mapping = mapping if mapping is not None else MappingConfig()
+    images_dir, out_dir = Path(images_dir), Path(out_dir)
+    names = list_images(images_dir)
+    check_out_dir(out_dir, overwrite)
+    timings: dict[str, float] = {}
+
+    sizes = {image_size(images_dir / n) for n in names}
+    camera_mode = pycolmap.CameraMode.SINGLE if len(sizes) == 1 else pycolmap.CameraMode.AUTO
+    conf = SiftBaselineConfig(
+        images_dir=str(images_dir),
+        masks_dir=str(masks_dir) if masks_dir else None,
+        max_image_size=max_image_size,
+        mapper=mapper,
+        camera_mode=camera_mode.name,
+        num_threads=num_threads,
+        mapping=mapping,
+    )
+    write_config(conf, out_dir / "config.json")
+    logger.info("COLMAP SIFT baseline: %s", conf)
+
+    reader = pycolmap.ImageReaderOptions()
+    masks = None
+    if masks_dir is not None:
+        t = time.perf_counter()
+        staged = out_dir / "colmap_masks"
+        masks = _stage_masks(images_dir, Path(masks_dir), names, staged)
+        reader.mask_path = str(staged)
+        timings["masks"] = time.perf_counter() - t
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = int(max_image_size) if max_image_size else -1
+    extraction.num_threads = num_threads
+    extraction.use_gpu = pycolmap.has_cuda
+    extraction.sift.max_num_features = conf.max_num_features
+    database = out_dir / "database.db"
+    t = time.perf_counter()
+    pycolmap.extract_features(
+        database,
+        images_dir,
+        image_names=names,
+        camera_mode=camera_mode,
+        reader_options=reader,
+        extraction_options=extraction,
+    )
+    timings["extract"] = time.perf_counter() - t
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    matching.use_gpu = pycolmap.has_cuda
+    t = time.perf_counter()
+    pycolmap.match_exhaustive(database, matching_options=matching)
+    timings["match"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    extra: dict = {"max_image_size": max_image_size}
+    with pycolmap.Database.open(database) as db:
+        extra["num_verified_pairs"] = int(db.num_verified_image_pairs())
+        extra["mean_num_features"] = float(db.num_keypoints()) / max(len(names), 1)
+    recs: list[pycolmap.Reconstruction] = []
+    try:
+        recs = run_mapping_models(database, images_dir, out_dir, mapper, mapping)
+    except RuntimeError as exc:
+        logger.error("%s", exc)
+        extra["error"] = str(exc)
+    timings["mapping"] = time.perf_counter() - t
+
+    if recs:
+        t = time.perf_counter()
+        info = export_points(recs[0], out_dir)
+        extra["num_exported_points"] = info["num_points"]
+        timings["export"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_start
+    report = report_from_reconstruction(
+        recs[0] if recs else None,
+        len(names),
+        timings,
+        masks,
+        num_models=len(recs),
+        method=f"colmap_sift_{mapper}",
+        extra=extra,
+    )
+    report.to_json(out_dir / "report.json")
+    logger.info(
+        "COLMAP SIFT: %d/%d images registered, %d points, %.1f s",
+        report.num_registered,
+        report.num_images,
+        report.num_points3d,
+        timings["total"],
+    )
+    return report

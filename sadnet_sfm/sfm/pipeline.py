@@ -1,0 +1,354 @@
+"""Object-only SfM: sROI features -> pairs -> matches -> verification -> mapping -> export.
+
+Stages (each a plain function from the modules it wires):
+
+1. read images (grey, resized to ``max_image_size``) and masks (``masks_dir`` or the whole
+   image), build one camera per image (:func:`sadnet_sfm.io.images.camera_for_image`);
+2. features: ``matcher="hdm"``: sROI grid keypoints + dense descriptor + HOL
+   (:func:`sadnet_sfm.matching.hdm.extract_features`, paper Sec. III-B);
+   ``matcher="sift"``: OpenCV SIFT detected inside the mask, RootSIFT descriptors;
+3. pairs: exhaustive up to ``max_exhaustive`` images, else retrieval on the L2-normalised
+   mean descriptor of each image (:func:`sadnet_sfm.matching.pairs.select_pairs`);
+4. matching: HDM (eqs. 13-16) or mutual nearest neighbours + Lowe ratio;
+5. database (keypoints in original-image pixels; the +0.5 is added by
+   :mod:`sadnet_sfm.sfm.database`), verification (``"ours"``: OpenCV MAGSAC++;
+   ``"colmap"``: ``pycolmap.verify_matches``), mapping (:mod:`sadnet_sfm.sfm.mapping`);
+6. export ``points.ply`` / ``points.glb`` and ``report.json``.
+
+Outputs in ``out_dir``: ``database.db``, ``pairs.txt``, ``sparse/0`` (largest model;
+others in ``sparse/1..``), ``points.ply``, ``points.glb``, ``report.json``, ``config.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from sadnet_sfm.config import from_dict, to_dict, write_config
+from sadnet_sfm.features.base import get_descriptor
+from sadnet_sfm.io.images import (
+    camera_for_image,
+    image_size,
+    list_images,
+    mask_path_for,
+    read_grey,
+    read_mask,
+)
+from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
+from sadnet_sfm.matching.pairs import select_pairs, write_pairs_txt
+from sadnet_sfm.sfm.baseline import check_out_dir
+from sadnet_sfm.sfm.database import (
+    VerificationConfig,
+    estimate_two_view_geometries,
+    verify_matches,
+    write_database,
+    write_two_view_geometries,
+)
+from sadnet_sfm.sfm.export import export_points
+from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
+from sadnet_sfm.sfm.report import Report, report_from_reconstruction
+from sadnet_sfm.types import ImageFeatures
+
+logger = logging.getLogger("sadnet_sfm")
+
+MATCHERS = ("hdm", "sift")
+VERIFICATIONS = ("ours", "colmap")
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """Options of :func:`reconstruct`.
+
+    Attributes:
+        matcher: "hdm" (sROI grid + HOL-Deep matching, the paper's matcher) or "sift"
+            (classical: OpenCV SIFT inside the mask, RootSIFT, mutual NN + ratio).
+        mapper: "incremental" (COLMAP) or "global" (GLOMAP).
+        max_image_size: features are computed with max(W, H) <= this (None = full size);
+            keypoints are written in original-image pixels.
+        stride, descriptor, refine, min_coverage: sROI grid options (HDM matcher).
+        hdm: HOL-Deep matching options (eqs. 13-16).
+        sift_max_features, sift_ratio: SIFT matcher options.
+        max_exhaustive, num_neighbors: pair selection.
+        verification: "ours" (OpenCV MAGSAC++, E with a focal prior else F) or "colmap".
+        verify: options of our verification; ``verify.max_error_px`` and
+            ``verify.min_num_inliers`` are also used for COLMAP's.
+        shared_camera: None = one shared camera when all images have the same size.
+        intrinsics: optional known intrinsics for every image (see ``camera_for_image``).
+        mapping: mapper options.
+        remove_outliers, outlier_nb_neighbors, outlier_std_ratio: export filtering.
+    """
+
+    matcher: str = "hdm"
+    mapper: str = "incremental"
+    max_image_size: int | None = 1024
+    stride: int = 8
+    descriptor: str = "rootsift"
+    refine: str = "dog"
+    min_coverage: float = 0.5
+    hdm: HDMConfig = field(default_factory=HDMConfig)
+    sift_max_features: int = 4096
+    sift_ratio: float = 0.8
+    max_exhaustive: int = 60
+    num_neighbors: int = 20
+    verification: str = "ours"
+    verify: VerificationConfig = field(default_factory=VerificationConfig)
+    shared_camera: bool | None = None
+    intrinsics: dict[str, Any] | None = None
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    remove_outliers: bool = False
+    outlier_nb_neighbors: int = 20
+    outlier_std_ratio: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
+        if self.verification not in VERIFICATIONS:
+            raise ValueError(
+                f"verification must be one of {VERIFICATIONS}, got {self.verification!r}"
+            )
+        if self.mapper not in ("incremental", "global"):
+            raise ValueError(f"mapper must be 'incremental' or 'global', got {self.mapper!r}")
+        if self.max_image_size is not None and self.max_image_size < 16:
+            raise ValueError(f"max_image_size must be >= 16 or None, got {self.max_image_size}")
+
+
+_NESTED = {"hdm": HDMConfig, "verify": VerificationConfig, "mapping": MappingConfig}
+
+
+def reconstruct_config_from_dict(values: dict[str, Any] | None) -> ReconstructConfig:
+    """:class:`ReconstructConfig` from a (nested) dict; unknown keys raise ValueError."""
+    values = dict(values or {})
+    for key, cls in _NESTED.items():
+        if isinstance(values.get(key), dict):
+            values[key] = from_dict(cls, values[key])
+    return from_dict(ReconstructConfig, values)
+
+
+def _resize_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    if mask.shape == shape:
+        return mask
+    out = cv2.resize(mask.astype(np.uint8), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+    return out.astype(bool)
+
+
+def sift_features(
+    grey: np.ndarray, mask: np.ndarray, max_features: int = 4096
+) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV SIFT keypoints inside ``mask`` with RootSIFT descriptors.
+
+    Args:
+        grey: float32 (H, W) in [0, 1]; mask: bool (H, W).
+
+    Returns:
+        keypoints float32 (N, 2) (OpenCV: pixel centres at integers, like ours),
+        descriptors float32 (N, 128), L2-normalised RootSIFT.
+    """
+    img = np.clip(grey * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    sift = cv2.SIFT_create(nfeatures=int(max_features))
+    kps, desc = sift.detectAndCompute(img, mask.astype(np.uint8) * 255)
+    if desc is None or len(kps) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+    xy = np.array([k.pt for k in kps], dtype=np.float32)
+    desc = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
+    desc = np.sqrt(desc)
+    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    return xy, desc.astype(np.float32)
+
+
+def match_mutual_ratio(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np.ndarray:
+    """Mutual nearest neighbours (L2) passing Lowe's ratio test; int64 (K, 2)."""
+    if len(d0) < 2 or len(d1) < 2:
+        return np.zeros((0, 2), np.int64)
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    knn = bf.knnMatch(d0, d1, k=2)
+    back = bf.match(d1, d0)
+    back_idx = np.full(len(d1), -1, np.int64)
+    for m in back:
+        back_idx[m.queryIdx] = m.trainIdx
+    out = [
+        (m[0].queryIdx, m[0].trainIdx)
+        for m in knn
+        if len(m) == 2
+        and m[0].distance < ratio * m[1].distance
+        and back_idx[m[0].trainIdx] == m[0].queryIdx
+    ]
+    return np.array(out, dtype=np.int64).reshape(-1, 2)
+
+
+def _load_masks(
+    images_dir: Path, masks_dir: Path | None, names: list[str]
+) -> tuple[dict[str, np.ndarray], dict[str, tuple[int, int]]]:
+    sizes, masks = {}, {}
+    for n in names:
+        w, h = image_size(images_dir / n)
+        sizes[n] = (w, h)
+        if masks_dir is None:
+            masks[n] = np.ones((h, w), bool)
+        else:
+            masks[n] = read_mask(mask_path_for(masks_dir, n), (h, w))
+    return masks, sizes
+
+
+def reconstruct(
+    images_dir: str | Path,
+    masks_dir: str | Path | None,
+    out_dir: str | Path,
+    conf: ReconstructConfig | None = None,
+    overwrite: bool = False,
+) -> Report:
+    """Object-only SfM of the images in ``images_dir`` restricted to their masks.
+
+    Args:
+        images_dir: folder of images (listed recursively).
+        masks_dir: masks (``<image name>.png`` or ``<stem>.png``, nonzero = object);
+            None = whole images.
+        out_dir: output folder; a non-empty one is refused unless ``overwrite``.
+        conf: options (defaults when None).
+
+    Returns:
+        the :class:`Report` (also written to ``out_dir/report.json``). When mapping builds
+        no model the report has ``num_registered == 0`` and ``extra["error"]``.
+    """
+    conf = conf if conf is not None else ReconstructConfig()
+    t_start = time.perf_counter()
+    images_dir, out_dir = Path(images_dir), Path(out_dir)
+    masks_dir = Path(masks_dir) if masks_dir is not None else None
+    if masks_dir is not None and not masks_dir.is_dir():
+        raise FileNotFoundError(f"mask directory {masks_dir} does not exist")
+    names = list_images(images_dir)
+    check_out_dir(out_dir, overwrite)
+    write_config(conf, out_dir / "config.json")
+    logger.info("reconstruct %d images from %s: %s", len(names), images_dir, to_dict(conf))
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    masks, sizes = _load_masks(images_dir, masks_dir, names)
+    cameras = {
+        n: camera_for_image(images_dir / n, sizes[n][0], sizes[n][1], conf.intrinsics)
+        for n in names
+    }
+    shared = conf.shared_camera
+    if shared is None:
+        shared = len(set(sizes.values())) == 1
+    timings["load"] = time.perf_counter() - t
+
+    # features (working resolution) -> keypoints in original pixels
+    t = time.perf_counter()
+    feats: dict[str, ImageFeatures] = {}
+    sift: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    descriptor = get_descriptor(conf.descriptor) if conf.matcher == "hdm" else None
+    dim = int(descriptor.dim) if descriptor is not None else 128
+    keypoints: dict[str, np.ndarray] = {}
+    global_descs = []
+    for n in tqdm(names, desc="features", unit="img"):
+        grey, scale = read_grey(images_dir / n, conf.max_image_size)
+        mask = _resize_mask(masks[n], grey.shape)
+        if conf.matcher == "hdm":
+            f = extract_features(
+                grey, mask, descriptor, conf.stride, conf.refine, conf.min_coverage
+            )
+            f.scale = scale
+            feats[n] = f
+            keypoints[n] = f.keypoints_original().astype(np.float32)
+            desc = f.descriptors
+        else:
+            xy, desc = sift_features(grey, mask, conf.sift_max_features)
+            sift[n] = (xy, desc)
+            keypoints[n] = ((xy + 0.5) / scale - 0.5).astype(np.float32)
+        g = desc.mean(axis=0) if desc is not None and len(desc) else np.zeros(dim, np.float32)
+        global_descs.append(g)
+    timings["features"] = time.perf_counter() - t
+    num_kps = {n: len(k) for n, k in keypoints.items()}
+    logger.info("features: mean %.0f keypoints per image", np.mean(list(num_kps.values())))
+
+    t = time.perf_counter()
+    pairs = select_pairs(names, np.stack(global_descs), conf.max_exhaustive, conf.num_neighbors)
+    pairs_txt = write_pairs_txt(pairs, out_dir / "pairs.txt")
+    matches: dict[tuple[str, str], np.ndarray] = {}
+    for a, b in tqdm(pairs, desc="matching", unit="pair"):
+        if conf.matcher == "hdm":
+            m, _ = hdm_match(feats[a], feats[b], conf.hdm)
+        else:
+            m = match_mutual_ratio(sift[a][1], sift[b][1], conf.sift_ratio)
+        if len(m):
+            matches[(a, b)] = m
+    timings["matching"] = time.perf_counter() - t
+    feats.clear()
+    sift.clear()
+
+    t = time.perf_counter()
+    database = out_dir / "database.db"
+    write_database(database, [(n, cameras[n]) for n in names], keypoints, matches, shared)
+    if conf.verification == "ours":
+        tvgs = estimate_two_view_geometries(cameras, keypoints, matches, conf.verify, True)
+        write_two_view_geometries(database, tvgs)
+        num_verified = len(tvgs)
+    else:
+        import pycolmap
+
+        opts = pycolmap.TwoViewGeometryOptions()
+        opts.ransac.max_error = conf.verify.max_error_px
+        opts.min_num_inliers = conf.verify.min_num_inliers
+        num_verified = verify_matches(database, pairs_txt, opts)
+    timings["verification"] = time.perf_counter() - t
+
+    extra: dict[str, Any] = {
+        "matcher": conf.matcher,
+        "verification": conf.verification,
+        "num_pairs": len(pairs),
+        "num_matched_pairs": len(matches),
+        "num_verified_pairs": int(num_verified),
+        "mean_num_keypoints": float(np.mean(list(num_kps.values()))),
+        "mean_num_matches": float(np.mean([len(m) for m in matches.values()]))
+        if matches
+        else 0.0,
+        "shared_camera": bool(shared),
+    }
+    t = time.perf_counter()
+    recs = []
+    try:
+        recs = run_mapping_models(database, images_dir, out_dir, conf.mapper, conf.mapping)
+    except RuntimeError as exc:
+        logger.error("%s", exc)
+        extra["error"] = str(exc)
+    timings["mapping"] = time.perf_counter() - t
+
+    if recs:
+        t = time.perf_counter()
+        info = export_points(
+            recs[0],
+            out_dir,
+            conf.remove_outliers,
+            conf.outlier_nb_neighbors,
+            conf.outlier_std_ratio,
+        )
+        extra["num_exported_points"] = info["num_points"]
+        timings["export"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_start
+    report = report_from_reconstruction(
+        recs[0] if recs else None,
+        len(names),
+        timings,
+        masks if masks_dir is not None else None,
+        num_models=len(recs),
+        method=f"{conf.matcher}_{conf.verification}_{conf.mapper}",
+        extra=extra,
+    )
+    report.to_json(out_dir / "report.json")
+    logger.info(
+        "reconstruct: %d/%d images registered, %d points, object fraction %s, %.1f s (%s)",
+        report.num_registered,
+        report.num_images,
+        report.num_points3d,
+        report.object_fraction,
+        timings["total"],
+        ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
+    )
+    return report

@@ -1,0 +1,143 @@
+"""Summary of one reconstruction run (``report.json``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+
+@dataclass
+class Report:
+    """What a run produced.
+
+    ``object_fraction``: share of 3D points all of whose observations fall inside their
+    image's mask (None without masks). ``timings_s``: seconds per stage plus "total".
+    """
+
+    num_images: int
+    num_registered: int
+    num_points3d: int
+    mean_reprojection_error_px: float | None
+    mean_track_length: float | None
+    object_fraction: float | None
+    timings_s: dict[str, float] = field(default_factory=dict)
+    num_models: int = 1
+    method: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        data = dataclasses.asdict(self)
+        path.write_text(json.dumps(_jsonable(data), indent=2) + "\n")
+        return path
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def load_report(path: str | Path) -> Report:
+    """Read a ``report.json`` written by :meth:`Report.to_json`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"report {path} does not exist")
+    data = json.loads(path.read_text())
+    names = {f.name for f in dataclasses.fields(Report)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{path}: unknown report field(s) {unknown}")
+    return Report(**data)
+
+
+def object_fraction(
+    rec: pycolmap.Reconstruction, masks: dict[str, np.ndarray]
+) -> float | None:
+    """Share of 3D points whose every observation lies inside its image's mask.
+
+    Observations are COLMAP coordinates (pixel centre of the top-left pixel at (0.5,
+    0.5)), so pixel (col, row) = (floor(x), floor(y)); observations outside the image
+    count as outside the mask. Observations in images without a mask in ``masks``
+    are ignored; a point with no masked observation is not counted. None when no point
+    is counted.
+    """
+    inside_all = 0
+    counted = 0
+    images = rec.images
+    for p3d in rec.points3D.values():
+        ok, seen = True, False
+        for el in p3d.track.elements:
+            img = images[el.image_id]
+            mask = masks.get(img.name)
+            if mask is None:
+                continue
+            seen = True
+            x, y = img.points2D[el.point2D_idx].xy
+            c, r = math.floor(x), math.floor(y)
+            if not (0 <= r < mask.shape[0] and 0 <= c < mask.shape[1] and mask[r, c]):
+                ok = False
+                break
+        if seen:
+            counted += 1
+            inside_all += int(ok)
+    return inside_all / counted if counted else None
+
+
+def report_from_reconstruction(
+    rec: pycolmap.Reconstruction | None,
+    num_images: int,
+    timings: dict[str, float],
+    masks: dict[str, np.ndarray] | None = None,
+    num_models: int = 1,
+    method: str = "",
+    extra: dict[str, Any] | None = None,
+) -> Report:
+    """Build a :class:`Report`; ``timings`` gets a "total" (sum of stages) if missing."""
+    timings = {k: float(v) for k, v in timings.items()}
+    if "total" not in timings:
+        timings["total"] = float(sum(timings.values()))
+    if rec is None or rec.num_reg_images() == 0:
+        return Report(
+            num_images=num_images,
+            num_registered=0,
+            num_points3d=0,
+            mean_reprojection_error_px=None,
+            mean_track_length=None,
+            object_fraction=None,
+            timings_s=timings,
+            num_models=0,
+            method=method,
+            extra=dict(extra or {}),
+        )
+    n_pts = rec.num_points3D()
+    return Report(
+        num_images=int(num_images),
+        num_registered=int(rec.num_reg_images()),
+        num_points3d=int(n_pts),
+        mean_reprojection_error_px=float(rec.compute_mean_reprojection_error()) if n_pts else None,
+        mean_track_length=float(rec.compute_mean_track_length()) if n_pts else None,
+        object_fraction=object_fraction(rec, masks) if masks else None,
+        timings_s=timings,
+        num_models=int(num_models),
+        method=method,
+        extra=dict(extra or {}),
+    )

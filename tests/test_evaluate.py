@@ -1,0 +1,294 @@
+"""Sim(3) alignment, pose / surface / object-fraction evaluation and the reference format."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy.spatial.transform import Rotation
+
+from datasets.synthetic import look_at
+from sadnet_sfm.io.reference import (
+    CameraReference,
+    Reference,
+    colmap_w2c_to_opengl_c2w,
+    load_reference,
+    opengl_c2w_to_colmap_w2c,
+    save_reference,
+)
+from sadnet_sfm.sfm.evaluate import (
+    align_sim3,
+    evaluate_output,
+    object_fraction,
+    pose_error,
+    reconstruction_from_reference,
+    surface_error,
+    umeyama_sim3,
+)
+
+K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+SIM_R = Rotation.from_euler("xyz", [25.0, -40.0, 70.0], degrees=True).as_matrix()
+SIM = (0.37, SIM_R, np.array([1.5, -2.0, 0.7]))
+
+
+def ring_reference(n: int = 12, radius: float = 3.0) -> Reference:
+    cams = {}
+    for i in range(n):
+        az = 2 * np.pi * i / n
+        c = np.array([radius * np.cos(az), radius * np.sin(az), 0.8 + 0.3 * (i % 2)])
+        R, t = look_at(c, np.zeros(3))
+        cams[f"{i:03d}.png"] = CameraReference(R, t, K, 320, 240)
+    return Reference(cams)
+
+
+def test_umeyama_exact() -> None:
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(10, 3))
+    s, R, t = SIM
+    dst = s * src @ R.T + t
+    s2, R2, t2 = umeyama_sim3(src, dst)
+    assert s2 == pytest.approx(s, rel=1e-12)
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    np.testing.assert_allclose(t2, t, atol=1e-12)
+
+
+def test_umeyama_robust_ignores_outliers() -> None:
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(12, 3))
+    s, R, t = SIM
+    dst = s * src @ R.T + t
+    dst[3] += [2.0, 0, 0]
+    dst[8] += [0, -1.5, 1.0]
+    s_ls, _, _ = umeyama_sim3(src, dst)
+    assert abs(s_ls - s) > 1e-3  # plain least squares is pulled by the outliers
+    sim = align_sim3(src, dst, robust=True)
+    assert sim.scale == pytest.approx(s, rel=1e-10)
+    np.testing.assert_allclose(sim.R, R, atol=1e-10)
+    np.testing.assert_allclose(sim.t, t, atol=1e-10)
+    assert sorted(np.flatnonzero(~sim.inliers)) == [3, 8]
+    s2, R2, _ = umeyama_sim3(src, dst, robust=True)
+    assert s2 == pytest.approx(s, rel=1e-10)
+
+
+def test_umeyama_rejects_bad_input() -> None:
+    with pytest.raises(ValueError, match="N, 3"):
+        umeyama_sim3(np.zeros((4, 2)), np.zeros((4, 2)))
+    with pytest.raises(ValueError, match=">= 3"):
+        umeyama_sim3(np.zeros((2, 3)), np.zeros((2, 3)))
+
+
+def test_pose_error_transformed_ground_truth() -> None:
+    ref = ring_reference()
+    rec = reconstruction_from_reference(ref, sim=SIM)
+    # rotate camera 5 by 2 degrees about its own optical axis... keep its centre
+    img = rec.find_image_with_name("005.png")
+    pose = img.cam_from_world()
+    R = pose.rotation.matrix()
+    c = -R.T @ pose.translation
+    R_new = Rotation.from_rotvec(np.radians(2.0) * np.array([0.6, 0.8, 0.0])).as_matrix() @ R
+    rec.frames[img.frame_id].rig_from_world = pycolmap.Rigid3d(
+        pycolmap.Rotation3d(R_new), -R_new @ c)
+    err = pose_error(rec, ref)
+    assert err["num_compared"] == 12 and err["num_missing"] == 0
+    assert err["rotation_deg_max"] == pytest.approx(2.0, abs=1e-6)
+    assert err["per_image"]["005.png"]["rotation_deg"] == pytest.approx(2.0, abs=1e-6)
+    others = [v["rotation_deg"] for k, v in err["per_image"].items() if k != "005.png"]
+    assert max(others) < 1e-6
+    assert err["rotation_deg_median"] < 1e-6
+    assert err["center_rel_max"] < 1e-9
+    assert err["alignment_scale"] == pytest.approx(1 / SIM[0], rel=1e-9)
+    assert err["accurate_fraction"] == 1.0
+
+
+def test_pose_error_robust_to_wrong_cameras_and_missing() -> None:
+    ref = ring_reference()
+    rec = reconstruction_from_reference(ref, sim=SIM)
+    for name in ("002.png", "009.png"):  # move two cameras far away
+        img = rec.find_image_with_name(name)
+        frame = rec.frames[img.frame_id]
+        p = frame.rig_from_world
+        frame.rig_from_world = pycolmap.Rigid3d(p.rotation, p.translation + [0.6, 0.0, 0.0])
+    rec.deregister_frame(rec.find_image_with_name("004.png").frame_id)
+    err = pose_error(rec, ref)
+    assert err["num_compared"] == 11 and err["num_missing"] == 1
+    assert err["num_alignment_inliers"] == 9
+    good = [v["center_rel"] for k, v in err["per_image"].items() if k not in ("002.png",
+                                                                             "009.png")]
+    assert max(good) < 1e-9
+    assert err["per_image"]["002.png"]["center_rel"] > 0.2
+    assert err["accurate_fraction"] == pytest.approx(9 / 12)
+
+
+def test_pose_error_too_few_cameras() -> None:
+    ref = ring_reference(4)
+    rec = reconstruction_from_reference(ref)
+    for name in ("000.png", "001.png"):
+        rec.deregister_frame(rec.find_image_with_name(name).frame_id)
+    err = pose_error(rec, ref)
+    assert err["num_compared"] == 2 and np.isnan(err["rotation_deg_median"])
+
+
+def hand_built_reconstruction() -> pycolmap.Reconstruction:
+    """Two images 100x80; 3 points: inside/inside, inside/outside, outside/outside."""
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera(model="PINHOLE", width=100, height=80, params=[100, 100, 50, 40],
+                          camera_id=1)
+    rec.add_camera_with_trivial_rig(cam)
+    xy = {1: [(10.2, 5.7), (49.9, 30.0), (50.0, 30.0)], 2: [(0.0, 0.0), (50.0, 79.9),
+                                                            (99.9, 79.9)]}
+    for image_id in (1, 2):
+        img = pycolmap.Image(name=f"im{image_id}.png", camera_id=1, image_id=image_id)
+        img.points2D = pycolmap.Point2DList([pycolmap.Point2D(np.array(p)) for p in xy[image_id]])
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d())
+    for j in range(3):
+        track = pycolmap.Track()
+        track.add_element(1, j)
+        track.add_element(2, j)
+        rec.add_point3D(np.array([0.0, 0.0, 1.0 + j]), track, np.zeros(3, np.uint8))
+    return rec
+
+
+def test_object_fraction_hand_built() -> None:
+    rec = hand_built_reconstruction()
+    left = np.zeros((80, 100), bool)
+    left[:, :50] = True  # columns 0..49: COLMAP x in [0, 50)
+    # point 0: (10.2, 5.7) & (0, 0) in; point 1: (49.9, 30) in, (50.0, 79.9) out; point 2 out
+    assert object_fraction(rec, {"im1.png": left, "im2.png": left}) == pytest.approx(1 / 3)
+    full = np.ones((80, 100), bool)
+    assert object_fraction(rec, {"im1.png": full, "im2.png": full}) == pytest.approx(1.0)
+    assert object_fraction(rec, {"im1.png": left, "im2.png": full}) == pytest.approx(2 / 3)
+
+
+def sphere_mesh():
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh.create_sphere(0.5, 60)
+    return mesh, np.asarray(mesh.vertices)
+
+
+def test_surface_error_zero_for_true_points_and_scales_with_offset() -> None:
+    ref = ring_reference()
+    mesh, verts = sphere_mesh()
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(300, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    diag = np.linalg.norm(verts.max(0) - verts.min(0))
+    on = 0.5 * dirs
+    rec = reconstruction_from_reference(ref, on, sim=SIM)
+    err = surface_error(rec, ref, mesh)
+    assert err["surface_error_rel_median"] < 2e-3  # the tessellation's sagitta
+    assert err["surface_within_1pct"] == 1.0
+    off = on + 0.05 * diag * dirs  # 5 % of the diagonal outwards
+    err = surface_error(reconstruction_from_reference(ref, off, sim=SIM), ref, mesh)
+    assert err["surface_error_rel_median"] == pytest.approx(0.05, abs=3e-3)
+
+
+def test_evaluate_output_merges_report(tmp_path) -> None:
+    import open3d as o3d
+    from PIL import Image
+
+    ref = ring_reference(8)
+    mesh, _ = sphere_mesh()
+    o3d.io.write_triangle_mesh(str(tmp_path / "object.ply"), mesh)
+    save_reference(ref.cameras, tmp_path / "reference.json", object_mesh="object.ply")
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(100, 3))
+    pts = 0.5 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    rec = reconstruction_from_reference(ref, pts, sim=SIM)
+    out = tmp_path / "out"
+    (out / "sparse" / "0").mkdir(parents=True)
+    rec.write(str(out / "sparse" / "0"))
+    (out / "report.json").write_text(json.dumps({"method": "x", "extra": {"keep": 1}}))
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for name in ref.names:
+        Image.fromarray(np.full((240, 320), 255, np.uint8)).save(masks / f"{name}.png")
+    metrics = evaluate_output(out, tmp_path / "reference.json", masks)
+    assert metrics["num_compared"] == 8 and metrics["rotation_deg_max"] < 1e-6
+    assert metrics["object_fraction"] == 1.0
+    assert metrics["surface_error_rel_median"] < 2e-3
+    report = json.loads((out / "report.json").read_text())
+    assert report["method"] == "x" and report["extra"]["keep"] == 1
+    assert report["extra"]["evaluation"]["num_compared"] == 8
+    with pytest.raises(FileNotFoundError, match="sparse"):
+        evaluate_output(tmp_path / "nothing", tmp_path / "reference.json")
+
+
+# ------------------------------------------------------------------ reference format
+
+
+def test_c2w_w2c_round_trip() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+        t = rng.normal(size=3)
+        R2, t2 = opengl_c2w_to_colmap_w2c(colmap_w2c_to_opengl_c2w(R, t))
+        np.testing.assert_allclose(R2, R, atol=1e-12)
+        np.testing.assert_allclose(t2, t, atol=1e-12)
+    # an OpenGL camera at (0, 0, 5) looking down -z at the origin, y up: COLMAP sees the
+    # origin in front (+z) and world +y up in the image (negative image y)
+    R, t = opengl_c2w_to_colmap_w2c(np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 5.0],
+                                              [0, 0, 0, 1]]))
+    np.testing.assert_allclose(R @ np.zeros(3) + t, [0, 0, 5.0])
+    assert (R @ [0, 1.0, 0])[1] < 0
+
+
+def test_reference_json_round_trip(tmp_path) -> None:
+    ref = ring_reference(5)
+    path = save_reference(ref.cameras, tmp_path / "reference.json", scene_radius=2.5)
+    ref2 = load_reference(path)
+    assert ref2.names == ref.names and ref2.radius() == 2.5
+    for n in ref.names:
+        np.testing.assert_allclose(ref2.cameras[n].R, ref.cameras[n].R, atol=1e-12)
+        np.testing.assert_allclose(ref2.cameras[n].center, ref.cameras[n].center, atol=1e-12)
+    assert load_reference(tmp_path).names == ref.names  # a folder holding reference.json
+
+
+def test_reference_from_transforms_and_colmap(tmp_path) -> None:
+    from PIL import Image
+
+    ref = ring_reference(4)
+    (tmp_path / "images").mkdir()
+    frames = []
+    for n in ref.names[:3]:  # the 4th image is listed but absent
+        Image.fromarray(np.zeros((240, 320, 3), np.uint8)).save(tmp_path / "images" / n)
+    for n in ref.names:
+        c = ref.cameras[n]
+        frames.append({"file_path": f"./images/{n[:-4]}",  # NeRF style: no extension
+                       "transform_matrix": colmap_w2c_to_opengl_c2w(c.R, c.t).tolist()})
+    fl = 300.0
+    angle = 2 * np.arctan(0.5 * 320 / fl)
+    (tmp_path / "transforms.json").write_text(json.dumps({"camera_angle_x": angle,
+                                                          "frames": frames}))
+    tr = load_reference(tmp_path / "transforms.json")
+    assert tr.names == ref.names[:3]
+    for n in tr.names:
+        np.testing.assert_allclose(tr.cameras[n].R, ref.cameras[n].R, atol=1e-9)
+        np.testing.assert_allclose(tr.cameras[n].t, ref.cameras[n].t, atol=1e-9)
+        np.testing.assert_allclose(tr.cameras[n].K, K, atol=1e-9)
+    assert tr.match_names(["000", "x.png"]) == {"000": "000.png"}
+    model = tmp_path / "model"
+    model.mkdir()
+    reconstruction_from_reference(ref).write(str(model))
+    cm = load_reference(model)
+    assert cm.names == ref.names
+    np.testing.assert_allclose(cm.cameras["001.png"].R, ref.cameras["001.png"].R, atol=1e-9)
+
+
+def test_reference_errors_name_the_file(tmp_path) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json"):
+        load_reference(bad)
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"foo": 1}))
+    with pytest.raises(ValueError, match="other.json"):
+        load_reference(other)
+    with pytest.raises(FileNotFoundError, match="missing"):
+        load_reference(tmp_path / "missing.json")
+    empty = tmp_path / "empty_model"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="empty_model"):
+        load_reference(empty)

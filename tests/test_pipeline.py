@@ -1,0 +1,103 @@
+"""End-to-end object-only SfM (sfm/pipeline.py) on a tiny rendered scene."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct, reconstruct_config_from_dict
+from tests.test_baseline import render_corner_scene, sim3_centre_error
+
+OUTPUTS = ("database.db", "pairs.txt", "sparse/0/images.bin", "points.ply", "points.glb",
+           "report.json", "config.json")
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return render_corner_scene(tmp_path_factory.mktemp("corner"))
+
+
+@pytest.mark.parametrize(
+    "conf",
+    [
+        ReconstructConfig(matcher="sift"),
+        ReconstructConfig(matcher="hdm"),
+        ReconstructConfig(matcher="hdm", verification="colmap"),
+        ReconstructConfig(matcher="hdm", mapper="global"),
+    ],
+    ids=["sift", "hdm", "hdm-colmapverif", "hdm-global"],
+)
+def test_reconstruct_recovers_cameras(scene, tmp_path, conf):
+    out = tmp_path / "out"
+    rep = reconstruct(scene["images"], scene["masks"], out, conf)
+    for f in OUTPUTS:
+        assert (out / f).is_file(), f
+    assert rep.num_registered == 6, rep
+    assert rep.object_fraction is not None and rep.object_fraction > 0.95
+    assert rep.mean_reprojection_error_px < 1.5
+    rec = pycolmap.Reconstruction(out / "sparse" / "0")
+    assert sim3_centre_error(rec, scene["names"], scene["centres"]) < 5e-2
+    saved = json.loads((out / "config.json").read_text())
+    assert reconstruct_config_from_dict(saved) == conf
+
+
+def test_keypoints_written_in_original_pixels(scene, tmp_path):
+    out = tmp_path / "out"
+    conf = ReconstructConfig(matcher="sift", max_image_size=160)  # half resolution
+    reconstruct(scene["images"], scene["masks"], out, conf)
+    with pycolmap.Database.open(out / "database.db") as db:
+        kps = np.concatenate(
+            [np.asarray(db.read_keypoints(im.image_id))[:, :2] for im in db.read_all_images()]
+        )
+    assert kps[:, 0].max() > 200 and kps[:, 0].max() < 320 and kps[:, 1].max() < 240
+
+
+def test_reconstruct_refuses_non_empty_out_dir(scene, tmp_path):
+    (tmp_path / "junk.txt").write_text("x")
+    with pytest.raises(FileExistsError, match="overwrite"):
+        reconstruct(scene["images"], scene["masks"], tmp_path)
+    with pytest.raises(FileNotFoundError, match="mask directory"):
+        reconstruct(scene["images"], tmp_path / "nope", tmp_path / "o")
+
+
+def test_config_from_dict():
+    conf = reconstruct_config_from_dict(
+        {"matcher": "sift", "mapping": {"min_num_matches": 20}, "verify": {"max_error_px": 3}}
+    )
+    assert conf.mapping.min_num_matches == 20 and conf.verify.max_error_px == 3
+    with pytest.raises(ValueError, match="unknown option"):
+        reconstruct_config_from_dict({"matchr": "sift"})
+    with pytest.raises(ValueError, match="unknown option"):
+        reconstruct_config_from_dict({"hdm": {"dleta": 1}})
+    with pytest.raises(ValueError, match="matcher"):
+        ReconstructConfig(matcher="loftr")
+
+
+FOX = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "multiview" / "fox"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (FOX / "images").is_dir(), reason=f"real data not found at {FOX}")
+@pytest.mark.parametrize("matcher", ["sift", "hdm"])
+def test_fox_first_12_views(tmp_path, matcher):
+    """12 consecutive fox views at 1024 px, masked: all registered, centres within 5 %
+    of instant-ngp's (COLMAP) reference after Sim(3) (measured: sift 0.95 %, hdm 2.9 %)."""
+    images, masks = tmp_path / "images", tmp_path / "masks"
+    images.mkdir()
+    masks.mkdir()
+    names = sorted(p.name for p in (FOX / "images").iterdir())[:12]
+    for n in names:  # links, not copies (the data must not be copied)
+        (images / n).symlink_to((FOX / "images" / n).resolve())
+        (masks / f"{n}.png").symlink_to((FOX / "masks" / f"{n}.png").resolve())
+    frames = json.loads((FOX / "transforms.json").read_text())["frames"]
+    centres = {Path(f["file_path"]).name: np.array(f["transform_matrix"])[:3, 3] for f in frames}
+    conf = ReconstructConfig(matcher=matcher, max_image_size=1024)
+    rep = reconstruct(images, masks, tmp_path / "out", conf)
+    assert rep.num_registered == 12
+    assert rep.object_fraction > 0.95
+    rec = pycolmap.Reconstruction(tmp_path / "out" / "sparse" / "0")
+    assert sim3_centre_error(rec, names, np.array([centres[n] for n in names])) < 5e-2
