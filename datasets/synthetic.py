@@ -180,9 +180,9 @@ def make_cameras(conf: SceneConfig, rng: np.random.Generator) -> tuple[np.ndarra
 
 
 def _contrast_palette(noise: np.ndarray, palette: np.ndarray, gain: float = 1.6) -> np.ndarray:
-    """Noise (N,) -> RGB (N, 3) in [0, 1]: standardise, tanh contrast, palette ramp."""
-    n = (noise - noise.mean()) / (noise.std() + 1e-9)
-    v = 0.5 + 0.5 * np.tanh(gain * n)
+    """Standardised noise (N,) (zero mean, unit std) -> RGB (N, 3) in [0, 1]: tanh
+    contrast, then a palette ramp."""
+    v = 0.5 + 0.5 * np.tanh(gain * noise)
     levels = np.linspace(0.0, 1.0, 1024)
     stops = np.linspace(0.0, 1.0, len(palette))
     lut = np.stack([np.interp(levels, stops, palette[:, k]) for k in range(3)], axis=-1)
@@ -199,13 +199,16 @@ def _planar_texture(rng: np.random.Generator, size_uv: tuple[float, float],
         gu, gv = max(int(size_uv[0] * freq), 2) + 1, max(int(size_uv[1] * freq), 2) + 1
         grid = rng.random((gv, gu), dtype=np.float32)
         acc += cv2.resize(grid, (wu, hv), interpolation=cv2.INTER_CUBIC) * freq**-0.45
+    acc = (acc - acc.mean()) / (acc.std() + 1e-9)  # statistics of the whole face: fixed
     rgb = _contrast_palette(acc.ravel(), palette).reshape(hv, wu, 3)
     return rgb.astype(np.float32)
 
 
 class _SolidNoise:
     """Multi-octave 3D value noise (random lattices, cubic spline interpolation for the
-    coarse octaves, trilinear for the fine ones) inside a box."""
+    coarse octaves, trilinear for the fine ones) inside a box, standardised with the mean
+    and std of 20000 fixed sample points (so a surface point's value never depends on the
+    view)."""
 
     def __init__(self, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray,
                  freqs: tuple[float, ...] = (1.5, 3.0, 6.0, 12.0, 24.0)) -> None:
@@ -219,6 +222,9 @@ class _SolidNoise:
             order = 3 if f <= 3.0 else 1  # cubic where the lattice is coarse, cheap above
             coeffs = ndimage.spline_filter(grid, order=3) if order == 3 else grid
             self.octaves.append((f, coeffs, f**-0.25, order))
+        self.mean, self.std = 0.0, 1.0
+        sample = self(lo + rng.random((20000, 3)) * (hi - lo))
+        self.mean, self.std = float(sample.mean()), float(sample.std()) + 1e-9
 
     def __call__(self, pts: np.ndarray) -> np.ndarray:
         from scipy import ndimage
@@ -228,7 +234,7 @@ class _SolidNoise:
             c = ((pts - self.lo) * np.float32(f) + np.float32(1.5)).T
             out += amp * ndimage.map_coordinates(coeffs, c, order=order, prefilter=False,
                                                  mode="nearest")
-        return out
+        return (out - self.mean) / self.std
 
 
 _OBJECT_PALETTE = np.array([[0.05, 0.10, 0.40], [0.15, 0.60, 0.90], [0.98, 0.98, 0.92],
@@ -322,8 +328,7 @@ class _Renderer:
             vn = self.obj_normals
             n = (1 - bu - bv) * vn[tri[:, 0]] + bu * vn[tri[:, 1]] + bv * vn[tri[:, 2]]
             albedo = _contrast_palette(self.solid(pts), _OBJECT_PALETTE, gain=1.2)
-            sp = self.speckle(pts)
-            sp = 0.5 + 0.5 * np.tanh(2.0 * (sp - sp.mean()) / (sp.std() + 1e-9))
+            sp = 0.5 + 0.5 * np.tanh(2.0 * self.speckle(pts))
             albedo *= (0.3 + 0.7 * sp)[:, None]
             color[obj] = albedo * self._lambert(n, d_world[obj])[:, None]
         if len(room):

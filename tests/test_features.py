@@ -9,6 +9,7 @@ import pytest
 from sadnet_sfm.features import (
     DenseDescriptor,
     RootSIFT,
+    base,
     get_descriptor,
     list_descriptors,
     register_descriptor,
@@ -26,7 +27,8 @@ def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
     return img / img.max()
 
 
-def test_registry():
+def test_registry(monkeypatch):
+    monkeypatch.setattr(base, "_REGISTRY", dict(base._REGISTRY))  # keep the test's entry local
     assert "rootsift" in list_descriptors()
     d = get_descriptor("rootsift", patch_size=24)
     assert isinstance(d, RootSIFT) and isinstance(d, DenseDescriptor)
@@ -44,6 +46,8 @@ def test_registry():
 
     assert "test-constant" in list_descriptors()
     assert get_descriptor("test-constant")(np.zeros((4, 4)), np.zeros((3, 2))).shape == (3, 2)
+    with pytest.raises(ValueError, match="already registered"):
+        register_descriptor("rootsift")(Constant)
 
 
 def test_rootsift_properties_and_shift_invariance():

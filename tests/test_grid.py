@@ -91,7 +91,7 @@ def test_dog_keypoints_repeatable_under_shift(shift):
     k = f1.keypoints
     inner = (k[:, 0] > 16) & (k[:, 0] < w - 16) & (k[:, 1] > 16) & (k[:, 1] < h - 16)
     dist, _ = cKDTree(f2.keypoints).query(k[inner] + np.float32(shift))
-    # observed 0.70-0.72 within 0.3 px (median error of those within 1 px: 0.03-0.065 px)
+    # observed 0.68-0.70 within 0.3 px, 0.72-0.76 within 1 px (median of those 0-0.065 px)
     assert (dist < 0.3).mean() > 0.6
     assert np.median(dist[dist < 1.0]) < 0.1
     # cell centres do not follow the shift at all

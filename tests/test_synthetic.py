@@ -83,6 +83,19 @@ def test_deterministic_for_a_seed() -> None:
     assert not np.array_equal(a.images[0], c.images[0])
 
 
+def test_texture_does_not_depend_on_the_view() -> None:
+    """A 2x zoom (focal 500 vs 250, same cameras) shows the centre of the wide view: the
+    solid texture is a fixed function of the 3D point (no per-view normalisation)."""
+    kw = {"num_views": 1, "width": 320, "height": 240, "seed": 5}
+    wide = render_scene(SceneConfig(focal=250.0, **kw))
+    zoom = render_scene(SceneConfig(focal=500.0, **kw))
+    crop = wide.images[0][60:180, 80:240].astype(float)
+    small = cv2.resize(zoom.images[0], (160, 120), interpolation=cv2.INTER_AREA).astype(float)
+    inside = wide.masks[0][60:180, 80:240]
+    assert inside.mean() > 0.5  # the object fills most of the compared region
+    assert np.abs(crop - small)[inside].mean() < 2.0  # grey levels
+
+
 def test_room_carries_most_sift_features(scene) -> None:
     sift = cv2.SIFT_create()
     n_in = n_out = 0

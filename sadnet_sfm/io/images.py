@@ -24,9 +24,6 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 #: (``ImageReaderOptions.default_focal_length_factor``).
 DEFAULT_FOCAL_LENGTH_FACTOR = 1.2
 
-# Sensor widths (mm) for a few common camera makers/models; extend as needed.
-_SENSOR_WIDTH_MM: dict[str, float] = {}
-
 
 def list_images(images_dir: str | Path) -> list[str]:
     """Sorted image names (relative POSIX paths, recursive) under ``images_dir``.
@@ -172,8 +169,8 @@ def focal_from_exif(path: str | Path, width: int, height: int) -> float | None:
     """Focal length in pixels from EXIF, or None.
 
     Uses ``FocalLengthIn35mmFilm`` (f_px = f35 / 36 * max(W, H)), else ``FocalLength``
-    (mm) with ``FocalPlaneXResolution`` / ``FocalPlaneResolutionUnit`` or a known sensor
-    width (``Make``/``Model``).
+    (mm) with ``FocalPlaneXResolution`` / ``FocalPlaneResolutionUnit`` (assumed to refer
+    to the stored image size). No sensor-width database.
     """
     exif = _exif(Path(path))
     max_dim = float(max(width, height))
@@ -198,10 +195,6 @@ def focal_from_exif(path: str | Path, width: int, height: int) -> float | None:
             return f_mm * float(xres) / mm_per_unit
     except (TypeError, ValueError):
         pass
-    key = f"{exif.get('Make', '')} {exif.get('Model', '')}".strip().lower()
-    sensor = _SENSOR_WIDTH_MM.get(key)
-    if sensor:
-        return f_mm / sensor * max_dim
     return None
 
 
