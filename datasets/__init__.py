@@ -3,6 +3,7 @@
 from datasets.multiview import (
     DEFAULT_DATA_ROOT,
     MultiviewSet,
+    PreparedSet,
     data_root,
     load_fox,
     load_lego,
@@ -15,6 +16,7 @@ from datasets.synthetic import SceneConfig, SyntheticScene, render_scene, write_
 __all__ = [
     "DEFAULT_DATA_ROOT",
     "MultiviewSet",
+    "PreparedSet",
     "SceneConfig",
     "SyntheticScene",
     "data_root",

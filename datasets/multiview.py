@@ -75,6 +75,16 @@ class MultiviewSet:
         return self.masks_dir / f"{name}.png"
 
 
+@dataclass(frozen=True)
+class PreparedSet:
+    """What ``sadnet-sfm reconstruct IMAGES --masks MASKS`` and ``sadnet-sfm evaluate OUT
+    --reference REFERENCE`` need for one set."""
+
+    images_dir: Path
+    masks_dir: Path
+    reference: Path  # reference.json
+
+
 def _require_dir(root: str | Path, what: str, needs: str) -> Path:
     root = Path(root)
     if not (root / needs).exists():
@@ -106,17 +116,18 @@ def load_lego(root: str | Path, out_dir: str | Path | None = None) -> MultiviewS
     """
     root = _require_dir(root, "lego", "transforms_train.json")
     if out_dir is not None:
-        out = prepare_lego(root, out_dir)
-        ref = load_reference(out / "reference.json")
-        return MultiviewSet("lego", out / "images", sorted(ref.cameras), out / "masks", ref)
+        prepared = prepare_lego(root, out_dir)
+        ref = load_reference(prepared.reference)
+        return MultiviewSet("lego", prepared.images_dir, sorted(ref.cameras),
+                            prepared.masks_dir, ref)
     ref = load_reference(root / "transforms_train.json")
     return MultiviewSet("lego", root / "train", sorted(ref.cameras), None, ref)
 
 
-def prepare_lego(root: str | Path, out_dir: str | Path, overwrite: bool = False) -> Path:
+def prepare_lego(root: str | Path, out_dir: str | Path, overwrite: bool = False) -> PreparedSet:
     """Write ``out_dir/images/r_K.png`` (RGB on grey 128), ``out_dir/masks/r_K.png.png``
     (255 = object, from alpha) and ``out_dir/reference.json``; files already there are
-    kept unless ``overwrite``. Returns ``out_dir``."""
+    kept unless ``overwrite``. Returns the three paths."""
     from PIL import Image
 
     root = _require_dir(root, "lego", "transforms_train.json")
@@ -135,7 +146,7 @@ def prepare_lego(root: str | Path, out_dir: str | Path, overwrite: bool = False)
     if overwrite or not ref_path.is_file():
         save_reference(ref.cameras, ref_path, scene_radius=ref.scene_radius)
     logger.info("lego: %d images and masks in %s", len(ref.cameras), out)
-    return out
+    return PreparedSet(out / "images", out / "masks", ref_path)
 
 
 def load_fox(root: str | Path) -> MultiviewSet:
@@ -149,10 +160,11 @@ def load_fox(root: str | Path) -> MultiviewSet:
                         masks if masks.is_dir() else None, ref)
 
 
-def prepare_fox(root: str | Path, out_dir: str | Path) -> Path:
-    """Write ``out_dir/reference.json`` for the fox set (images and masks stay in place:
-    ``sadnet-sfm reconstruct ROOT/images --masks ROOT/masks``). Returns ``out_dir``."""
+def prepare_fox(root: str | Path, out_dir: str | Path) -> PreparedSet:
+    """Write ``out_dir/reference.json`` for the fox set; the images and masks stay in place
+    (``sadnet-sfm reconstruct ROOT/images --masks ROOT/masks``). Returns the three paths."""
     fox = load_fox(root)
-    out = Path(out_dir)
-    save_reference(fox.cameras, out / "reference.json")
-    return out
+    if fox.masks_dir is None:
+        raise FileNotFoundError(f"fox: no masks folder {Path(root) / 'masks'}")
+    ref_path = save_reference(fox.cameras, Path(out_dir) / "reference.json")
+    return PreparedSet(fox.image_dir, fox.masks_dir, ref_path)

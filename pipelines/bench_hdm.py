@@ -11,6 +11,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable
 
@@ -71,7 +72,7 @@ def texture(h: int, w: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def timeit(fn: Callable[[], object], repeat: int) -> tuple[float, object]:
-    """Best wall time of ``repeat`` runs (after one warm-up) and the last result."""
+    """Best wall time of ``repeat`` runs (after one warm-up run) and the last result."""
     out = fn()
     best = np.inf
     for _ in range(repeat):
@@ -112,31 +113,42 @@ def bench(n: int, repeat: int, exact_rows: int) -> list[tuple[str, float, str]]:
         "hdm_match dense (candidates=0)": HDMConfig(candidates=0),
         "hdm_match pruned (default)": HDMConfig(),
     }
-    base = None
-    for name, conf in confs.items():
-        t, (mt, sc) = timeit(lambda conf=conf: hdm_match(f0, f1, conf), repeat)
+    # Round-robin over the configurations so that a change of machine load hits all alike.
+    best = dict.fromkeys(confs, np.inf)
+    out = {}
+    for _ in range(repeat + 1):
+        for name, conf in confs.items():
+            t = time.perf_counter()
+            out[name] = hdm_match(f0, f1, conf)
+            best[name] = min(best[name], time.perf_counter() - t)
+    base = best["hdm_match no HOL (S_deep MNN)"]
+    for name, (mt, _) in out.items():
         err_px = np.linalg.norm(kp0[mt[:, 0]] - f1.keypoints[mt[:, 1]], axis=1)
         note = f"{len(mt)} matches, {np.mean(err_px < STRIDE):.1%} within 8 px"
-        if base is None:
-            base = t
-        else:
-            note += f", {t / base:.1f}x the no-HOL time"
-        rows.append((name, t, note))
+        if best[name] != base:
+            note += f", {best[name] / base:.1f}x the no-HOL time"
+        rows.append((name, best[name], note))
     return [(f"{m}x{nn}", *r) for r in rows]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 5000])
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--exact-rows", type=int, default=300)
     args = parser.parse_args()
-    print(f"torch threads: {torch.get_num_threads()}, cv2 threads: {cv2.getNumThreads()}\n")
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(
+        f"torch threads: {torch.get_num_threads()}, cv2 threads: {cv2.getNumThreads()}, "
+        f"load average before: {load}\n"
+    )
     print("| points (M x N) | stage | time [s] | notes |")
     print("|---|---|---:|---|")
     for n in args.sizes:
         for size, stage, t, note in bench(n, args.repeat, args.exact_rows):
             print(f"| {size} | {stage} | {t:.4f} | {note} |", flush=True)
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"\nload average after: {load} (best-of-{args.repeat + 1} wall times)")
 
 
 if __name__ == "__main__":

@@ -206,12 +206,15 @@ def test_evaluate_output_merges_report(tmp_path) -> None:
     for name in ref.names:
         Image.fromarray(np.full((240, 320), 255, np.uint8)).save(masks / f"{name}.png")
     metrics = evaluate_output(out, tmp_path / "reference.json", masks)
-    assert metrics["num_compared"] == 8 and metrics["rotation_deg_max"] < 1e-6
+    pose = metrics["pose_error"]
+    assert pose["num_compared"] == 8 and pose["rotation_deg_max"] < 1e-6
+    assert set(pose["per_image"]) == set(ref.names)
     assert metrics["object_fraction"] == 1.0
     assert metrics["surface_error_rel_median"] < 2e-3
     report = json.loads((out / "report.json").read_text())
     assert report["method"] == "x" and report["extra"]["keep"] == 1
-    assert report["extra"]["evaluation"]["num_compared"] == 8
+    assert report["pose_error"]["num_compared"] == 8 and report["object_fraction"] == 1.0
+    assert report["surface_error_rel_median"] == pytest.approx(metrics["surface_error_rel_median"])
     with pytest.raises(FileNotFoundError, match="sparse"):
         evaluate_output(tmp_path / "nothing", tmp_path / "reference.json")
 
@@ -292,3 +295,34 @@ def test_reference_errors_name_the_file(tmp_path) -> None:
     empty.mkdir()
     with pytest.raises(ValueError, match="empty_model"):
         load_reference(empty)
+
+
+@pytest.mark.slow
+def test_full_scene_sift_on_synthetic_scene(tmp_path) -> None:
+    """End to end on real SfM output: COLMAP SIFT on a rendered scene registers every view,
+    the evaluation finds sub-degree errors, and the room carries most of the points."""
+    from datasets.synthetic import SceneConfig, render_scene, write_scene
+
+    scene_dir = write_scene(render_scene(SceneConfig(num_views=12, seed=1)), tmp_path / "s")
+    out = tmp_path / "out"
+    (out / "sparse").mkdir(parents=True)
+    db = out / "database.db"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = 2
+    pycolmap.extract_features(db, scene_dir / "images", camera_mode=pycolmap.CameraMode.SINGLE,
+                              extraction_options=extraction)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = 2
+    pycolmap.match_exhaustive(db, matching_options=matching)
+    models = pycolmap.incremental_mapping(db, scene_dir / "images", out / "sparse")
+    assert models
+    best = max(models, key=lambda k: models[k].num_reg_images())
+    if best != 0:
+        (out / "sparse" / "0").rename(out / "sparse" / "tmp")
+        (out / "sparse" / str(best)).rename(out / "sparse" / "0")
+    m = evaluate_output(out, scene_dir / "reference.json", scene_dir / "masks")
+    pose = m["pose_error"]
+    assert pose["num_compared"] == 12
+    assert pose["rotation_deg_median"] < 0.5 and pose["center_rel_median"] < 0.01
+    assert m["object_fraction"] < 0.5
+    assert m["surface_error_rel_median_near"] < 0.01

@@ -141,6 +141,7 @@ def test_hol_rescues_weak_descriptors_on_shifted_sroi():
         HDMConfig(theta=None, window_px=60.0, chunk=100),
         HDMConfig(theta=None, mutual=False, chunk=64),
         HDMConfig(theta=None, use_decay=False, candidates=4),
+        HDMConfig(theta=None, ratio=0.9, candidates=1),
     ],
 )
 def test_pruned_equals_dense(conf):

@@ -94,7 +94,10 @@ def test_lego_round_trip_matches_the_json() -> None:
 def test_prepare_lego(tmp_path) -> None:
     from PIL import Image
 
-    out = prepare_lego(LEGO, tmp_path / "lego")
+    prepared = prepare_lego(LEGO, tmp_path / "lego")
+    out = tmp_path / "lego"
+    assert prepared.images_dir == out / "images" and prepared.masks_dir == out / "masks"
+    assert prepared.reference == out / "reference.json"
     names = sorted(p.name for p in (out / "images").iterdir())
     assert len(names) == 50
     rgb = np.asarray(Image.open(out / "images" / "r_0.png"))
@@ -122,6 +125,8 @@ def test_fox_loader(tmp_path) -> None:
                                                 0.00015575])
     masks = {n: read_mask(fox.mask_path(n)) for n in fox.image_names[::4]}
     check_poses_consistent(fox, masks)
-    ref = load_reference(prepare_fox(FOX, tmp_path / "fox") / "reference.json")
+    prepared = prepare_fox(FOX, tmp_path / "fox")
+    assert prepared.images_dir == FOX / "images" and prepared.masks_dir == FOX / "masks"
+    ref = load_reference(prepared.reference)
     assert ref.names == fox.image_names
     np.testing.assert_allclose(ref.cameras["0001.jpg"].t, cam.t)

@@ -188,7 +188,8 @@ def hdm_match(
     if m == 0 or n == 0:
         return np.zeros((0, 2), np.int64), np.zeros((0,), np.float32)
     need_second = conf.ratio is not None and n > 1
-    prune = pair.has_hol and not conf.exact_chi2 and 0 < conf.candidates < n
+    k = max(conf.candidates, 2) if need_second else conf.candidates
+    prune = pair.has_hol and not conf.exact_chi2 and 0 < conf.candidates and k < n
     row_best = torch.empty(m)
     row_arg = torch.empty(m, dtype=torch.int64)
     row_second = torch.full((m,), -torch.inf)
@@ -202,7 +203,7 @@ def hdm_match(
         if keep_deep:
             deep_chunks.append(sd)
         if prune:
-            b, a, sec = pair.pruned_row_max(i, j, sd, conf.candidates, need_second)
+            b, a, sec = pair.pruned_row_max(i, j, sd, k, need_second)
         else:
             s = pair.dense_rows(i, j, sd)
             b, a, sec = _row_max(s, need_second)
@@ -262,6 +263,8 @@ def _check_conf(conf: HDMConfig) -> None:
         raise ValueError(f"HDMConfig.delta must be >= 0, got {conf.delta}")
     if conf.chunk < 1:
         raise ValueError(f"HDMConfig.chunk must be >= 1, got {conf.chunk}")
+    if conf.candidates < 0:
+        raise ValueError(f"HDMConfig.candidates must be >= 0 (0 = dense), got {conf.candidates}")
     if conf.ratio is not None and not 0.0 < conf.ratio <= 1.0:
         raise ValueError(f"HDMConfig.ratio must be in (0, 1] or None, got {conf.ratio}")
     if conf.window_px is not None and conf.window_px <= 0:
@@ -419,8 +422,15 @@ class _Pair:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Exact row maxima of S on rows i:j from the top-k S_deep candidates (S <= S_deep)."""
         vals, idx = torch.topk(sd, k, dim=1)
-        rows = torch.arange(i, j)[:, None].expand_as(idx)
-        sc = self.pair_scores(rows, idx, vals)
+        # Exact chi^2 (eq. 11) of each row against its k candidates; the row's own HOL is
+        # broadcast, only the candidates' HOL rows are gathered: (R, k, B) temporaries.
+        a = self.t0[i:j, None, :]
+        b = self.t1.index_select(0, idx.reshape(-1)).view(j - i, k, -1)
+        tot = (a + b).clamp_(min=1.0)  # integer counts: a + b >= 1 wherever a != b
+        q = b.sub_(a).square_().div_(tot)
+        cost = 0.5 * q.sum(dim=2)
+        w = self.w0[i:j, None] + self.w1[idx]
+        sc = vals - w * cost
         best, local, second = _row_max(sc, need_second)
         arg = idx.gather(1, local[:, None])[:, 0]
         bound = vals[:, -1]  # every non-candidate has S <= S_deep <= bound

@@ -233,8 +233,10 @@ def chi2_feature_map(num_bins: int, tol: float = 1e-4) -> Chi2FeatureMap:
 def chi2_cost_fast(h0: np.ndarray, h1: np.ndarray, tol: float = 1e-4) -> np.ndarray:
     """chi^2 cost (eq. 11) of HOL histograms via an explicit kernel feature map: one matmul.
 
-    See :class:`Chi2FeatureMap`; exact up to ~``tol`` per bin (tested to < 1e-2 absolute on
-    costs in the hundreds). Falls back to nothing: non-HOL histograms raise ValueError.
+    See :class:`Chi2FeatureMap`; exact up to ~``tol`` per bin (max abs error ~2e-3 on costs
+    in the hundreds, tested < 1e-2). The cost is one (M, F) x (F, N) matmul with F = 714 at
+    the default ``tol``. Histograms that are not integer counts within the HOL bin
+    capacities raise ValueError (use :func:`chi2_cost`).
 
     Args:
         h0: (M, 4K) HOL counts.

@@ -26,8 +26,8 @@ have) is reported beside the numbers, with ``grid_points_vi_per_pair``.
 Methods:
 
 - ``hdm``: HDM (eqs. 12-16) on the ``folded_orient_ms`` descriptor (``features/orient_ms.py``)
-  in two stages: (1) one-stage HDM (delta 0.003, mutual nearest neighbours, no threshold,
-  optional window prior), (2) a local-consistency check of those matches (the displacement of
+  in two stages: (1) one-stage HDM (delta 0.001, omega 0.5, mutual nearest neighbours, no
+  threshold, optional window prior), (2) a local-consistency check of those matches (the displacement of
   each agrees within 8 px with the median displacement of its neighbours within 48 px; >= 2
   neighbours), a smooth displacement field interpolated from the survivors (Gaussian weights,
   sigma 24 px, up to 64 px away), and guided HDM: every infrared point is matched (mutual NN of
@@ -71,6 +71,7 @@ logger = logging.getLogger("sadnet_sfm")
 __all__ = [
     "METHODS",
     "PAPER_ROWS",
+    "available_methods",
     "GuidedConfig",
     "eval_matching",
     "guided_hdm_match",
@@ -112,7 +113,7 @@ class GuidedConfig:
         max_dist_px: points farther than this from every consistent match get no prediction.
     """
 
-    stage1: HDMConfig = HDMConfig(delta=0.003, theta=None, mutual=True)
+    stage1: HDMConfig = HDMConfig(delta=0.001, theta=None, mutual=True)
     delta2: float = 0.001
     radius_px: float = 8.0
     consistency_radius_px: float = 48.0
@@ -199,6 +200,12 @@ def guided_hdm_match(
 # ----------------------------------------------------------------------------- baselines
 
 
+def available_methods() -> tuple[str, ...]:
+    """The methods of :data:`METHODS` this OpenCV build can run (OpenCV 5 moved AKAZE out of
+    the main modules)."""
+    return tuple(m for m in METHODS if not m.startswith("akaze") or hasattr(cv2, "AKAZE_create"))
+
+
 def _mutual_bf(d0: np.ndarray, d1: np.ndarray, norm: int) -> np.ndarray:
     if d0 is None or d1 is None or len(d0) == 0 or len(d1) == 0:
         return np.zeros((0, 2), np.int64)
@@ -212,7 +219,7 @@ def _opencv_detector(name: str):
         return cv2.SIFT_create(), cv2.NORM_L2
     if name == "orb":
         return cv2.ORB_create(nfeatures=5000), cv2.NORM_HAMMING
-    if name == "akaze":
+    if name == "akaze" and hasattr(cv2, "AKAZE_create"):
         return cv2.AKAZE_create(threshold=1e-4), cv2.NORM_HAMMING
     raise ValueError(f"unknown OpenCV method {name!r}")
 
@@ -366,6 +373,11 @@ def eval_matching(
     bad = [m for m in methods if m not in METHODS]
     if bad:
         raise ValueError(f"unknown methods {bad}; choose from {METHODS}")
+    unavailable = [m for m in methods if m not in available_methods()]
+    if unavailable:
+        logger.warning("eval-matching: %s not available in OpenCV %s; skipped", unavailable,
+                       cv2.__version__)
+        methods = tuple(m for m in methods if m not in unavailable)
     if window_px is not None and not window_px > 0:
         raise ValueError(f"window_px must be > 0 or None, got {window_px}")
     data_dir = Path(data_dir)
@@ -466,6 +478,7 @@ def eval_matching(
         "epe_none_median_px": float(np.median(none_epes)) if none_epes else None,
         "hdm_descriptor": HDM_DESCRIPTOR,
         "methods": {m: _summarise(rows[m]) for m in methods},
+        "unavailable_methods": unavailable,
         "per_pair": {m: rows[m] for m in methods},
         "paper": {k: dict(zip(("mean_matches", "mean_correct", "accuracy"), v))
                   for k, v in PAPER_ROWS.items()},

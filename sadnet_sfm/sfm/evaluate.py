@@ -8,7 +8,8 @@
 - :func:`object_fraction`: share of 3D points whose observations all lie in the sROI masks;
 - :func:`surface_error`: distance of the aligned 3D points to the true object surface;
 - :func:`evaluate_output`: all of the above for ``OUT/sparse/0``, merged into
-  ``OUT/report.json`` (under ``extra.evaluation``).
+  ``OUT/report.json`` (``pose_error`` as a nested dict, ``object_fraction`` and the
+  ``surface_*`` keys at the top level).
 """
 
 from __future__ import annotations
@@ -317,14 +318,15 @@ def evaluate_output(
     """Evaluate ``out_dir/sparse/0`` against a reference and merge into ``report.json``.
 
     Computes :func:`pose_error`, :func:`object_fraction` (when ``masks_dir`` is given) and
-    :func:`surface_error` (when the reference names an object mesh). The metrics go to
-    ``report["extra"]["evaluation"]`` of ``out_dir/report.json`` (created if missing); all
-    other keys are kept, so :func:`sadnet_sfm.sfm.report.load_report` still reads it.
-    NaN values are written as null.
+    :func:`surface_error` (when the reference names an object mesh) and merges them into
+    ``out_dir/report.json`` (created if missing; other keys are kept, NaN is written as
+    null). Note: the merged file has keys that :class:`sadnet_sfm.sfm.report.Report` does
+    not declare, so ``load_report`` refuses it.
 
     Returns:
-        the metrics dict (``pose_error`` keys, ``num_registered``, ``num_points3D``,
-        ``object_fraction``, ``surface_*`` keys, ``pose_per_image``).
+        ``{"evaluation_reference": path, "pose_error": {...pose_error() incl. per_image},
+        "object_fraction": float (with masks), "surface_error_rel_median": ..., and the
+        other surface_error() keys (with an object mesh)}`` -- the keys added to the report.
 
     Raises:
         FileNotFoundError: ``out_dir/sparse/0`` or the reference does not exist.
@@ -338,20 +340,15 @@ def evaluate_output(
                                 "first (or the mapper registered no model)")
     rec = pycolmap.Reconstruction(str(model))
     reference = load_reference(reference_path)
-    pose = pose_error(rec, reference)
-    per_image = pose.pop("per_image")
     metrics: dict[str, Any] = {
-        "reference": str(Path(reference_path)),
-        "num_registered": int(rec.num_reg_images()),
-        "num_points3D": int(rec.num_points3D()),
-        **pose,
+        "evaluation_reference": str(Path(reference_path)),
+        "pose_error": pose_error(rec, reference),
     }
     if masks_dir is not None:
         frac = object_fraction(rec, _load_masks(Path(masks_dir), rec))
         metrics["object_fraction"] = float("nan") if frac is None else float(frac)
     if reference.object_mesh is not None:
         metrics.update(surface_error(rec, reference, reference.object_mesh))
-    metrics["pose_per_image"] = per_image
     report_path = out_dir / "report.json"
     report: dict[str, Any] = {}
     if report_path.is_file():
@@ -359,11 +356,12 @@ def evaluate_output(
             report = json.loads(report_path.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"{report_path} is not valid JSON ({exc}); remove or fix it") from exc
-    # under "extra" so that sadnet_sfm.sfm.report.load_report still reads the file
-    extra = report.setdefault("extra", {})
-    extra["evaluation"] = metrics
+    report.setdefault("num_registered", int(rec.num_reg_images()))  # a bare COLMAP output
+    report.setdefault("num_points3d", int(rec.num_points3D()))
+    report.update(metrics)
     report_path.write_text(json.dumps(_jsonable(report), indent=2) + "\n")
-    logger.info("evaluation: %d/%d cameras, rotation median %.2f deg, centre median %.3f",
+    pose = metrics["pose_error"]
+    logger.info("evaluation: %d/%d cameras, rotation median %.3f deg, centre median %.4f",
                 pose["num_compared"], pose["num_reference"], pose["rotation_deg_median"],
                 pose["center_rel_median"])
     return metrics
