@@ -1,30 +1,35 @@
-"""Data sets: synthetic object-in-a-room scenes and the shared multi-view sets."""
+"""Data sets: synthetic object-in-a-room scenes (``datasets.synthetic``), the shared
+multi-view sets (``datasets.multiview``) and the MSRS pairs (``datasets.msrs``).
 
-from datasets.multiview import (
-    DEFAULT_DATA_ROOT,
-    MultiviewSet,
-    PreparedSet,
-    data_root,
-    load_fox,
-    load_lego,
-    multiview_root,
-    prepare_fox,
-    prepare_lego,
-)
-from datasets.synthetic import SceneConfig, SyntheticScene, render_scene, write_scene
+Names are loaded lazily so that ``python -m datasets.synthetic`` runs cleanly and a light
+import does not pull in open3d / OpenCV.
+"""
 
-__all__ = [
-    "DEFAULT_DATA_ROOT",
-    "MultiviewSet",
-    "PreparedSet",
-    "SceneConfig",
-    "SyntheticScene",
-    "data_root",
-    "load_fox",
-    "load_lego",
-    "multiview_root",
-    "prepare_fox",
-    "prepare_lego",
-    "render_scene",
-    "write_scene",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "DEFAULT_DATA_ROOT": "multiview",
+    "MultiviewSet": "multiview",
+    "PreparedSet": "multiview",
+    "data_root": "multiview",
+    "load_fox": "multiview",
+    "load_lego": "multiview",
+    "multiview_root": "multiview",
+    "prepare_fox": "multiview",
+    "prepare_lego": "multiview",
+    "SceneConfig": "synthetic",
+    "SyntheticScene": "synthetic",
+    "render_scene": "synthetic",
+    "write_scene": "synthetic",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"datasets.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'datasets' has no attribute {name!r}")

@@ -308,7 +308,8 @@ class _Renderer:
 
         conf, ss = self.conf, self.conf.supersample
         H, W = conf.height * ss, conf.width * ss
-        d_world = self._directions(K) @ R.astype(np.float32)  # rows: R^T d
+        # rows: R^T d (einsum: numpy's matmul is slow for (N, 3) @ (3, 3) here)
+        d_world = np.einsum("nk,kj->nj", self._directions(K), R.astype(np.float32))
         center = (-R.T @ t).astype(np.float32)
         rays = np.empty((len(d_world), 6), np.float32)
         rays[:, :3] = center

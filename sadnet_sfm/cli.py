@@ -126,20 +126,20 @@ def _options(args: argparse.Namespace, names: dict[str, str]) -> dict:
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    from .config import from_dict
-    from .sfm.pipeline import ReconstructConfig, reconstruct
+    from .sfm.pipeline import reconstruct, reconstruct_config_from_dict
 
     values = _options(args, {
         "matcher": "matcher", "mapper": "mapper", "max_image_size": "max_image_size",
         "descriptor": "descriptor", "pairs": "pairs", "num_neighbors": "num_neighbors",
-        "camera": "camera",
     })
+    if args.camera is not None:
+        values["shared_camera"] = {"auto": None, "single": True, "per-image": False}[args.camera]
     if args.remove_outliers:
         values["remove_outliers"] = True
-    conf = from_dict(ReconstructConfig, values)
+    conf = reconstruct_config_from_dict(values)
     report = reconstruct(args.images, args.masks, args.out, conf, overwrite=args.overwrite)
     _print_summary(report)
-    return 0
+    return 0 if report.num_registered > 0 else 1
 
 
 def cmd_baseline(args: argparse.Namespace) -> int:
@@ -149,7 +149,7 @@ def cmd_baseline(args: argparse.Namespace) -> int:
                              max_image_size=args.max_image_size, mapper=args.mapper,
                              overwrite=args.overwrite)
     _print_summary(report)
-    return 0
+    return 0 if report.num_registered > 0 else 1
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

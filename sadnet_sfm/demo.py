@@ -83,7 +83,8 @@ def run_demo(
         seed=seed, num_views=num_views)
     logger.info("rendering the synthetic scene (%d views)", conf.num_views)
     scene_dir = write_scene(render_scene(conf), out_dir / "scene")
-    images, masks, reference = scene_dir / "images", scene_dir / "masks", scene_dir / "reference.json"
+    images, masks = scene_dir / "images", scene_dir / "masks"
+    reference = scene_dir / "reference.json"
 
     sections: dict[str, dict[str, Any]] = {}
     logger.info("object-only SfM (HDM)")

@@ -80,25 +80,40 @@ def pairs_retrieval(
     return [(names[i], names[j]) for i, j in sorted(keep)]
 
 
+PAIR_MODES = ("auto", "exhaustive", "retrieval", "sequential")
+
+
 def select_pairs(
     names: list[str],
     global_descs: np.ndarray | None = None,
     max_exhaustive: int = 60,
     num_neighbors: int = 20,
+    mode: str = "auto",
 ) -> list[Pair]:
-    """Exhaustive pairs up to ``max_exhaustive`` images, retrieval above.
+    """Image pairs to match.
+
+    ``mode="auto"``: exhaustive up to ``max_exhaustive`` images, retrieval above;
+    ``"exhaustive"``, ``"retrieval"`` (``num_neighbors`` per image by global descriptor)
+    and ``"sequential"`` (each image with its next ``num_neighbors``, for videos) force one.
 
     Raises:
-        ValueError: more than ``max_exhaustive`` images and no ``global_descs``.
+        ValueError: unknown mode, or retrieval without ``global_descs``.
     """
-    if len(names) <= max_exhaustive:
+    if mode not in PAIR_MODES:
+        raise ValueError(f"pair mode must be one of {PAIR_MODES}, got {mode!r}")
+    if mode == "exhaustive" or (mode == "auto" and len(names) <= max_exhaustive):
         pairs = pairs_exhaustive(names)
         logger.info("pairs: exhaustive, %d images -> %d pairs", len(names), len(pairs))
         return pairs
+    if mode == "sequential":
+        pairs = pairs_sequential(names, num_neighbors)
+        logger.info("pairs: sequential (overlap %d), %d images -> %d pairs", num_neighbors,
+                    len(names), len(pairs))
+        return pairs
     if global_descs is None:
         raise ValueError(
-            f"{len(names)} images > max_exhaustive={max_exhaustive}: pass global_descs "
-            "(N, D) for retrieval pairs, or raise max_exhaustive"
+            f"retrieval pairs for {len(names)} images need global_descs (N, D); pass them, "
+            "or use exhaustive pairs"
         )
     pairs = pairs_retrieval(global_descs, names, num_neighbors)
     logger.info(

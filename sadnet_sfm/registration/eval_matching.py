@@ -27,12 +27,15 @@ Methods:
 
 - ``hdm``: HDM (eqs. 12-16) on the ``folded_orient_ms`` descriptor (``features/orient_ms.py``)
   in two stages: (1) one-stage HDM (delta 0.001, omega 0.5, mutual nearest neighbours, no
-  threshold, optional window prior), (2) a local-consistency check of those matches (the displacement of
-  each agrees within 8 px with the median displacement of its neighbours within 48 px; >= 2
-  neighbours), a smooth displacement field interpolated from the survivors (Gaussian weights,
-  sigma 24 px, up to 64 px away), and guided HDM: every infrared point is matched (mutual NN of
-  eq. 13 with delta 0.001) among the visible points within one cell (8 px) of its predicted
-  position. Only the method's own matches guide stage 2; the ground truth only scores.
+  threshold, optional window prior); (2) a local-consistency check of those matches (the
+  displacement of each agrees within 8 px with the median displacement of its neighbours
+  within 48 px; >= 2 neighbours), a smooth displacement field interpolated from the
+  survivors (Gaussian weights, sigma 24 px, up to 64 px away), and guided HDM: every
+  infrared point is matched (mutual NN of eq. 13, delta 0.001) among the visible points
+  within one cell (8 px) of its predicted position. Only the method's own matches guide
+  stage 2; the ground truth only scores. AKAZE rows need an OpenCV build with AKAZE
+  (OpenCV 5 moved it out of the main modules); unavailable methods are listed in
+  ``unavailable_methods`` and skipped.
 - ``hdm_plain``: stage (1) alone (the paper's one-shot HDM on the same descriptor).
 - ``identity``: each infrared grid point matched to the same pixel of the visible image
   (kept when that pixel is in the visible sROI): what no registration scores.
@@ -364,8 +367,14 @@ def eval_matching(
         ValueError: bad ``roi`` / ``methods`` / ``window_px``; FileNotFoundError: bad folder;
         FileExistsError: non-empty ``out_dir`` without ``overwrite``.
     """
-    from datasets.msrs import evaluation_pairs, invert_map, is_correct, list_pairs, load_pair
-    from datasets.msrs import sroi_masks
+    from datasets.msrs import (
+        evaluation_pairs,
+        invert_map,
+        is_correct,
+        list_pairs,
+        load_pair,
+        sroi_masks,
+    )
 
     if roi not in ("boxes", "full"):
         raise ValueError(f"roi must be 'boxes' or 'full', got {roi!r}")
@@ -432,8 +441,8 @@ def eval_matching(
         def _pts(m: np.ndarray, f0=base0, f1=base1) -> tuple[np.ndarray, np.ndarray]:
             return f0.keypoints[m[:, 0]], f1.keypoints[m[:, 1]]
 
-        runners["hdm"] = lambda: _pts(guided_hdm_match(base0, base1, gconf)[0])
-        runners["hdm_plain"] = lambda: _pts(hdm_match(base0, base1, plain_conf)[0])
+        runners["hdm"] = lambda f0=base0, f1=base1: _pts(guided_hdm_match(f0, f1, gconf)[0])
+        runners["hdm_plain"] = lambda f0=base0, f1=base1: _pts(hdm_match(f0, f1, plain_conf)[0])
 
         def _identity(f0=base0, m1=mask1):
             p = f0.keypoints[_in_mask(m1, f0.keypoints)]
@@ -480,7 +489,7 @@ def eval_matching(
         "methods": {m: _summarise(rows[m]) for m in methods},
         "unavailable_methods": unavailable,
         "per_pair": {m: rows[m] for m in methods},
-        "paper": {k: dict(zip(("mean_matches", "mean_correct", "accuracy"), v))
+        "paper": {k: dict(zip(("mean_matches", "mean_correct", "accuracy"), v, strict=True))
                   for k, v in PAPER_ROWS.items()},
     }
     (out_dir / "results.json").write_text(json.dumps(results, indent=2, default=float))

@@ -13,7 +13,6 @@ re-written as 0/255 PNGs in COLMAP's naming under ``out_dir/colmap_masks``.
 from __future__ import annotations
 
 import logging
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ from PIL import Image
 
 from sadnet_sfm.config import write_config
 from sadnet_sfm.io.images import image_size, list_images, mask_path_for, read_mask
+from sadnet_sfm.io.outputs import prepare_output_dir
 from sadnet_sfm.sfm.export import export_points
 from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
 from sadnet_sfm.sfm.report import Report, report_from_reconstruction
@@ -44,18 +44,6 @@ class SiftBaselineConfig:
     max_num_features: int = 8192
     num_threads: int = -1
     mapping: MappingConfig = MappingConfig()
-
-
-def check_out_dir(out_dir: Path, overwrite: bool) -> None:
-    """Refuse a non-empty ``out_dir`` unless ``overwrite`` (then empty it)."""
-    if out_dir.exists() and any(out_dir.iterdir()):
-        if not overwrite:
-            raise FileExistsError(
-                f"output directory {out_dir} is not empty; choose another one or pass "
-                "overwrite=True (--overwrite) to replace its contents"
-            )
-        shutil.rmtree(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
 
 
 def _stage_masks(
@@ -102,7 +90,7 @@ def run_colmap_sift(
     mapping = mapping if mapping is not None else MappingConfig()
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     names = list_images(images_dir)
-    check_out_dir(out_dir, overwrite)
+    prepare_output_dir(out_dir, overwrite)
     timings: dict[str, float] = {}
 
     sizes = {image_size(images_dir / n) for n in names}

@@ -320,8 +320,7 @@ def evaluate_output(
     Computes :func:`pose_error`, :func:`object_fraction` (when ``masks_dir`` is given) and
     :func:`surface_error` (when the reference names an object mesh) and merges them into
     ``out_dir/report.json`` (created if missing; other keys are kept, NaN is written as
-    null). Note: the merged file has keys that :class:`sadnet_sfm.sfm.report.Report` does
-    not declare, so ``load_report`` refuses it.
+    null). ``load_report`` keeps the added keys in ``Report.extra["evaluation"]``.
 
     Returns:
         ``{"evaluation_reference": path, "pose_error": {...pose_error() incl. per_image},

@@ -41,9 +41,9 @@ from sadnet_sfm.io.images import (
     read_grey,
     read_mask,
 )
+from sadnet_sfm.io.outputs import prepare_output_dir
 from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
 from sadnet_sfm.matching.pairs import select_pairs, write_pairs_txt
-from sadnet_sfm.sfm.baseline import check_out_dir
 from sadnet_sfm.sfm.database import (
     VerificationConfig,
     estimate_two_view_geometries,
@@ -62,6 +62,16 @@ MATCHERS = ("hdm", "sift")
 VERIFICATIONS = ("ours", "colmap")
 
 
+# HDM preset for multi-view SfM. HOL (eqs. 9-11) describes the sROI *shape* around a point;
+# the paper designs it for IR/visible pairs seen from (nearly) the same viewpoint. Between
+# SfM views the object's silhouette changes, so its weight delta must be far smaller than
+# the IR/visible default: on the synthetic demo (views 15-45 deg apart, 640x480) the share
+# of HDM matches within 1 px of the true epipolar line falls from 0.68 (delta = 1e-4) to
+# 0.09 (delta = 0.01), and the mapper then fails (median rotation error 129 deg). A Lowe
+# ratio of 0.9 on the descriptor distance removes the ambiguous grid points (0.68 -> 0.86).
+SFM_HDM = HDMConfig(delta=1e-4, ratio=0.9)
+
+
 @dataclass(frozen=True)
 class ReconstructConfig:
     """Options of :func:`reconstruct`.
@@ -75,7 +85,9 @@ class ReconstructConfig:
         stride, descriptor, refine, min_coverage: sROI grid options (HDM matcher).
         hdm: HOL-Deep matching options (eqs. 13-16).
         sift_max_features, sift_ratio: SIFT matcher options.
-        max_exhaustive, num_neighbors: pair selection.
+        pairs, max_exhaustive, num_neighbors: pair selection ("auto": exhaustive up to
+            ``max_exhaustive`` images, else ``num_neighbors`` retrieval pairs per image;
+            "exhaustive", "retrieval", "sequential"; see ``matching.pairs.select_pairs``).
         verification: "ours" (OpenCV MAGSAC++, E with a focal prior else F) or "colmap".
         verify: options of our verification; ``verify.max_error_px`` and
             ``verify.min_num_inliers`` are also used for COLMAP's.
@@ -92,9 +104,10 @@ class ReconstructConfig:
     descriptor: str = "rootsift"
     refine: str = "dog"
     min_coverage: float = 0.5
-    hdm: HDMConfig = field(default_factory=HDMConfig)
+    hdm: HDMConfig = field(default_factory=lambda: SFM_HDM)
     sift_max_features: int = 4096
     sift_ratio: float = 0.8
+    pairs: str = "auto"
     max_exhaustive: int = 60
     num_neighbors: int = 20
     verification: str = "ours"
@@ -223,7 +236,7 @@ def reconstruct(
     if masks_dir is not None and not masks_dir.is_dir():
         raise FileNotFoundError(f"mask directory {masks_dir} does not exist")
     names = list_images(images_dir)
-    check_out_dir(out_dir, overwrite)
+    prepare_output_dir(out_dir, overwrite)
     write_config(conf, out_dir / "config.json")
     logger.info("reconstruct %d images from %s: %s", len(names), images_dir, to_dict(conf))
     timings: dict[str, float] = {}
@@ -269,7 +282,8 @@ def reconstruct(
     logger.info("features: mean %.0f keypoints per image", np.mean(list(num_kps.values())))
 
     t = time.perf_counter()
-    pairs = select_pairs(names, np.stack(global_descs), conf.max_exhaustive, conf.num_neighbors)
+    pairs = select_pairs(names, np.stack(global_descs), conf.max_exhaustive, conf.num_neighbors,
+                         mode=conf.pairs)
     pairs_txt = write_pairs_txt(pairs, out_dir / "pairs.txt")
     matches: dict[tuple[str, str], np.ndarray] = {}
     for a, b in tqdm(pairs, desc="matching", unit="pair"):

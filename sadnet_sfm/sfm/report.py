@@ -32,11 +32,14 @@ class Report:
     method: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON view (the schema of ``report.json``)."""
+        return _jsonable(dataclasses.asdict(self))
+
     def to_json(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        data = dataclasses.asdict(self)
-        path.write_text(json.dumps(_jsonable(data), indent=2) + "\n")
+        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
         return path
 
 
@@ -57,16 +60,27 @@ def _jsonable(x: Any) -> Any:
 
 
 def load_report(path: str | Path) -> Report:
-    """Read a ``report.json`` written by :meth:`Report.to_json`."""
+    """Read a ``report.json`` written by :meth:`Report.to_json`.
+
+    Keys added later by ``sadnet-sfm evaluate`` (``pose_error``, ``surface_*``, ...) are
+    not report fields; they are kept in ``extra["evaluation"]``.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"report {path} does not exist")
     data = json.loads(path.read_text())
     names = {f.name for f in dataclasses.fields(Report)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(f"{path}: unknown report field(s) {unknown}")
-    return Report(**data)
+    required = [f.name for f in dataclasses.fields(Report)
+                if f.default is dataclasses.MISSING
+                and f.default_factory is dataclasses.MISSING]
+    missing = sorted(set(required) - set(data))
+    if missing:
+        raise ValueError(f"{path}: not a sadnet-sfm report, missing field(s) {missing}")
+    evaluation = {k: data.pop(k) for k in sorted(set(data) - names)}
+    report = Report(**data)
+    if evaluation:
+        report.extra = {**report.extra, "evaluation": evaluation}
+    return report
 
 
 def object_fraction(
