@@ -189,3 +189,30 @@ def test_match_options_and_errors():
         HDMConfig().delta = 1.0  # type: ignore[misc]
     with pytest.raises(ValueError, match="unknown option"):
         from_dict(HDMConfig, {"detla": 0.1})
+
+
+@pytest.mark.parametrize("delta,ratio,min_agree", [(1e-4, 0.9, 1.0), (1e-4, None, 1.0),
+                                                   (0.01, None, 0.5)])
+def test_shortlist_search_against_exact(delta, ratio, min_agree):
+    """search="shortlist" equals the exact search while HOL only breaks ties (small delta,
+    the SfM preset); with a strong HOL weight it is an approximation that stays useful."""
+    rng = np.random.default_rng(7)
+    cm0 = _ellipse(30, 40, 20, 15, 17, 12)
+    cm1 = _ellipse(30, 40, 21, 14, 16, 12)
+    base = rng.standard_normal((cm0.sum(), 32))
+    f0 = _features(cm0, _unit(base))
+    d1 = np.resize(base, (cm1.sum(), 32)) + 0.9 * rng.standard_normal((cm1.sum(), 32))
+    f1 = _features(cm1, _unit(d1))
+    exact = HDMConfig(delta=delta, ratio=ratio, theta=None)
+    m_e, _ = hdm_match(f0, f1, exact)
+    m_s, s_s = hdm_match(f0, f1, dataclasses.replace(exact, search="shortlist", candidates=16))
+    assert len(m_e) > 50
+    agree = len(set(map(tuple, m_e)) & set(map(tuple, m_s))) / len(m_e)
+    assert agree >= min_agree
+    if min_agree == 1.0:
+        np.testing.assert_array_equal(m_s, m_e)
+    # every returned score is the eq. 13 score of that pair
+    full = hdm_scores(f0, f1, exact)
+    np.testing.assert_allclose(s_s, full[m_s[:, 0], m_s[:, 1]], atol=1e-2)
+    with pytest.raises(ValueError, match="search"):
+        hdm_match(f0, f1, dataclasses.replace(exact, search="fast"))

@@ -63,6 +63,13 @@ class HDMConfig:
             S_deep is below its best candidate S is solved exactly without the full HOL cost
             row (other rows fall back to the dense row). Mutual checks use the same bound
             column-wise. 0 = always dense. The result equals the dense search.
+        search: "exact" (default: the dense / exact pruned search above) or "shortlist":
+            eq. 13 is evaluated only on each row's ``candidates`` best S_deep columns, and
+            the row best, second best (ratio) and the mutual check (column best among the
+            rows that short-listed it) are taken inside that shortlist. An approximation
+            (exact whenever HOL does not move a row's best outside its k best S_deep, which
+            holds when delta * C_HOL is small against the S_deep gaps, as in the SfM preset)
+            whose cost is one descriptor matmul + top-k + k exact chi^2 per row.
     """
 
     delta: float = 0.01
@@ -76,6 +83,7 @@ class HDMConfig:
     chunk: int = 2048
     exact_chi2: bool = False
     candidates: int = 8
+    search: str = "exact"
 
 
 def sroi_sigma(n0: int, n1: int, omega: float) -> float:
@@ -187,6 +195,8 @@ def hdm_match(
     m, n = pair.m, pair.n
     if m == 0 or n == 0:
         return np.zeros((0, 2), np.int64), np.zeros((0,), np.float32)
+    if conf.search == "shortlist":
+        return _shortlist_match(pair, conf)
     need_second = conf.ratio is not None and n > 1
     k = max(conf.candidates, 2) if need_second else conf.candidates
     prune = pair.has_hol and not conf.exact_chi2 and 0 < conf.candidates and k < n
@@ -224,6 +234,44 @@ def hdm_match(
     idx0 = torch.nonzero(keep).flatten()
     matches = torch.stack([idx0, row_arg[idx0]], dim=1).numpy().astype(np.int64)
     return matches, row_best[idx0].numpy().astype(np.float32)
+
+
+def _shortlist_match(pair: _Pair, conf: HDMConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``HDMConfig.search == "shortlist"``: eq. 13 on each row's k best S_deep columns."""
+    m, n = pair.m, pair.n
+    k = min(n, max(conf.candidates, 2))
+    need_second = conf.ratio is not None and n > 1
+    rows_all, cols_all, vals_all = [], [], []
+    for i in range(0, m, conf.chunk):
+        j = min(m, i + conf.chunk)
+        sd = pair.deep_rows(i, j)
+        vals, idx = torch.topk(sd, k, dim=1)
+        rows = torch.arange(i, j)[:, None].expand(-1, k)
+        sc = pair.pair_scores(rows, idx, vals) if pair.has_hol else vals
+        rows_all.append(rows.reshape(-1))
+        cols_all.append(idx.reshape(-1))
+        vals_all.append(sc.reshape(-1))
+    rows, cols, sc = torch.cat(rows_all), torch.cat(cols_all), torch.cat(vals_all)
+    sc2 = sc.view(m, k)
+    best, local, second = _row_max(sc2, need_second)
+    arg = cols.view(m, k).gather(1, local[:, None])[:, 0]
+    keep = torch.isfinite(best)
+    if conf.mutual:
+        col_best = torch.full((n,), -torch.inf)
+        col_best.scatter_reduce_(0, cols, sc, reduce="amax", include_self=True)
+        top = (sc == col_best[cols]) & torch.isfinite(sc)
+        col_arg = torch.full((n,), m, dtype=torch.int64)
+        col_arg.scatter_reduce_(0, cols[top], rows[top], reduce="amin", include_self=True)
+        keep &= col_arg[arg] == torch.arange(m)
+    if conf.theta is not None:
+        keep &= best >= conf.theta
+    if need_second:
+        dist1 = torch.sqrt(torch.clamp(2.0 - 2.0 * best, min=0.0))
+        dist2 = torch.sqrt(torch.clamp(2.0 - 2.0 * second, min=0.0))
+        keep &= dist1 < conf.ratio * dist2
+    idx0 = torch.nonzero(keep).flatten()
+    matches = torch.stack([idx0, arg[idx0]], dim=1).numpy().astype(np.int64)
+    return matches, best[idx0].numpy().astype(np.float32)
 
 
 def extract_features(
@@ -269,6 +317,11 @@ def _check_conf(conf: HDMConfig) -> None:
         raise ValueError(f"HDMConfig.ratio must be in (0, 1] or None, got {conf.ratio}")
     if conf.window_px is not None and conf.window_px <= 0:
         raise ValueError(f"HDMConfig.window_px must be > 0 or None, got {conf.window_px}")
+    if conf.search not in ("exact", "shortlist"):
+        raise ValueError(f"HDMConfig.search must be 'exact' or 'shortlist', got {conf.search!r}")
+    if conf.search == "shortlist" and conf.candidates < 2:
+        raise ValueError("HDMConfig.search='shortlist' needs candidates >= 2, "
+                         f"got {conf.candidates}")
 
 
 def _decay_terms(

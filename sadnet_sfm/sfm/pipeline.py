@@ -69,7 +69,9 @@ VERIFICATIONS = ("ours", "colmap")
 # of HDM matches within 1 px of the true epipolar line falls from 0.68 (delta = 1e-4) to
 # 0.09 (delta = 0.01), and the mapper then fails (median rotation error 129 deg). A Lowe
 # ratio of 0.9 on the descriptor distance removes the ambiguous grid points (0.68 -> 0.86).
-SFM_HDM = HDMConfig(delta=1e-4, ratio=0.9)
+# With HOL as a tie-breaker the shortlist search (16 S_deep candidates per point) gives the
+# exact search's matches (lego: 150 of 150, demo: 391 of 391) about 5x faster.
+SFM_HDM = HDMConfig(delta=1e-4, ratio=0.9, search="shortlist", candidates=16)
 
 
 @dataclass(frozen=True)
