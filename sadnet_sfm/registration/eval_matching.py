@@ -305,6 +305,19 @@ def _summarise(rows: list[dict]) -> dict:
     }
 
 
+def _json_safe(obj):
+    """NaN / inf -> None (strict JSON), recursively."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def _fmt(v: float | None, nd: int = 1) -> str:
     return "-" if v is None else f"{v:.{nd}f}"
 
@@ -492,6 +505,7 @@ def eval_matching(
         "paper": {k: dict(zip(("mean_matches", "mean_correct", "accuracy"), v, strict=True))
                   for k, v in PAPER_ROWS.items()},
     }
-    (out_dir / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    results = _json_safe(results)
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2, allow_nan=False))
     (out_dir / "results.md").write_text(_markdown(results))
     return results
