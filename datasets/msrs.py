@@ -17,6 +17,9 @@ pushed through the flow, which would leak the ground truth):
   whose gt(p) lies inside the box, and the axis-aligned bounding box of those pixels (what
   a detector would report on the distorted image); union over boxes.
 Pairs without a box of the wanted classes on both sides are skipped and counted.
+
+The evaluation itself (Table II counts and the registration EPE) lives in one place:
+``sadnet_sfm.registration.eval_matching.eval_matching`` (``sadnet-sfm eval-matching``).
 """
 
 from __future__ import annotations
@@ -25,7 +28,6 @@ import logging
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -45,7 +47,6 @@ __all__ = [
     "lookup",
     "is_correct",
     "invert_map",
-    "evaluate_registration",
 ]
 
 CORRECT_PX = 8.0
@@ -242,69 +243,3 @@ def invert_map(gt: np.ndarray, n_iter: int = 30) -> np.ndarray:
                       axis=-1)
         p = p + (q - fq)
     return p.astype(np.float32)
-
-
-def evaluate_registration(
-    root: str | Path,
-    conf: Any = None,
-    classes: Iterable[int] = (0,),
-    names: Iterable[str] | None = None,
-) -> dict[str, Any]:
-    """Paper Table II protocol plus the registration EPE on msrs_flow-like data.
-
-    For each pair with a box of ``classes`` on both sides: register ir_warp onto vi inside
-    the protocol's sROIs (:func:`sroi_masks`) with ``conf`` (a ``RegisterConfig``), count
-    matches, correct matches (< 8 px, :func:`is_correct`) and accuracy, and the EPE of the
-    estimated backward map (vi -> ir_warp) against the inverted ground truth inside the
-    visible sROI (where the warp is defined). A failed registration counts 0 matches.
-    ``names`` restricts the evaluation to those pairs (default: all).
-
-    Returns:
-        ``{"pairs": [per-pair dicts], "skipped": [names], "mean_matches",
-        "mean_correct", "accuracy" (mean of per-pair correct/matches over pairs with
-        matches, as the paper), "median_epe" (median over registered pairs)}``.
-    """
-    from sadnet_sfm.fusion.metrics import epe
-    from sadnet_sfm.registration.pipeline import RegisterConfig, register_images
-
-    conf = conf or RegisterConfig()
-    usable, skipped = evaluation_pairs(root, classes)
-    if names is not None:
-        wanted = list(names)
-        missing = sorted(set(wanted) - set(usable) - set(skipped))
-        if missing:
-            raise ValueError(f"pairs {missing} are not in {root}")
-        skipped = [n for n in wanted if n in skipped]
-        usable = [n for n in wanted if n in usable]
-    names = usable
-    rows: list[dict[str, Any]] = []
-    for name in names:
-        pair = load_pair(root, name)
-        masks = sroi_masks(pair, classes)
-        if masks is None:
-            skipped.append(name)
-            continue
-        ir_mask, vi_mask = masks
-        row: dict[str, Any] = {"name": name}
-        try:
-            res = register_images(pair.ir_warp, pair.vi, ir_mask, vi_mask, conf)
-        except ValueError as exc:
-            row.update(matches=0, correct=0, inliers=0, epe_median=float("nan"), error=str(exc))
-            rows.append(row)
-            continue
-        ok = is_correct(res.pts_ir, res.pts_vis, pair.gt)
-        e = epe(res.backward_map, invert_map(pair.gt), vi_mask & res.valid)
-        row.update(matches=int(ok.size), correct=int(ok.sum()), inliers=int(res.inliers.sum()),
-                   correct_inliers=int((ok & res.inliers).sum()), epe_median=e["median"],
-                   epe_mean=e["mean"], transform=res.transform)
-        rows.append(row)
-    acc = [r["correct"] / r["matches"] for r in rows if r["matches"]]
-    epes = [r["epe_median"] for r in rows if np.isfinite(r["epe_median"])]
-    return {
-        "pairs": rows,
-        "skipped": skipped,
-        "mean_matches": float(np.mean([r["matches"] for r in rows])) if rows else float("nan"),
-        "mean_correct": float(np.mean([r["correct"] for r in rows])) if rows else float("nan"),
-        "accuracy": float(np.mean(acc)) if acc else float("nan"),
-        "median_epe": float(np.median(epes)) if epes else float("nan"),
-    }

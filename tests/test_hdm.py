@@ -39,6 +39,17 @@ def _ellipse(h: int, w: int, cx: float, cy: float, a: float, b: float) -> np.nda
     return ((xx - cx) / a) ** 2 + ((yy - cy) / b) ** 2 <= 1
 
 
+def _noisy_pair(seed: int) -> tuple[ImageFeatures, ImageFeatures]:
+    """Two overlapping ellipse sROIs with noisy copies of the same descriptors."""
+    rng = np.random.default_rng(seed)
+    cm0 = _ellipse(30, 40, 20, 15, 17, 12)
+    cm1 = _ellipse(30, 40, 21, 14, 16, 12)
+    base = rng.standard_normal((cm0.sum(), 32))
+    f0 = _features(cm0, _unit(base))
+    d1 = np.resize(base, (cm1.sum(), 32)) + 0.9 * rng.standard_normal((cm1.sum(), 32))
+    return f0, _features(cm1, _unit(d1))
+
+
 def test_sroi_sigma():
     assert sroi_sigma(100, 80, 0.5) == pytest.approx(0.4)
     assert sroi_sigma(80, 100, 1.0) == pytest.approx(0.8)
@@ -145,13 +156,7 @@ def test_hol_rescues_weak_descriptors_on_shifted_sroi():
     ],
 )
 def test_pruned_equals_dense(conf):
-    rng = np.random.default_rng(6)
-    cm0 = _ellipse(30, 40, 20, 15, 17, 12)
-    cm1 = _ellipse(30, 40, 21, 14, 16, 12)
-    base = rng.standard_normal((cm0.sum(), 32))
-    f0 = _features(cm0, _unit(base))
-    d1 = np.resize(base, (cm1.sum(), 32)) + 0.9 * rng.standard_normal((cm1.sum(), 32))
-    f1 = _features(cm1, _unit(d1))
+    f0, f1 = _noisy_pair(6)
     m_p, s_p = hdm_match(f0, f1, conf)
     m_d, s_d = hdm_match(f0, f1, dataclasses.replace(conf, candidates=0))
     assert len(m_d) > 50
@@ -196,13 +201,7 @@ def test_match_options_and_errors():
 def test_shortlist_search_against_exact(delta, ratio, min_agree):
     """search="shortlist" equals the exact search while HOL only breaks ties (small delta,
     the SfM preset); with a strong HOL weight it is an approximation that stays useful."""
-    rng = np.random.default_rng(7)
-    cm0 = _ellipse(30, 40, 20, 15, 17, 12)
-    cm1 = _ellipse(30, 40, 21, 14, 16, 12)
-    base = rng.standard_normal((cm0.sum(), 32))
-    f0 = _features(cm0, _unit(base))
-    d1 = np.resize(base, (cm1.sum(), 32)) + 0.9 * rng.standard_normal((cm1.sum(), 32))
-    f1 = _features(cm1, _unit(d1))
+    f0, f1 = _noisy_pair(7)
     exact = HDMConfig(delta=delta, ratio=ratio, theta=None)
     m_e, _ = hdm_match(f0, f1, exact)
     m_s, s_s = hdm_match(f0, f1, dataclasses.replace(exact, search="shortlist", candidates=16))

@@ -145,18 +145,19 @@ def test_msrs_protocol():
     assert np.abs(back - np.stack([xs.ravel(), ys.ravel()], 1)).max() < 0.05
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not MSRS.is_dir(), reason=f"msrs_flow data not found at {MSRS}")
-def test_msrs_day_pairs_register():
-    """Real pairs (daytime: the person is visible in both images)."""
-    from datasets import msrs
+def test_msrs_day_pairs_register(tmp_path):
+    """Real pairs (daytime: the person is visible in both images), via the one evaluation
+    path (eval_matching, which uses the registration pipeline's matcher and fine level)."""
+    from sadnet_sfm.registration.eval_matching import eval_matching
 
-    out = msrs.evaluate_registration(MSRS, names=["00081D.png", "00085D.png"])
-    assert out["skipped"] == [] and len(out["pairs"]) == 2
-    # measured: 204 / 187 / 0.92 and 49 / 38 / 0.78 matches / correct / accuracy,
-    # EPE medians 2.9 and 2.6 px (identity map: 7.0 and 8.7 px)
-    assert out["accuracy"] > 0.75
-    assert out["mean_correct"] > 80
-    assert out["median_epe"] < 5.0
+    res = eval_matching(MSRS, tmp_path / "out", methods=["hdm"],
+                        names=["00081D.png", "00085D.png"])
+    assert res["num_pairs"] == 2 and res["num_skipped"] == 0
+    hdm = res["methods"]["hdm"]
+    assert hdm["accuracy"] > 0.75 and hdm["mean_correct"] > 80
+    assert hdm["epe_median_px"] < 5.0 and hdm["epe_fine_median_px"] < 5.0
 
 
 def test_folded_descriptor_is_contrast_inversion_invariant():
@@ -179,8 +180,13 @@ def test_config_from_dict_and_sroi_spec(synthetic_pair, tmp_path):
     from sadnet_sfm.config import from_dict, to_dict
     from sadnet_sfm.registration.pipeline import SroiSpec, resolve_sroi
 
-    conf = from_dict(RegisterConfig, {"transform": "homography", "hdm": {"theta": 0.1}})
-    assert conf.hdm.theta == 0.1 and to_dict(conf)["hdm"]["theta"] == 0.1
+    conf = from_dict(RegisterConfig, {"transform": "homography",
+                                      "guided": {"stage1": {"theta": 0.1}},
+                                      "fine": {"radius": 4}})
+    assert conf.guided.stage1.theta == 0.1 and to_dict(conf)["guided"]["stage1"]["theta"] == 0.1
+    assert conf.fine.radius == 4
+    with pytest.raises(ValueError, match="tps_reg"):
+        RegisterConfig(tps_reg="loo")
     with pytest.raises(ValueError, match="unknown option"):
         from_dict(RegisterConfig, {"tps_lambda": 1.0})
     with pytest.raises(ValueError, match="transform"):

@@ -225,15 +225,21 @@ def hdm_match(
         if prune:
             col_best, col_arg = pair.pruned_col_max(row_best, row_arg, keep, deep_chunks)
         keep &= col_arg[row_arg] == torch.arange(m)
+    return _select(row_best, row_arg, row_second, keep, conf, need_second)
+
+
+def _select(best: torch.Tensor, arg: torch.Tensor, second: torch.Tensor, keep: torch.Tensor,
+            conf: HDMConfig, need_second: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Apply the threshold theta (eq. 16) and the optional ratio test to row maxima."""
     if conf.theta is not None:
-        keep &= row_best >= conf.theta
+        keep &= best >= conf.theta
     if need_second:
-        dist1 = torch.sqrt(torch.clamp(2.0 - 2.0 * row_best, min=0.0))
-        dist2 = torch.sqrt(torch.clamp(2.0 - 2.0 * row_second, min=0.0))
+        dist1 = torch.sqrt(torch.clamp(2.0 - 2.0 * best, min=0.0))
+        dist2 = torch.sqrt(torch.clamp(2.0 - 2.0 * second, min=0.0))
         keep &= dist1 < conf.ratio * dist2
     idx0 = torch.nonzero(keep).flatten()
-    matches = torch.stack([idx0, row_arg[idx0]], dim=1).numpy().astype(np.int64)
-    return matches, row_best[idx0].numpy().astype(np.float32)
+    matches = torch.stack([idx0, arg[idx0]], dim=1).numpy().astype(np.int64)
+    return matches, best[idx0].numpy().astype(np.float32)
 
 
 def _shortlist_match(pair: _Pair, conf: HDMConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -263,15 +269,7 @@ def _shortlist_match(pair: _Pair, conf: HDMConfig) -> tuple[np.ndarray, np.ndarr
         col_arg = torch.full((n,), m, dtype=torch.int64)
         col_arg.scatter_reduce_(0, cols[top], rows[top], reduce="amin", include_self=True)
         keep &= col_arg[arg] == torch.arange(m)
-    if conf.theta is not None:
-        keep &= best >= conf.theta
-    if need_second:
-        dist1 = torch.sqrt(torch.clamp(2.0 - 2.0 * best, min=0.0))
-        dist2 = torch.sqrt(torch.clamp(2.0 - 2.0 * second, min=0.0))
-        keep &= dist1 < conf.ratio * dist2
-    idx0 = torch.nonzero(keep).flatten()
-    matches = torch.stack([idx0, arg[idx0]], dim=1).numpy().astype(np.int64)
-    return matches, best[idx0].numpy().astype(np.float32)
+    return _select(best, arg, second, keep, conf, need_second)
 
 
 def extract_features(

@@ -55,7 +55,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -64,10 +64,17 @@ import numpy as np
 from sadnet_sfm.features import get_descriptor
 from sadnet_sfm.features import orient_ms as _orient_ms  # noqa: F401  (registers the backend)
 from sadnet_sfm.io.outputs import prepare_output_dir
+from sadnet_sfm.matching.guided import (
+    FineConfig,
+    GuidedConfig,
+    guided_hdm_match,
+    local_consistency,
+    refine_matches,
+)
 from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
+from sadnet_sfm.registration.pipeline import RegisterConfig
 from sadnet_sfm.registration.ransac import ransac_inliers
 from sadnet_sfm.registration.warp import homography_backward_map, tps_backward_map
-from sadnet_sfm.types import ImageFeatures
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -78,7 +85,7 @@ __all__ = [
     "GuidedConfig",
     "eval_matching",
     "guided_hdm_match",
-    "local_consistency",
+    "local_consistency",  # re-exported from sadnet_sfm.matching.guided
 ]
 
 #: every method, in report order
@@ -97,107 +104,10 @@ PAPER_ROWS = {
 }
 STRIDE = 8
 CORRECT_PX = 8.0
-TPS_REG = 0.05
+TPS_REG = "gcv"
+TPS_REG_FIXED = 0.05
 RANSAC_PX = 10.0
 HDM_DESCRIPTOR = "folded_orient_ms"
-
-
-@dataclass(frozen=True)
-class GuidedConfig:
-    """Two-stage (guided) HDM options; see the module docstring.
-
-    Attributes:
-        stage1: HDM options of stage 1 (delta of eq. 13, window prior, ...).
-        delta2: delta of eq. 13 in the guided stage (HOL matters less once positions are known).
-        radius_px: guided search radius around the predicted position (one cell).
-        consistency_radius_px, consistency_tol_px, consistency_min_neighbours: the local
-            consistency check of stage-1 matches (:func:`local_consistency`).
-        sigma_px: Gaussian width of the displacement interpolation.
-        max_dist_px: points farther than this from every consistent match get no prediction.
-    """
-
-    stage1: HDMConfig = HDMConfig(delta=0.001, theta=None, mutual=True)
-    delta2: float = 0.001
-    radius_px: float = 8.0
-    consistency_radius_px: float = 48.0
-    consistency_tol_px: float = 8.0
-    consistency_min_neighbours: int = 2
-    sigma_px: float = 24.0
-    max_dist_px: float = 64.0
-
-
-def local_consistency(
-    pts0: np.ndarray, pts1: np.ndarray, radius: float = 48.0, tol: float = 8.0,
-    min_neighbours: int = 2,
-) -> np.ndarray:
-    """bool (K,): match k's displacement pts1 - pts0 lies within ``tol`` px of the median
-    displacement of the other matches whose pts0 is within ``radius`` px of pts0[k]
-    (at least ``min_neighbours`` of them; isolated matches fail).
-
-    Args:
-        pts0, pts1: float (K, 2) matched points (x, y).
-    """
-    pts0 = np.asarray(pts0, np.float64).reshape(-1, 2)
-    disp = np.asarray(pts1, np.float64).reshape(-1, 2) - pts0
-    keep = np.zeros(len(pts0), dtype=bool)
-    if len(pts0) == 0:
-        return keep
-    near = np.linalg.norm(pts0[:, None] - pts0[None], axis=2) <= radius
-    np.fill_diagonal(near, False)
-    for k in range(len(pts0)):
-        if near[k].sum() < min_neighbours:
-            continue
-        med = np.median(disp[near[k]], axis=0)
-        keep[k] = np.linalg.norm(disp[k] - med) < tol
-    return keep
-
-
-def _interpolate_displacement(
-    anchors: np.ndarray, disp: np.ndarray, query: np.ndarray, sigma: float, max_dist: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Gaussian-weighted mean displacement at ``query`` (M, 2) from ``anchors`` (K, 2) ->
-    (displacements (M, 2), valid bool (M,): some anchor within ``max_dist``)."""
-    d = np.linalg.norm(query[:, None] - anchors[None], axis=2)
-    w = np.exp(-(d**2) / (2.0 * sigma**2)) * (d <= max_dist)
-    ws = w.sum(axis=1)
-    ok = ws > 1e-8
-    out = (w @ disp) / np.maximum(ws, 1e-12)[:, None]
-    return out, ok
-
-
-def guided_hdm_match(
-    f0: ImageFeatures, f1: ImageFeatures, conf: GuidedConfig = GuidedConfig()
-) -> tuple[np.ndarray, dict[str, int]]:
-    """Two-stage HDM: one-shot HDM, consistency check, then guided HDM around the prediction.
-
-    Args:
-        f0: infrared sROI features (keypoints, cells, cell_mask, descriptors, hol).
-        f1: visible sROI features.
-        conf: options.
-
-    Returns:
-        matches int64 (K, 2) into f0 / f1 and counts ``{"stage1", "consistent"}``.
-    """
-    m1, _ = hdm_match(f0, f1, conf.stage1)
-    stats = {"stage1": int(len(m1)), "consistent": 0}
-    if len(m1) < 3:
-        return m1, stats
-    x0, x1 = f0.keypoints[m1[:, 0]], f1.keypoints[m1[:, 1]]
-    keep = local_consistency(x0, x1, conf.consistency_radius_px, conf.consistency_tol_px,
-                             conf.consistency_min_neighbours)
-    stats["consistent"] = int(keep.sum())
-    if keep.sum() < 3:
-        return m1[keep], stats
-    disp, ok = _interpolate_displacement(x0[keep].astype(np.float64),
-                                         (x1[keep] - x0[keep]).astype(np.float64),
-                                         f0.keypoints.astype(np.float64), conf.sigma_px,
-                                         conf.max_dist_px)
-    pred = f0.keypoints.astype(np.float64) + disp
-    pred[~ok] = -1e7  # no candidate within the radius -> unmatched
-    moved = replace(f0, keypoints=pred.astype(np.float32))
-    conf2 = replace(conf.stage1, delta=conf.delta2, window_px=conf.radius_px)
-    m2, _ = hdm_match(moved, f1, conf2)
-    return m2, stats
 
 
 # ----------------------------------------------------------------------------- baselines
@@ -259,27 +169,40 @@ def _in_mask(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- scoring
 
 
-def _epe_after(p0: np.ndarray, p1: np.ndarray, inv_gt: np.ndarray, vi_mask: np.ndarray,
-               none_epe: float) -> tuple[float, float, bool]:
-    """(TPS median EPE, homography median EPE, fell back) inside the visible sROI."""
+def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
+               inv_gt: np.ndarray, vi_mask: np.ndarray, none_epe: float,
+               fine: FineConfig) -> dict:
+    """Median EPE inside the visible sROI of transforms fitted on the RANSAC inliers of the
+    matches (p0 in ir_warp, p1 in vi): TPS (reg by GCV), TPS (fixed reg 0.05), least-squares
+    homography, each on the grid positions and after the fine level (the infrared end of
+    every inlier refined, :func:`sadnet_sfm.matching.guided.refine_matches`)."""
     from sadnet_sfm.fusion.metrics import epe
 
+    keys = ("epe_tps", "epe_tps_fixed", "epe_hom", "epe_tps_fine", "epe_tps_fixed_fine",
+            "epe_hom_fine")
+    out = dict.fromkeys(keys, none_epe)
+    out["epe_fallback"] = True
     if len(p0) < 4:
-        return none_epe, none_epe, True
+        return out
     inl = ransac_inliers(p0, p1, model="homography", threshold=RANSAC_PX)
     if inl.sum() < 4:
-        return none_epe, none_epe, True
-    vis, irp = p1[inl].astype(np.float64), p0[inl].astype(np.float64)
-    try:
-        bmap, _ = tps_backward_map(vis, irp, vi_mask.shape, reg=TPS_REG)
-        e_tps = epe(bmap, inv_gt, vi_mask)["median"]
-    except ValueError as exc:
-        logger.info("TPS fit failed (%s); scored as unregistered", exc)
-        e_tps = none_epe
-    hom, _ = cv2.findHomography(vis, irp, 0)
-    e_hom = (epe(homography_backward_map(hom, vi_mask.shape), inv_gt, vi_mask)["median"]
-             if hom is not None else none_epe)
-    return float(e_tps), float(e_hom), False
+        return out
+    out["epe_fallback"] = False
+    vis = p1[inl].astype(np.float64)
+    grid_ir = p0[inl].astype(np.float64)
+    fine_ir = refine_matches(ir, vi, p0[inl], p1[inl], fine).astype(np.float64)
+    for suffix, irp in (("", grid_ir), ("_fine", fine_ir)):
+        for key, reg in (("epe_tps", TPS_REG), ("epe_tps_fixed", TPS_REG_FIXED)):
+            try:
+                bmap, _ = tps_backward_map(vis, irp, vi_mask.shape, reg=reg)
+                out[key + suffix] = float(epe(bmap, inv_gt, vi_mask)["median"])
+            except ValueError as exc:
+                logger.info("TPS fit failed (%s); scored as unregistered", exc)
+        hom, _ = cv2.findHomography(vis, irp, 0)
+        if hom is not None:
+            out["epe_hom" + suffix] = float(
+                epe(homography_backward_map(hom, vi_mask.shape), inv_gt, vi_mask)["median"])
+    return out
 
 
 def _summarise(rows: list[dict]) -> dict:
@@ -300,6 +223,10 @@ def _summarise(rows: list[dict]) -> dict:
         "pairs_without_matches": int(sum(1 for r in rows if r["matches"] == 0)),
         "epe_median_px": med("epe_tps"),
         "epe_homography_median_px": med("epe_hom"),
+        "epe_tps_fixed_reg_median_px": med("epe_tps_fixed"),
+        "epe_fine_median_px": med("epe_tps_fine"),
+        "epe_fine_homography_median_px": med("epe_hom_fine"),
+        "epe_fine_tps_fixed_reg_median_px": med("epe_tps_fixed_fine"),
         "epe_fallback_pairs": int(sum(1 for r in rows if r["epe_fallback"])),
         "seconds_per_pair": float(np.mean([r["seconds"] for r in rows])) if n else 0.0,
     }
@@ -361,6 +288,7 @@ def eval_matching(
     overwrite: bool = False,
     methods: Sequence[str] | None = None,
     classes: Sequence[int] = (0,),
+    names: Sequence[str] | None = None,
 ) -> dict:
     """Run the Table II protocol on an msrs_flow-like folder and write OUT/results.{json,md}.
 
@@ -372,6 +300,7 @@ def eval_matching(
         overwrite: replace previous results in ``out_dir``.
         methods: subset of :data:`METHODS` (default all).
         classes: box classes forming the sROI (default person).
+        names: evaluate only these pairs (file names, e.g. ``"00081D.png"``); default all.
 
     Returns:
         The results dict written to ``OUT/results.json`` (see the module docstring).
@@ -409,13 +338,25 @@ def eval_matching(
                                     "like ir_vis/msrs_flow (vi/, ir_warp/, flow/, boxes_*/)?")
     out_dir = prepare_output_dir(out_dir, overwrite=overwrite)
     if roi == "boxes":
-        names, skipped = evaluation_pairs(data_dir, classes=classes)
+        all_names, skipped = evaluation_pairs(data_dir, classes=classes)
     else:
-        names, skipped = list_pairs(data_dir), []
+        all_names, skipped = list_pairs(data_dir), []
+    if names is not None:
+        wanted = list(names)
+        missing = sorted(set(wanted) - set(all_names) - set(skipped))
+        if missing:
+            raise ValueError(f"pairs {missing} are not in {data_dir}")
+        skipped = [n for n in skipped if n in wanted]
+        all_names = [n for n in all_names if n in wanted]
+    names = all_names
     hdm_desc = get_descriptor(HDM_DESCRIPTOR)
     sift_desc = get_descriptor("dense_sift_folded")
-    gconf = GuidedConfig(stage1=replace(GuidedConfig().stage1, window_px=window_px))
+    # the registration pipeline's matching configuration (one code path, one set of defaults)
+    reg_conf = RegisterConfig()
+    gconf = replace(reg_conf.guided, stage1=replace(reg_conf.guided.stage1, window_px=window_px),
+                    enabled=True)
     plain_conf = gconf.stage1
+    fine_conf = reg_conf.fine if reg_conf.fine.radius > 0 else FineConfig()
     sift_conf = HDMConfig(delta=0.0, use_hol=False, theta=None, mutual=True, window_px=window_px)
 
     rows: dict[str, list[dict]] = {m: [] for m in methods}
@@ -479,10 +420,9 @@ def eval_matching(
             p0, p1 = runners[meth]()
             secs = time.perf_counter() - t0
             ok = is_correct(p0, p1, pair.gt, CORRECT_PX) if len(p0) else np.zeros(0, bool)
-            e_tps, e_hom, fb = _epe_after(p0, p1, inv_gt, mask1, none_epe)
+            scores = _epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, fine_conf)
             rows[meth].append({"name": name, "matches": int(len(p0)), "correct": int(ok.sum()),
-                               "epe_tps": e_tps, "epe_hom": e_hom, "epe_fallback": fb,
-                               "seconds": secs})
+                               **scores, "seconds": secs})
         logger.info("eval-matching %s: %s", name, {m: (rows[m][-1]["matches"],
                                                         rows[m][-1]["correct"])
                                                     for m in methods})

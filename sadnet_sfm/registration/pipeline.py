@@ -1,10 +1,15 @@
 """Semantic-region IR -> visible registration and fusion (paper Sec. III-B/C, Fig. 2).
 
-Stages: sROI of each image -> resize to a working size (+ CLAHE) -> sROI grid features, HOL-Deep
-matching (``sadnet_sfm.matching.hdm``) -> optional fine search of the infrared match
-position -> RANSAC gate -> TPS (eq. 21, or a homography for the ablation) fitted in
-ORIGINAL pixel coordinates from visible to infrared -> backward warp of the infrared image
-into the visible frame -> fusion -> metrics.
+Stages: sROI of each image -> resize to a working size (+ CLAHE) -> sROI grid features
+(``folded_orient_ms``) -> guided two-stage HOL-Deep matching
+(:func:`sadnet_sfm.matching.guided.guided_hdm_match`, the same code and defaults as the
+Table II protocol of ``eval_matching.py``) -> RANSAC gate on the grid matches -> fine level:
+the infrared end of each inlier refined at 1 px steps with a sub-pixel fit
+(:func:`sadnet_sfm.matching.guided.refine_matches`) -> TPS (eq. 21, regularisation by
+generalised cross-validation; or a homography for the ablation) fitted in ORIGINAL pixel
+coordinates from visible to infrared -> backward warp of the infrared image into the
+visible frame -> fusion -> metrics. ``num_matches`` / ``num_inliers`` count the grid
+matches (what Table II counts); the fine level only moves the transform's control points.
 
 Input handling (different sizes, fields of view, grey or colour):
 - both images are read as RGB (grey files are replicated), matched on grey;
@@ -24,7 +29,6 @@ inliers green, outliers red as in the paper's Fig. 9), ``report.json`` and ``con
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import time
@@ -38,7 +42,7 @@ import numpy as np
 from sadnet_sfm.config import to_dict, write_config
 from sadnet_sfm.fusion.classical import fuse
 from sadnet_sfm.fusion.metrics import fusion_metrics
-from sadnet_sfm.matching.hdm import HDMConfig
+from sadnet_sfm.matching.guided import FineConfig, GuidedConfig, guided_hdm_match, refine_matches
 from sadnet_sfm.registration.ransac import ransac_inliers
 from sadnet_sfm.registration.warp import (
     fit_homography,
@@ -74,7 +78,8 @@ class RegisterConfig:
     Attributes:
         transform: ``"tps"`` (paper) or ``"homography"`` (ablation (ii)).
         tps_reg: TPS regularisation lambda (K + lambda I, eq. 21) in normalised units
-            (scale-invariant, see ``registration.tps``); 0 interpolates every inlier.
+            (scale-invariant, see ``registration.tps``); 0 interpolates every inlier;
+            ``"gcv"`` (default) chooses it per pair by generalised cross-validation.
         tps_step: TPS dense evaluation step (px), bilinear in between.
         tps_max_points: at most this many inliers are TPS control points (a fixed-seed
             random subset; the TPS solve is O(N^3) and its evaluation O(N) per pixel).
@@ -87,20 +92,19 @@ class RegisterConfig:
         working_height: working image height in px (``resize`` policy).
         resize: ``"height"``, ``"roi"`` or ``"none"`` (module docstring).
         descriptor: dense descriptor name (``sadnet_sfm.features.get_descriptor``).
-        patch_size: descriptor window side (working px).
+        patch_size: descriptor window side (working px) for descriptors that take one
+            (``dense_sift_folded``); None = the descriptor's default.
         stride: sROI grid stride (the paper's 1/8).
         grid_refine: keypoint placement in a cell (``"center"`` or ``"dog"``); ``"center"``
             is modality-agnostic.
-        fine_radius: fine search of each infrared match point over +-radius working px
-            (1 px steps, sub-pixel by a quadratic fit) maximising the descriptor cosine
-            with the visible point; 0 = off (positions stay on the coarse grid).
-        guided_window_px: optional second, guided matching pass: HDM again with a search
-            window of this radius (working px) around the position predicted by a
-            homography of the first pass's inliers. None = one pass.
+        guided: the two-stage HDM matcher (``matching.guided.GuidedConfig``: stage-1 HDM
+            options of eqs. 13-16, consistency check, guided stage; ``enabled=False`` =
+            the paper's one-shot HDM).
+        fine: the sub-cell fine level of the inlier matches (``matching.guided.FineConfig``;
+            ``radius=0`` = off, control points stay on the 8 px grid).
         clahe: equalise both working images (CLAHE, 8 x 8 tiles, clip 2) before
             description (default on: it lifts dark night-time visible images; on
             msrs_flow it turned 3 catastrophic night pairs (EPE 75-177 px) into 11-34 px).
-        hdm: HOL-Deep matching options (eqs. 13-16).
         fusion: fusion method (``sadnet_sfm.fusion.classical.list_fusers()``).
         metrics_region: ``"bbox"`` or ``"pixels"`` (``fusion.metrics``).
         min_inliers: fewer inlier matches -> ValueError (registration failed).
@@ -110,7 +114,7 @@ class RegisterConfig:
     """
 
     transform: str = "tps"
-    tps_reg: float = 0.05
+    tps_reg: float | str = "gcv"
     tps_step: int = 4
     tps_max_points: int = 1000
     tps_fallback: bool = True
@@ -119,14 +123,13 @@ class RegisterConfig:
     homography_threshold: float = 3.0
     working_height: int = 480
     resize: str = "height"
-    descriptor: str = "dense_sift_folded"
-    patch_size: float = 32.0
+    descriptor: str = "folded_orient_ms"
+    patch_size: float | None = None
     stride: int = 8
     grid_refine: str = "center"
-    fine_radius: int = 4
-    guided_window_px: float | None = None
+    guided: GuidedConfig = GuidedConfig()
+    fine: FineConfig = FineConfig()
     clahe: bool = True
-    hdm: HDMConfig = HDMConfig()
     fusion: str = "laplacian"
     metrics_region: str = "bbox"
     min_inliers: int = 4
@@ -140,22 +143,25 @@ class RegisterConfig:
             raise ValueError(f"resize must be one of {RESIZE_POLICIES}, got {self.resize!r}")
         if self.working_height < 16:
             raise ValueError(f"working_height must be >= 16 px, got {self.working_height}")
-        if self.tps_reg < 0:
-            raise ValueError(f"tps_reg must be >= 0, got {self.tps_reg}")
+        if isinstance(self.tps_reg, str):
+            if self.tps_reg != "gcv":
+                raise ValueError(f"tps_reg must be a number >= 0 or 'gcv', got {self.tps_reg!r}")
+        elif not self.tps_reg >= 0:
+            raise ValueError(f"tps_reg must be >= 0 or 'gcv', got {self.tps_reg}")
         if self.tps_max_points < 3:
             raise ValueError(f"tps_max_points must be >= 3, got {self.tps_max_points}")
-        if self.fine_radius < 0:
-            raise ValueError(f"fine_radius must be >= 0, got {self.fine_radius}")
         from sadnet_sfm.sroi.sources import TIGHTEN_MODES
 
         for name in ("ir_box_tighten", "vis_box_tighten"):
             if getattr(self, name) not in TIGHTEN_MODES:
                 raise ValueError(f"{name} must be one of {TIGHTEN_MODES}, got "
                                  f"{getattr(self, name)!r}")
-        if isinstance(self.hdm, dict):  # from JSON / from_dict
-            from sadnet_sfm.config import from_dict
+        from sadnet_sfm.config import from_dict
 
-            object.__setattr__(self, "hdm", from_dict(HDMConfig, self.hdm))
+        if isinstance(self.guided, dict):  # from JSON / from_dict
+            object.__setattr__(self, "guided", from_dict(GuidedConfig, self.guided))
+        if isinstance(self.fine, dict):
+            object.__setattr__(self, "fine", from_dict(FineConfig, self.fine))
 
 
 @dataclass
@@ -170,8 +176,13 @@ class RegistrationResult:
         transform: the transform actually used (``"tps"``, ``"homography"``, or
             ``"homography (tps fallback)"``).
         scales: working/original scales ``{"ir": (sx, sy), "vis": (sx, sy)}``.
-        work_pts_ir, work_pts_vis: the matches in working px (for drawing).
+        work_pts_ir, work_pts_vis: the matches in working px (for drawing; inliers after
+            the fine level).
         timings_s: seconds per stage.
+        grid_pts_ir: float32 (K, 2) the infrared ends before the fine level (original px,
+            on the sROI grid): with ``pts_vis`` the matches Table II counts.
+        match_stats: counts of the guided matcher (``stage1``, ``consistent``, ``guided``).
+        tps_reg: the TPS regularisation used (GCV's choice), None without a TPS.
     """
 
     backward_map: np.ndarray
@@ -187,6 +198,9 @@ class RegistrationResult:
     work_ir: np.ndarray
     work_vis: np.ndarray
     timings_s: dict[str, float]
+    grid_pts_ir: np.ndarray | None = None
+    match_stats: dict[str, int] = field(default_factory=dict)
+    tps_reg: float | None = None
 
 
 def _grey01(img: np.ndarray) -> np.ndarray:
@@ -242,62 +256,6 @@ def _to_original(pts: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
     return ((np.asarray(pts, np.float64) + 0.5) / s - 0.5).astype(np.float32)
 
 
-def _fine_search(descriptor, ir: np.ndarray, pts_ir: np.ndarray, d_vis: np.ndarray,
-                 radius: int) -> np.ndarray:
-    """Move each infrared point within +-radius px to the best descriptor cosine with its
-    visible descriptor; sub-pixel by a separable quadratic fit around the best offset."""
-    k = pts_ir.shape[0]
-    if k == 0 or radius <= 0:
-        return pts_ir
-    offs = np.arange(-radius, radius + 1, dtype=np.float32)
-    oy, ox = np.meshgrid(offs, offs, indexing="ij")
-    n = offs.size
-    cand = pts_ir[:, None, :] + np.stack([ox.ravel(), oy.ravel()], 1)[None]  # (K, n*n, 2)
-    h, w = ir.shape
-    cand[..., 0] = np.clip(cand[..., 0], 0, w - 1)
-    cand[..., 1] = np.clip(cand[..., 1], 0, h - 1)
-    d = descriptor(ir, cand.reshape(-1, 2).astype(np.float32)).reshape(k, n * n, -1)
-    score = np.einsum("knd,kd->kn", d, d_vis).reshape(k, n, n)
-    best = score.reshape(k, -1).argmax(1)
-    by, bx = np.divmod(best, n)
-    rows = np.arange(k)
-    sub = np.zeros((k, 2), np.float32)
-    for axis, b in ((0, bx), (1, by)):
-        def at(delta: int, b=b, axis=axis) -> np.ndarray:
-            j = np.clip(b + delta, 0, n - 1)
-            return score[rows, by, j] if axis == 0 else score[rows, j, bx]
-
-        sm, s0, sp = at(-1), at(0), at(1)
-        den = sm - 2 * s0 + sp
-        inner = (b > 0) & (b < n - 1) & (den < 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dlt = np.where(inner, 0.5 * (sm - sp) / den, 0.0)
-        sub[:, axis] = offs[b] + np.clip(dlt, -0.5, 0.5)
-    return (pts_ir + sub).astype(np.float32)
-
-
-def _guided_rematch(f_ir, f_vis, matches: np.ndarray, conf: RegisterConfig, hdm_match):
-    """Second, guided HDM pass: a homography (visible -> infrared, working px) from the
-    first pass's RANSAC inliers predicts where each visible point lies in the infrared
-    image; HDM is re-run with its search window (``guided_window_px``) around that
-    prediction. Keeps the first pass when the homography cannot be estimated."""
-    p_ir = f_ir.keypoints[matches[:, 0]].astype(np.float64)
-    p_vis = f_vis.keypoints[matches[:, 1]].astype(np.float64)
-    inl = ransac_inliers(p_vis, p_ir, "homography", conf.ransac_threshold)
-    if inl.sum() < 4:
-        return matches
-    hom, _ = cv2.findHomography(p_vis[inl], p_ir[inl], 0)
-    if hom is None:
-        return matches
-    pred = cv2.perspectiveTransform(f_vis.keypoints.reshape(-1, 1, 2).astype(np.float64), hom)
-    if not np.isfinite(pred).all():
-        return matches
-    moved = dataclasses.replace(f_vis, keypoints=pred.reshape(-1, 2).astype(np.float32))
-    guided, _ = hdm_match(f_ir, moved,
-                          dataclasses.replace(conf.hdm, window_px=conf.guided_window_px))
-    return guided if len(guided) >= 4 else matches
-
-
 def register_images(
     ir: np.ndarray,
     vis: np.ndarray,
@@ -321,8 +279,9 @@ def register_images(
             registration failed; the message says what to try).
     """
     import sadnet_sfm.features.crossmodal  # noqa: F401  (registers "dense_sift_folded")
+    import sadnet_sfm.features.orient_ms  # noqa: F401  (registers "folded_orient_ms")
     from sadnet_sfm.features.base import get_descriptor
-    from sadnet_sfm.matching.hdm import extract_features, hdm_match
+    from sadnet_sfm.matching.hdm import extract_features
 
     t: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -347,49 +306,51 @@ def register_images(
     t["prepare"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    desc = get_descriptor(conf.descriptor, patch_size=conf.patch_size)
+    opts = {} if conf.patch_size is None else {"patch_size": conf.patch_size}
+    desc = get_descriptor(conf.descriptor, **opts)
     f_ir = extract_features(g_ir, m_ir, desc, stride=conf.stride, refine=conf.grid_refine)
     f_vis = extract_features(g_vis, m_vis, desc, stride=conf.stride, refine=conf.grid_refine)
     t["features"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    match_stats: dict[str, int] = {}
     if len(f_ir) == 0 or len(f_vis) == 0:
         matches = np.zeros((0, 2), np.int64)
     else:
-        matches, _ = hdm_match(f_ir, f_vis, conf.hdm)
-    if conf.guided_window_px is not None and len(matches) >= 4:
-        matches = _guided_rematch(f_ir, f_vis, matches, conf, hdm_match)
+        matches, match_stats = guided_hdm_match(f_ir, f_vis, conf.guided)
     w_ir = f_ir.keypoints[matches[:, 0]].astype(np.float32)
     w_vis = f_vis.keypoints[matches[:, 1]].astype(np.float32)
+    grid_ir = w_ir.copy()
     t["matching"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    if conf.fine_radius > 0 and len(matches):
-        w_ir = _fine_search(desc, g_ir, w_ir, f_vis.descriptors[matches[:, 1]],
-                            conf.fine_radius)
-    t["fine"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     inl = ransac_inliers(w_vis, w_ir, conf.ransac_model, conf.ransac_threshold)
     t["ransac"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if conf.fine.radius > 0 and inl.any():
+        w_ir[inl] = refine_matches(g_ir, g_vis, w_ir[inl], w_vis[inl], conf.fine, desc)
+    t["fine"] = time.perf_counter() - t0
     n_in = int(inl.sum())
     if n_in < conf.min_inliers:
         raise ValueError(
             f"registration failed: {len(matches)} matches, {n_in} inliers < min_inliers="
             f"{conf.min_inliers}; check that both sROIs show the same object, try a larger "
-            "sROI, resize='roi' for different fields of view, or a lower hdm.theta")
+            "sROI, or resize='roi' for different fields of view")
     p_ir = _to_original(w_ir, scales["ir"])
     p_vis = _to_original(w_vis, scales["vis"])
 
     t0 = time.perf_counter()
     transform = conf.transform
     bmap = None
+    tps_used = None
     if transform == "tps":
         try:
             sel = np.flatnonzero(inl)
             if sel.size > conf.tps_max_points:
                 rng = np.random.default_rng(0)
                 sel = np.sort(rng.choice(sel, conf.tps_max_points, replace=False))
-            bmap, _ = tps_backward_map(p_vis[sel], p_ir[sel], vis.shape, reg=conf.tps_reg,
-                                       step=conf.tps_step)
+            bmap, tps = tps_backward_map(p_vis[sel], p_ir[sel], vis.shape, reg=conf.tps_reg,
+                                         step=conf.tps_step)
+            tps_used = tps.reg
         except ValueError as exc:
             if not conf.tps_fallback:
                 raise
@@ -404,7 +365,8 @@ def register_images(
     return RegistrationResult(
         backward_map=bmap, warped_ir=warped, valid=valid, pts_ir=p_ir, pts_vis=p_vis,
         inliers=inl, transform=transform, scales=scales, work_pts_ir=w_ir, work_pts_vis=w_vis,
-        work_ir=g_ir, work_vis=g_vis, timings_s=t)
+        work_ir=g_ir, work_vis=g_vis, timings_s=t, grid_pts_ir=_to_original(grid_ir, scales["ir"]),
+        match_stats=match_stats, tps_reg=tps_used)
 
 
 def draw_matches(ir: np.ndarray, vis: np.ndarray, pts_ir: np.ndarray, pts_vis: np.ndarray,
@@ -613,6 +575,8 @@ def register(
         "num_inliers": int(res.inliers.sum()),
         "inlier_ratio": round(float(res.inliers.mean()), 4),
         "transform": res.transform,
+        "tps_reg": res.tps_reg,
+        "match_stats": res.match_stats,
         "metrics": metrics,
         "metrics_region": f"{conf.metrics_region} of the visible sROI (inside the warp domain)",
         "timings_s": {k: round(float(v), 4) for k, v in timings.items()},

@@ -11,6 +11,12 @@ trade-off between bending and fit). Coordinates are normalised before the solve 
 on the control points' mean, divided by their RMS radius) for conditioning, so ``reg`` is
 scale-invariant: the same value behaves the same at any image resolution. (Scaling the
 coordinates only adds an affine term to the kernel, which the side conditions remove.)
+
+``reg="gcv"`` chooses reg by generalised cross-validation (Craven & Wahba 1979; Wahba,
+"Spline models for observational data", 1990): with the influence matrix A(reg) mapping
+the targets to the fitted values, GCV(reg) = n |(I - A) dst|^2 / tr(I - A)^2 is minimised
+over a log grid (:data:`GCV_GRID`). It needs no ground truth: it estimates the noise level of
+the control points from their own residuals (quantised or noisy matches -> more smoothing).
 """
 
 from __future__ import annotations
@@ -19,10 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TPS", "fit_tps", "tps_kernel"]
+__all__ = ["TPS", "fit_tps", "gcv_reg", "tps_kernel", "GCV_GRID"]
 
 #: at most this many kernel entries (M x N) are held in memory at once
 _CHUNK_ENTRIES = 1 << 22
+#: candidate regularisations of ``reg="gcv"`` (normalised units)
+GCV_GRID = tuple(float(v) for v in np.logspace(-4, 2, 31))
 
 
 def tps_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -94,14 +102,46 @@ class TPS:
         )
 
 
-def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float = 0.0) -> TPS:
+def gcv_reg(kernel: np.ndarray, p: np.ndarray, dst: np.ndarray,
+            grid: tuple[float, ...] = GCV_GRID) -> tuple[float, np.ndarray]:
+    """Generalised cross-validation choice of the TPS regularisation (eq. 21).
+
+    With Q2 (n, n-3) an orthonormal basis of the null space of P^T and
+    B = Q2^T K Q2 = V diag(e) V^T, the residual of the smoothed fit is
+    (I - A) dst = Q2 V diag(reg / (e + reg)) V^T Q2^T dst, so GCV is evaluated in O(n) per
+    candidate after one eigen-decomposition.
+
+    Args:
+        kernel: float (n, n) TPS kernel of the (normalised) control points, no reg.
+        p: float (n, 3) [1, x, y]; dst: float (n, 2) normalised targets.
+        grid: candidate values.
+
+    Returns:
+        (best reg, GCV score per candidate float64 (len(grid),)).
+    """
+    n = kernel.shape[0]
+    q, _ = np.linalg.qr(p, mode="complete")
+    q2 = q[:, 3:]
+    e, v = np.linalg.eigh(q2.T @ kernel @ q2)
+    e = np.maximum(e, 0.0)
+    c2 = np.sum((v.T @ (q2.T @ dst)) ** 2, axis=1)  # (n - 3,), both coordinates
+    scores = np.empty(len(grid))
+    for i, lam in enumerate(grid):
+        f = lam / (e + lam)
+        scores[i] = n * float(np.sum(f**2 * c2)) / max(float(np.sum(f)) ** 2, 1e-300)
+    return float(grid[int(np.argmin(scores))]), scores
+
+
+def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float | str = 0.0) -> TPS:
     """Fit the TPS mapping ``src`` to ``dst`` (eq. 21).
 
     Args:
         src: float (N, 2) control points (x, y), pixels.
         dst: float (N, 2) their targets, pixels.
         reg: regularisation lambda >= 0 added to the kernel diagonal (K + reg I), in
-            normalised units (see module docstring); 0 = exact interpolation.
+            normalised units (see module docstring); 0 = exact interpolation; ``"gcv"`` =
+            chosen by generalised cross-validation (:func:`gcv_reg`; needs >= 5 points,
+            else 0). The value used is ``TPS.reg``.
 
     Returns:
         The fitted :class:`TPS`.
@@ -118,8 +158,11 @@ def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float = 0.0) -> TPS:
                          f"and {dst.shape}")
     if not (np.isfinite(src).all() and np.isfinite(dst).all()):
         raise ValueError("fit_tps: src/dst contain NaN or inf")
-    if reg < 0 or not np.isfinite(reg):
-        raise ValueError(f"fit_tps: reg must be a finite number >= 0, got {reg}")
+    use_gcv = isinstance(reg, str)
+    if use_gcv and reg != "gcv":
+        raise ValueError(f"fit_tps: reg must be a number >= 0 or 'gcv', got {reg!r}")
+    if not use_gcv and (reg < 0 or not np.isfinite(reg)):
+        raise ValueError(f"fit_tps: reg must be a finite number >= 0 or 'gcv', got {reg}")
     # merge duplicated source points (their targets averaged): they make K singular
     uniq, inverse = np.unique(src, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
@@ -142,8 +185,11 @@ def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float = 0.0) -> TPS:
     scale = float(np.sqrt(np.mean(np.sum(centred**2, axis=1))))
     c = centred / scale
     d = (dst - mean) / scale
-    k = tps_kernel(c, c) + reg * np.eye(n)
+    k = tps_kernel(c, c)
     p = np.concatenate([np.ones((n, 1)), c], axis=1)
+    if use_gcv:
+        reg = gcv_reg(k, p, d)[0] if n >= 5 else 0.0
+    k = k + reg * np.eye(n)
     a = np.zeros((n + 3, n + 3))
     a[:n, :n] = k
     a[:n, n:] = p

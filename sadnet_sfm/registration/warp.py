@@ -28,7 +28,7 @@ def tps_backward_map(
     vis_pts: np.ndarray,
     ir_pts: np.ndarray,
     vis_shape: tuple[int, ...],
-    reg: float = 0.0,
+    reg: float | str = 0.0,
     step: int = 4,
 ) -> tuple[np.ndarray, TPS]:
     """Backward map visible -> infrared from a TPS fitted on matched points (eq. 21).
@@ -37,7 +37,7 @@ def tps_backward_map(
         vis_pts: float (N, 2) matched points in the visible image, pixels.
         ir_pts: float (N, 2) the same points in the infrared image, pixels.
         vis_shape: (H, W, ...) of the visible image (= the output size).
-        reg: TPS regularisation (see :func:`fit_tps`).
+        reg: TPS regularisation (see :func:`fit_tps`; a number or ``"gcv"``).
         step: evaluate the TPS every ``step`` pixels, bilinear in between.
 
     Returns:
