@@ -48,6 +48,10 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-neighbors", type=int, default=None, help="pairs per image (retrieval)")
     p.add_argument("--camera", choices=["auto", "single", "per-image"], default=None,
                    help="share one camera across images (auto: when all sizes agree)")
+    p.add_argument("--camera-model", default=None,
+                   help="known camera model for every image (COLMAP name, e.g. PINHOLE, OPENCV)")
+    p.add_argument("--camera-params", default=None,
+                   help="its parameters in COLMAP's order, comma separated (e.g. fx,fy,cx,cy)")
     p.add_argument("--remove-outliers", action="store_true", help="statistical outlier removal "
                    "on the exported point cloud")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty OUT")
@@ -60,6 +64,10 @@ def _add_baseline(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--masks", type=Path, default=None, help="restrict SIFT to the masks")
     p.add_argument("--max-image-size", type=int, default=None)
     p.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
+    p.add_argument("--camera-model", default=None,
+                   help="known camera model for every image (COLMAP name, e.g. PINHOLE, OPENCV)")
+    p.add_argument("--camera-params", default=None,
+                   help="its parameters in COLMAP's order, comma separated (e.g. fx,fy,cx,cy)")
     p.add_argument("--overwrite", action="store_true")
 
 
@@ -125,6 +133,20 @@ def _options(args: argparse.Namespace, names: dict[str, str]) -> dict:
             if getattr(args, attr, None) is not None}
 
 
+def _camera(args: argparse.Namespace) -> tuple[str | None, list[float] | None]:
+    """--camera-model / --camera-params -> (model, params)."""
+    if args.camera_params is None:
+        if args.camera_model is not None:
+            raise ValueError("--camera-model needs --camera-params (COLMAP's parameter order)")
+        return None, None
+    try:
+        params = [float(v) for v in args.camera_params.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--camera-params {args.camera_params!r} must be comma-separated "
+                         "numbers, e.g. 1111.1,1111.1,400,400") from None
+    return args.camera_model, params
+
+
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     from .sfm.pipeline import reconstruct, reconstruct_config_from_dict
 
@@ -136,6 +158,9 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         values["shared_camera"] = {"auto": None, "single": True, "per-image": False}[args.camera]
     if args.remove_outliers:
         values["remove_outliers"] = True
+    model, params = _camera(args)
+    if params is not None:
+        values["intrinsics"] = {"model": model or "PINHOLE", "params": params}
     conf = reconstruct_config_from_dict(values)
     report = reconstruct(args.images, args.masks, args.out, conf, overwrite=args.overwrite)
     _print_summary(report)
@@ -145,9 +170,10 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 def cmd_baseline(args: argparse.Namespace) -> int:
     from .sfm.baseline import run_colmap_sift
 
+    model, params = _camera(args)
     report = run_colmap_sift(args.images, args.out, masks_dir=args.masks,
                              max_image_size=args.max_image_size, mapper=args.mapper,
-                             overwrite=args.overwrite)
+                             overwrite=args.overwrite, camera_model=model, camera_params=params)
     _print_summary(report)
     return 0 if report.num_registered > 0 else 1
 

@@ -31,6 +31,19 @@ class ImageFeatures:
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
 
+    def subset(self, keep: np.ndarray) -> ImageFeatures:
+        """The features of the points selected by ``keep`` (bool (N,) or indices); the
+        sROI (``cell_mask``) is unchanged, so HOL histograms stay valid."""
+        return ImageFeatures(
+            keypoints=self.keypoints[keep],
+            cells=self.cells[keep],
+            cell_mask=self.cell_mask,
+            stride=self.stride,
+            descriptors=None if self.descriptors is None else self.descriptors[keep],
+            hol=None if self.hol is None else self.hol[keep],
+            scale=self.scale,
+        )
+
     def keypoints_original(self) -> np.ndarray:
         """Keypoints in original-image pixels (pixel centres at integers)."""
         return (self.keypoints + 0.5) / self.scale - 0.5

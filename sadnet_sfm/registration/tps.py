@@ -17,6 +17,12 @@ coordinates only adds an affine term to the kernel, which the side conditions re
 the targets to the fitted values, GCV(reg) = n |(I - A) dst|^2 / tr(I - A)^2 is minimised
 over a log grid (:data:`GCV_GRID`). It needs no ground truth: it estimates the noise level of
 the control points from their own residuals (quantised or noisy matches -> more smoothing).
+GCV assumes independent errors; when neighbouring control points share their error (grid-
+quantised matches, whose displacements are piecewise constant) it tends to interpolate.
+``reg="ubre"`` instead uses a KNOWN per-axis noise standard deviation ``noise_std`` (pixels;
+e.g. stride / sqrt(12) for positions quantised to a grid of that stride) and minimises the
+unbiased risk estimate (Mallows' C_p; Wahba 1990, Sec. 4.7)
+UBRE(reg) = |(I - A) dst|^2 / n + 2 sigma^2 tr(A) / n (summed over both axes).
 """
 
 from __future__ import annotations
@@ -25,12 +31,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TPS", "fit_tps", "gcv_reg", "tps_kernel", "GCV_GRID"]
+__all__ = ["TPS", "fit_tps", "gcv_reg", "tps_kernel", "GCV_GRID", "REG_RULES"]
 
 #: at most this many kernel entries (M x N) are held in memory at once
 _CHUNK_ENTRIES = 1 << 22
 #: candidate regularisations of ``reg="gcv"`` (normalised units)
-GCV_GRID = tuple(float(v) for v in np.logspace(-4, 2, 31))
+GCV_GRID = tuple(float(v) for v in np.logspace(-4, 3, 36))
+#: data-driven regularisation rules of :func:`fit_tps`
+REG_RULES = ("gcv", "ubre")
 
 
 def tps_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -103,8 +111,10 @@ class TPS:
 
 
 def gcv_reg(kernel: np.ndarray, p: np.ndarray, dst: np.ndarray,
-            grid: tuple[float, ...] = GCV_GRID) -> tuple[float, np.ndarray]:
-    """Generalised cross-validation choice of the TPS regularisation (eq. 21).
+            grid: tuple[float, ...] = GCV_GRID, noise_var: float | None = None
+            ) -> tuple[float, np.ndarray]:
+    """Generalised cross-validation (or, with ``noise_var``, UBRE) choice of the TPS
+    regularisation (eq. 21).
 
     With Q2 (n, n-3) an orthonormal basis of the null space of P^T and
     B = Q2^T K Q2 = V diag(e) V^T, the residual of the smoothed fit is
@@ -115,9 +125,11 @@ def gcv_reg(kernel: np.ndarray, p: np.ndarray, dst: np.ndarray,
         kernel: float (n, n) TPS kernel of the (normalised) control points, no reg.
         p: float (n, 3) [1, x, y]; dst: float (n, 2) normalised targets.
         grid: candidate values.
+        noise_var: known per-axis noise variance in normalised units: minimise UBRE
+            |(I - A) dst|^2 / n + 2 noise_var tr(A) / n per axis instead of GCV.
 
     Returns:
-        (best reg, GCV score per candidate float64 (len(grid),)).
+        (best reg, score per candidate float64 (len(grid),)).
     """
     n = kernel.shape[0]
     q, _ = np.linalg.qr(p, mode="complete")
@@ -127,12 +139,17 @@ def gcv_reg(kernel: np.ndarray, p: np.ndarray, dst: np.ndarray,
     c2 = np.sum((v.T @ (q2.T @ dst)) ** 2, axis=1)  # (n - 3,), both coordinates
     scores = np.empty(len(grid))
     for i, lam in enumerate(grid):
-        f = lam / (e + lam)
-        scores[i] = n * float(np.sum(f**2 * c2)) / max(float(np.sum(f)) ** 2, 1e-300)
+        f = lam / (e + lam)  # eigenvalues of I - A on the non-affine subspace
+        if noise_var is None:
+            scores[i] = n * float(np.sum(f**2 * c2)) / max(float(np.sum(f)) ** 2, 1e-300)
+        else:  # tr(A) = n - sum(f) per axis (the 3 affine directions are fitted exactly)
+            scores[i] = (float(np.sum(f**2 * c2)) + 2.0 * 2.0 * noise_var * (n - float(np.sum(f))))
+            scores[i] /= n
     return float(grid[int(np.argmin(scores))]), scores
 
 
-def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float | str = 0.0) -> TPS:
+def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float | str = 0.0,
+            noise_std: float | None = None) -> TPS:
     """Fit the TPS mapping ``src`` to ``dst`` (eq. 21).
 
     Args:
@@ -141,7 +158,9 @@ def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float | str = 0.0) -> TPS:
         reg: regularisation lambda >= 0 added to the kernel diagonal (K + reg I), in
             normalised units (see module docstring); 0 = exact interpolation; ``"gcv"`` =
             chosen by generalised cross-validation (:func:`gcv_reg`; needs >= 5 points,
-            else 0). The value used is ``TPS.reg``.
+            else 0); ``"ubre"`` = unbiased risk with the known ``noise_std``. The value used
+            is ``TPS.reg``.
+        noise_std: per-axis noise standard deviation of ``dst`` in pixels (``reg="ubre"``).
 
     Returns:
         The fitted :class:`TPS`.
@@ -158,11 +177,14 @@ def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float | str = 0.0) -> TPS:
                          f"and {dst.shape}")
     if not (np.isfinite(src).all() and np.isfinite(dst).all()):
         raise ValueError("fit_tps: src/dst contain NaN or inf")
-    use_gcv = isinstance(reg, str)
-    if use_gcv and reg != "gcv":
-        raise ValueError(f"fit_tps: reg must be a number >= 0 or 'gcv', got {reg!r}")
-    if not use_gcv and (reg < 0 or not np.isfinite(reg)):
-        raise ValueError(f"fit_tps: reg must be a finite number >= 0 or 'gcv', got {reg}")
+    rule = reg if isinstance(reg, str) else None
+    if rule is not None and rule not in REG_RULES:
+        raise ValueError(f"fit_tps: reg must be a number >= 0 or one of {REG_RULES}, got {reg!r}")
+    if rule is None and (reg < 0 or not np.isfinite(reg)):
+        raise ValueError(f"fit_tps: reg must be a finite number >= 0 or one of {REG_RULES}, "
+                         f"got {reg}")
+    if rule == "ubre" and not (noise_std is not None and noise_std > 0):
+        raise ValueError(f"fit_tps: reg='ubre' needs noise_std > 0 (pixels), got {noise_std}")
     # merge duplicated source points (their targets averaged): they make K singular
     uniq, inverse = np.unique(src, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
@@ -187,8 +209,9 @@ def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float | str = 0.0) -> TPS:
     d = (dst - mean) / scale
     k = tps_kernel(c, c)
     p = np.concatenate([np.ones((n, 1)), c], axis=1)
-    if use_gcv:
-        reg = gcv_reg(k, p, d)[0] if n >= 5 else 0.0
+    if rule is not None:
+        nv = None if rule == "gcv" else (float(noise_std) / scale) ** 2
+        reg = gcv_reg(k, p, d, noise_var=nv)[0] if n >= 5 else 0.0
     k = k + reg * np.eye(n)
     a = np.zeros((n + 3, n + 3))
     a[:n, :n] = k

@@ -30,6 +30,7 @@ def tps_backward_map(
     vis_shape: tuple[int, ...],
     reg: float | str = 0.0,
     step: int = 4,
+    noise_std: float | None = None,
 ) -> tuple[np.ndarray, TPS]:
     """Backward map visible -> infrared from a TPS fitted on matched points (eq. 21).
 
@@ -37,7 +38,8 @@ def tps_backward_map(
         vis_pts: float (N, 2) matched points in the visible image, pixels.
         ir_pts: float (N, 2) the same points in the infrared image, pixels.
         vis_shape: (H, W, ...) of the visible image (= the output size).
-        reg: TPS regularisation (see :func:`fit_tps`; a number or ``"gcv"``).
+        reg: TPS regularisation (see :func:`fit_tps`; a number, ``"gcv"`` or ``"ubre"``).
+        noise_std: per-axis noise of ``ir_pts`` in pixels, for ``reg="ubre"``.
         step: evaluate the TPS every ``step`` pixels, bilinear in between.
 
     Returns:
@@ -46,7 +48,7 @@ def tps_backward_map(
     Raises:
         ValueError: from :func:`fit_tps` (too few / collinear points).
     """
-    tps = fit_tps(vis_pts, ir_pts, reg=reg)
+    tps = fit_tps(vis_pts, ir_pts, reg=reg, noise_std=noise_std)
     return tps.grid(int(vis_shape[0]), int(vis_shape[1]), step=step), tps
 
 

@@ -44,6 +44,8 @@ class SiftBaselineConfig:
     max_num_features: int = 8192
     num_threads: int = -1
     mapping: MappingConfig = MappingConfig()
+    camera_model: str | None = None
+    camera_params: list[float] | None = None
 
 
 def _stage_masks(
@@ -69,6 +71,8 @@ def run_colmap_sift(
     overwrite: bool = False,
     mapping: MappingConfig | None = None,
     num_threads: int = -1,
+    camera_model: str | None = None,
+    camera_params: list[float] | None = None,
 ) -> Report:
     """COLMAP SIFT baseline on ``images_dir`` (optionally restricted to masks).
 
@@ -80,6 +84,9 @@ def run_colmap_sift(
         max_image_size: SIFT extraction resizes so max(W, H) <= this (None = full size).
         mapper: "incremental" (COLMAP) or "global" (GLOMAP).
         mapping: mapper options (``MappingConfig()`` when None).
+        camera_model, camera_params: known intrinsics for every image in COLMAP's model
+            and parameter order (``ImageReaderOptions.camera_model/camera_params``), as
+            ``reconstruct``'s ``intrinsics``; None = COLMAP's defaults (EXIF or 1.2 max(W, H)).
 
     Returns:
         the :class:`Report` (also in ``out_dir/report.json``); a run where no model could
@@ -103,11 +110,17 @@ def run_colmap_sift(
         camera_mode=camera_mode.name,
         num_threads=num_threads,
         mapping=mapping,
+        camera_model=camera_model,
+        camera_params=list(camera_params) if camera_params else None,
     )
     write_config(conf, out_dir / "config.json")
     logger.info("COLMAP SIFT baseline: %s", conf)
 
     reader = pycolmap.ImageReaderOptions()
+    if camera_model is not None:
+        reader.camera_model = camera_model
+    if camera_params:
+        reader.camera_params = ",".join(f"{p:.10g}" for p in camera_params)
     masks = None
     if masks_dir is not None:
         t = time.perf_counter()

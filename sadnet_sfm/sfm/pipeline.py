@@ -55,6 +55,7 @@ from sadnet_sfm.sfm.export import export_points
 from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
 from sadnet_sfm.sfm.report import Report, report_from_reconstruction
 from sadnet_sfm.types import ImageFeatures
+from sadnet_sfm.utils import parallel_map
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -96,6 +97,10 @@ class ReconstructConfig:
         shared_camera: None = one shared camera when all images have the same size.
         intrinsics: optional known intrinsics for every image (see ``camera_for_image``).
         mapping: mapper options.
+        num_workers: image pairs matched at once, each with one torch thread (None = one
+            per CPU core). Small per-pair tensors scale badly with intra-op threads: on the
+            2-core machine one fox pair takes 0.34 s with 2 torch threads under load and
+            0.11 s with one.
         remove_outliers, outlier_nb_neighbors, outlier_std_ratio: export filtering.
     """
 
@@ -117,6 +122,7 @@ class ReconstructConfig:
     shared_camera: bool | None = None
     intrinsics: dict[str, Any] | None = None
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    num_workers: int | None = None
     remove_outliers: bool = False
     outlier_nb_neighbors: int = 20
     outlier_std_ratio: float = 2.0
@@ -197,6 +203,14 @@ def match_mutual_ratio(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np
     return np.array(out, dtype=np.int64).reshape(-1, 2)
 
 
+def _inside(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """bool (N,): keypoints (pixel centres at integers) that fall on a True mask pixel."""
+    h, w = mask.shape
+    col = np.clip(np.floor(xy[:, 0] + 0.5).astype(np.int64), 0, w - 1)
+    row = np.clip(np.floor(xy[:, 1] + 0.5).astype(np.int64), 0, h - 1)
+    return mask[row, col]
+
+
 def _load_masks(
     images_dir: Path, masks_dir: Path | None, names: list[str]
 ) -> tuple[dict[str, np.ndarray], dict[str, tuple[int, int]]]:
@@ -270,13 +284,19 @@ def reconstruct(
                 grey, mask, descriptor, conf.stride, conf.refine, conf.min_coverage
             )
             f.scale = scale
+            # The grid lives on the resized mask; keep only points whose original-resolution
+            # pixel is in the original mask, so that every observation is an object pixel.
+            f = f.subset(_inside(masks[n], f.keypoints_original()))
             feats[n] = f
             keypoints[n] = f.keypoints_original().astype(np.float32)
             desc = f.descriptors
         else:
             xy, desc = sift_features(grey, mask, conf.sift_max_features)
-            sift[n] = (xy, desc)
-            keypoints[n] = ((xy + 0.5) / scale - 0.5).astype(np.float32)
+            xy_orig = ((xy + 0.5) / scale - 0.5).astype(np.float32)
+            inside = _inside(masks[n], xy_orig)
+            sift[n] = (xy[inside], desc[inside])
+            keypoints[n] = xy_orig[inside]
+            desc = desc[inside]
         g = desc.mean(axis=0) if desc is not None and len(desc) else np.zeros(dim, np.float32)
         global_descs.append(g)
     timings["features"] = time.perf_counter() - t
@@ -287,14 +307,17 @@ def reconstruct(
     pairs = select_pairs(names, np.stack(global_descs), conf.max_exhaustive, conf.num_neighbors,
                          mode=conf.pairs)
     pairs_txt = write_pairs_txt(pairs, out_dir / "pairs.txt")
-    matches: dict[tuple[str, str], np.ndarray] = {}
-    for a, b in tqdm(pairs, desc="matching", unit="pair"):
+    def match_pair(pair: tuple[str, str]) -> np.ndarray:
+        a, b = pair
         if conf.matcher == "hdm":
-            m, _ = hdm_match(feats[a], feats[b], conf.hdm)
-        else:
-            m = match_mutual_ratio(sift[a][1], sift[b][1], conf.sift_ratio)
+            return hdm_match(feats[a], feats[b], conf.hdm)[0]
+        return match_mutual_ratio(sift[a][1], sift[b][1], conf.sift_ratio)
+
+    matches: dict[tuple[str, str], np.ndarray] = {}
+    results = parallel_map(match_pair, pairs, conf.num_workers, "matching")
+    for pair, m in zip(pairs, results, strict=True):
         if len(m):
-            matches[(a, b)] = m
+            matches[pair] = m
     timings["matching"] = time.perf_counter() - t
     feats.clear()
     sift.clear()

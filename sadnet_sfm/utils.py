@@ -1,0 +1,48 @@
+"""Small shared helpers."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from typing import TypeVar
+
+import torch
+from tqdm import tqdm
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+@contextmanager
+def torch_threads(num: int) -> Iterator[None]:
+    """Temporarily set torch's intra-op thread count."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(max(1, num))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def parallel_map(fn: Callable[[T], R], items: Iterable[T], num_workers: int | None = None,
+                 desc: str | None = None) -> list[R]:
+    """``[fn(x) for x in items]`` on ``num_workers`` threads (torch releases the GIL), each
+    torch op single-threaded; results in input order, with a progress bar."""
+    items = list(items)
+    workers = max(1, num_workers or os.cpu_count() or 1)
+    bar = tqdm(total=len(items), desc=desc, unit="pair", disable=desc is None)
+    out: list[R] = []
+    with torch_threads(1):
+        if workers == 1:
+            for x in items:
+                out.append(fn(x))
+                bar.update()
+        else:
+            with ThreadPoolExecutor(workers) as pool:
+                for r in pool.map(fn, items):
+                    out.append(r)
+                    bar.update()
+    bar.close()
+    return out
