@@ -52,6 +52,8 @@ def main() -> None:
     parser.add_argument("--skip-baseline", action="store_true")
     parser.add_argument("--masked-baseline", action="store_true",
                         help="also run COLMAP SIFT restricted to the masks")
+    parser.add_argument("--camera-model", default=None, help="known intrinsics, given to all runs")
+    parser.add_argument("--camera-params", default=None, help="COLMAP order, comma separated")
     parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
                         help="extra options for `sadnet-sfm reconstruct`")
     args = parser.parse_args()
@@ -70,14 +72,18 @@ def main() -> None:
         raise SystemExit("give --dataset, or --images and --masks")
 
     exe = [sys.executable, "-m", "sadnet_sfm.cli"]
+    cam = []
+    if args.camera_params:
+        cam = ["--camera-model", args.camera_model or "PINHOLE", "--camera-params",
+               args.camera_params]
     runs = {"ours": exe + ["reconstruct", str(images), "--masks", str(masks), "--out",
-                           str(args.out / "ours"), "--overwrite", *args.extra]}
+                           str(args.out / "ours"), "--overwrite", *cam, *args.extra]}
     if not args.skip_baseline:
         runs["colmap_full"] = exe + ["baseline", str(images), "--out",
-                                     str(args.out / "colmap_full"), "--overwrite"]
+                                     str(args.out / "colmap_full"), "--overwrite", *cam]
     if args.masked_baseline:
         runs["colmap_masked"] = exe + ["baseline", str(images), "--masks", str(masks), "--out",
-                                       str(args.out / "colmap_masked"), "--overwrite"]
+                                       str(args.out / "colmap_masked"), "--overwrite", *cam]
     results = {}
     for name, cmd in runs.items():
         print(f"running {name}: {' '.join(cmd)}", flush=True)

@@ -128,7 +128,9 @@ def test_rejects_bad_arguments(tmp_path: Path) -> None:
 def test_real_msrs_flow(tmp_path: Path) -> None:
     """The 13 msrs_flow pairs with people on both sides. Measured (no window): hdm 138.2
     matches / 96.2 correct / 0.696, hdm_plain 90.8 / 64.6 / 0.712, identity 179.6 / 25.2 /
-    0.140, dense_sift 62.8 / 18.9 / 0.301. Floors below those figures."""
+    0.140, dense_sift 62.8 / 18.9 / 0.301. hdm EPE (median over pairs, px): TPS 5.27 /
+    homography 4.95 on the grid ends, 5.14 / 4.12 after the fine level (no registration:
+    14.8). Floors below those figures."""
     res = eval_matching(DATA, tmp_path / "out", methods=["hdm", "identity", "dense_sift"])
     m = res["methods"]
     assert res["num_pairs"] == 13 and res["num_skipped"] == 7
@@ -136,3 +138,51 @@ def test_real_msrs_flow(tmp_path: Path) -> None:
     assert m["hdm"]["mean_correct"] > 2 * m["dense_sift"]["mean_correct"]
     assert m["hdm"]["accuracy"] > m["dense_sift"]["accuracy"]
     assert m["hdm"]["mean_correct"] >= 72.4 and m["hdm"]["accuracy"] >= 0.66
+    none = res["epe_none_median_px"]
+    for key in ("epe_median_px", "epe_homography_median_px", "epe_fine_median_px",
+                "epe_fine_homography_median_px"):
+        assert m["hdm"][key] < 0.45 * none, (key, m["hdm"][key], none)
+    assert m["hdm"]["epe_fine_homography_median_px"] < m["hdm"]["epe_homography_median_px"]
+
+
+def test_guided_matcher_and_fine_level_on_synthetic_pair() -> None:
+    """The shared guided matcher (matching/guided.py) finds the shift of a contrast-inverted
+    pair, and the fine level moves quantised grid ends closer to the true sub-cell points."""
+    from sadnet_sfm.features import (
+        get_descriptor,
+        orient_ms,  # noqa: F401  (registers the backend)
+    )
+    from sadnet_sfm.matching.guided import (
+        FineConfig,
+        GuidedConfig,
+        guided_hdm_match,
+        local_consistency,
+        refine_matches,
+    )
+    from sadnet_sfm.matching.hdm import extract_features
+
+    rng = np.random.default_rng(3)
+    vi = _texture(rng)
+    shift = np.array([5.0, 3.0])  # ir pixel p shows vi pixel p + shift (sub-cell)
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    ir = cv2.remap((1.0 - vi**0.6).astype(np.float32), (xs + shift[0]).astype(np.float32),
+                   (ys + shift[1]).astype(np.float32), cv2.INTER_LINEAR,
+                   borderMode=cv2.BORDER_REFLECT)
+    mask = np.zeros((H, W), bool)
+    mask[24:120, 40:152] = True
+    desc = get_descriptor("folded_orient_ms")
+    f0 = extract_features(ir, mask, desc, stride=8, refine="center")
+    f1 = extract_features(vi, mask, desc, stride=8, refine="center")
+    m, stats = guided_hdm_match(f0, f1, GuidedConfig())
+    assert stats["stage1"] > 0 and len(m) > 40
+    p0, p1 = f0.keypoints[m[:, 0]], f1.keypoints[m[:, 1]]
+    true_p0 = p1 - shift  # the ir point showing each vi grid point
+    err_grid = np.linalg.norm(p0 - true_p0, axis=1)
+    assert np.mean(err_grid < 8) > 0.8
+    good = err_grid < 8
+    fine = refine_matches(ir, vi, p0[good], p1[good], FineConfig())
+    err_fine = np.linalg.norm(fine - true_p0[good], axis=1)
+    assert np.median(err_fine) < 1.0 < np.median(err_grid[good])
+    off = refine_matches(ir, vi, p0, p1, FineConfig(radius=0))
+    np.testing.assert_array_equal(off, p0)
+    assert local_consistency(p0, p0 + [3.0, 0.0]).all()

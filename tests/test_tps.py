@@ -110,3 +110,29 @@ def test_ransac_gate():
     assert ransac_inliers(p0, p1, "none").all()
     with pytest.raises(ValueError, match="unknown RANSAC model"):
         ransac_inliers(p0, p1, "tps")
+
+
+def test_tps_reg_rules_smooth_noisy_points():
+    """GCV / UBRE pick a larger regularisation for noisier control points and beat an
+    interpolating TPS on noisy data (no ground truth used by the rules)."""
+    rng = np.random.default_rng(5)
+    src = rng.uniform(0, 200, size=(150, 2))
+    ys, xs = np.mgrid[20:181:5, 20:181:5].astype(np.float64)
+    grid = np.stack([xs.ravel(), ys.ravel()], 1)
+    chosen = []
+    for noise in (0.2, 3.0):
+        dst = _smooth_warp(src) + rng.normal(0, noise, size=src.shape)
+        err0 = fit_tps(src, dst, 0.0)(grid) - _smooth_warp(grid)
+        interp = np.median(np.linalg.norm(err0, axis=1))
+        for rule in ("gcv", "ubre"):
+            tps = fit_tps(src, dst, rule, noise_std=noise)
+            err = np.median(np.linalg.norm(tps(grid) - _smooth_warp(grid), axis=1))
+            chosen.append((rule, noise, tps.reg))
+            if noise > 1:
+                assert err < 0.7 * interp, (rule, err, interp)
+    regs = {(r, n): v for r, n, v in chosen}
+    assert regs[("gcv", 3.0)] > regs[("gcv", 0.2)] and regs[("ubre", 3.0)] > regs[("ubre", 0.2)]
+    with pytest.raises(ValueError, match="noise_std"):
+        fit_tps(src, src, "ubre")
+    with pytest.raises(ValueError, match="reg must be"):
+        fit_tps(src, src, "loo")

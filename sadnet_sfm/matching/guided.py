@@ -34,8 +34,13 @@ matches). Two similarity measures:
   the two patches' fields (``cv2.matchTemplate``, TM_CCORR_NORMED on 2 channels);
 - ``"descriptor"``: cosine of a dense descriptor (:func:`refine_points`).
 
-Patch size and radius were chosen on a development set of synthetic smooth warps of
-registered TNO and LLVIP pairs (not on msrs_flow, which is kept for scoring).
+The patch size (33 px) was chosen on a development set of synthetic smooth warps of
+registered TNO and LLVIP pairs (not on msrs_flow, which is kept for scoring); the radius
+(+-6 px) covers the quantisation error of a correct grid match. On that development set
+(random box-shaped regions, every grid point, starts rounded to the grid) the fine level did
+NOT reduce the control-point error (3.25 px on the grid, 4.7 px refined; background regions
+of TNO / LLVIP have little shared structure), while on msrs_flow person boxes it lowered the
+registration EPE (see ``registration/eval_matching.py``); report both when changing it.
 """
 
 from __future__ import annotations
@@ -112,6 +117,8 @@ class FineConfig:
         half_patch: orientation correlation patch half side (px); patch = 2 half + 1.
         smoothing, norm_sigma: Gaussian sigma before the gradients and of the local mean
             magnitude that divides the magnitude (0 = off).
+        aggregate_sigma: pool the correlation surfaces of neighbouring matches (Gaussian
+            weights, px; :func:`refine_points_orientation`); 0 = each match alone.
         descriptor: ``method="descriptor"``: dense descriptor name
             (``features.get_descriptor``); None = the matching descriptor.
         cells: for ``folded_orient_ms`` in ``method="descriptor"``, the cell sides.
@@ -119,9 +126,10 @@ class FineConfig:
 
     radius: int = 6
     method: str = "orientation"
-    half_patch: int = 32
+    half_patch: int = 16
     smoothing: float = 1.0
     norm_sigma: float = 4.0
+    aggregate_sigma: float = 0.0
     descriptor: str | None = "folded_orient_ms"
     cells: tuple[float, ...] = (4.0, 8.0)
 
@@ -330,7 +338,8 @@ def _subpixel(score: np.ndarray, by: int, bx: int) -> tuple[float, float]:
 
 def refine_points_orientation(
     image0: np.ndarray, image1: np.ndarray, pts0: np.ndarray, pts1: np.ndarray,
-    radius: int = 6, half_patch: int = 32, smoothing: float = 1.0, norm_sigma: float = 4.0,
+    radius: int = 6, half_patch: int = 16, smoothing: float = 1.0, norm_sigma: float = 4.0,
+    aggregate_sigma: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fine level by orientation correlation (module docstring).
 
@@ -338,22 +347,33 @@ def refine_points_orientation(
     correlated (normalised) with image 0's field at the integer offsets within +-radius of
     pts0[k] (rounded); the best offset gets a quadratic sub-pixel fit. Borders reflect.
 
+    With ``aggregate_sigma > 0`` the correlation surfaces of neighbouring matches are summed
+    before the peak is taken (Gaussian weights of the distance between the image-1 points,
+    sigma ``aggregate_sigma`` px): the displacement field is smooth, so match j's surface,
+    shifted by the difference of the two matches' start displacements
+    (pts0_j - pts1_j) - (pts0_k - pts1_k), votes for match k's correction. This pools the
+    evidence of weakly textured patches and removes the shared (quantisation) bias of
+    neighbouring grid matches.
+
     Args:
         image0, image1: float32 grey images (any sizes).
         pts0: float (K, 2) points in image 0 to refine; pts1: float (K, 2) their partners.
-        radius, half_patch, smoothing, norm_sigma: see :class:`FineConfig`.
+        radius, half_patch, smoothing, norm_sigma, aggregate_sigma: see :class:`FineConfig`.
 
     Returns:
-        (refined float32 (K, 2), peak score float32 (K,), in [-1, 1]).
+        (refined float32 (K, 2), peak score float32 (K,): the (aggregated, normalised)
+        correlation at the chosen offset, in [-1, 1]).
     """
     pts0 = np.asarray(pts0, np.float64).reshape(-1, 2)
     pts1 = np.asarray(pts1, np.float64).reshape(-1, 2)
     k = pts0.shape[0]
     if k == 0 or radius <= 0:
         return pts0.astype(np.float32), np.full(k, np.nan, np.float32)
+    extra = int(np.ceil(2.0 * radius)) if aggregate_sigma > 0 else 0
+    big = radius + extra
     f0 = orientation_field(image0, smoothing, norm_sigma)
     f1 = orientation_field(image1, smoothing, norm_sigma)
-    b0, b1 = half_patch + radius + 1, half_patch + 1
+    b0, b1 = half_patch + big + 1, half_patch + 1
     f0 = cv2.copyMakeBorder(f0, b0, b0, b0, b0, cv2.BORDER_REFLECT)
     f1 = cv2.copyMakeBorder(f1, b1, b1, b1, b1, cv2.BORDER_REFLECT)
     h0, w0 = image0.shape[:2]
@@ -364,15 +384,38 @@ def refine_points_orientation(
     r1 = np.rint(pts1).astype(np.int64)
     r1[:, 0] = np.clip(r1[:, 0], 0, w1 - 1)
     r1[:, 1] = np.clip(r1[:, 1], 0, h1 - 1)
-    out = np.empty((k, 2), np.float32)
-    peak = np.empty(k, np.float32)
-    hp, rr = half_patch, half_patch + radius
+    hp, rr = half_patch, half_patch + big
+    n_big = 2 * big + 1
+    surf = np.empty((k, n_big, n_big), np.float32)
     for i in range(k):
         x1, y1 = r1[i] + b1
         tpl = f1[y1 - hp : y1 + hp + 1, x1 - hp : x1 + hp + 1]
         x0, y0 = r0[i] + b0
         reg = f0[y0 - rr : y0 + rr + 1, x0 - rr : x0 + rr + 1]
-        s = cv2.matchTemplate(reg, tpl, cv2.TM_CCORR_NORMED)
+        surf[i] = cv2.matchTemplate(reg, tpl, cv2.TM_CCORR_NORMED)
+    if extra:
+        start = (r0 - r1).astype(np.int64)  # start displacement of each match
+        dist2 = np.sum((pts1[:, None] - pts1[None]) ** 2, axis=2)
+        wts = np.exp(-dist2 / (2.0 * aggregate_sigma**2))
+        wts[wts < 1e-3] = 0.0
+    n = 2 * radius + 1
+    out = np.empty((k, 2), np.float32)
+    peak = np.empty(k, np.float32)
+    for i in range(k):
+        if extra:
+            acc = np.zeros((n, n), np.float64)
+            wsum = 0.0
+            for j in np.flatnonzero(wts[i]):
+                sx, sy = start[j] - start[i]  # delta_k = delta_j + s
+                if abs(sx) > extra or abs(sy) > extra:
+                    continue
+                # offset delta (for k) reads surf_j at delta - s  (+ big to index)
+                ys0, xs0 = big - radius - sy, big - radius - sx
+                acc += wts[i, j] * surf[j, ys0 : ys0 + n, xs0 : xs0 + n]
+                wsum += wts[i, j]
+            s = (acc / max(wsum, 1e-12)).astype(np.float32)
+        else:
+            s = surf[i]
         by, bx = np.unravel_index(int(np.argmax(s)), s.shape)
         dx, dy = _subpixel(s, by, bx)
         out[i] = (r0[i, 0] + bx - radius + dx, r0[i, 1] + by - radius + dy)
@@ -401,7 +444,8 @@ def refine_matches(
         return pts0.copy()
     if conf.method == "orientation":
         return refine_points_orientation(image0, image1, pts0, pts1, conf.radius,
-                                         conf.half_patch, conf.smoothing, conf.norm_sigma)[0]
+                                         conf.half_patch, conf.smoothing, conf.norm_sigma,
+                                         conf.aggregate_sigma)[0]
     desc = conf.make_descriptor(descriptor)
     d1 = np.asarray(desc(np.asarray(image1, np.float32), np.asarray(pts1, np.float32)))
     return refine_points(desc, np.asarray(image0, np.float32), pts0, d1, conf.radius)[0]

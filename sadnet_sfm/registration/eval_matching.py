@@ -11,9 +11,14 @@ correspondence (the paper's rule). Per method we report
   of the per-pair ratios over pairs with matches);
 - ``pairs_without_matches``;
 - ``epe_median_px``: median over pairs of the median end-point error inside the visible sROI of
-  a TPS (eq. 21, reg 0.05 as in the registration pipeline) fitted on the RANSAC inliers
-  (homography, 10 px, ``registration/ransac.py``) of that method's matches;
-  ``epe_homography_median_px``: the same with a least-squares homography on the same inliers.
+  a TPS (eq. 21) fitted on the RANSAC inliers (homography, 10 px, ``registration/ransac.py``)
+  of that method's matches, its regularisation chosen per pair by the unbiased risk estimate
+  with the known quantisation noise of grid positions (``registration/tps.py``, as in the
+  registration pipeline); ``epe_homography_median_px``: a least-squares homography on the
+  same inliers; ``epe_tps_fixed_reg_median_px``: TPS with the former fixed reg 0.05;
+  ``epe_fine_*``: the same three after the fine level (the infrared end of every inlier
+  refined, ``matching/guided.py``: what ``sadnet-sfm register`` fits). The fine level does
+  not change the match counts (Table II counts grid matches).
   A pair with too few inliers (< 4) is scored as unregistered (identity map) and counted in
   ``epe_fallback_pairs``.
 
@@ -26,8 +31,10 @@ have) is reported beside the numbers, with ``grid_points_vi_per_pair``.
 Methods:
 
 - ``hdm``: HDM (eqs. 12-16) on the ``folded_orient_ms`` descriptor (``features/orient_ms.py``)
-  in two stages: (1) one-stage HDM (delta 0.001, omega 0.5, mutual nearest neighbours, no
-  threshold, optional window prior); (2) a local-consistency check of those matches (the
+  in two stages (``sadnet_sfm.matching.guided.guided_hdm_match`` with the registration
+  pipeline's ``RegisterConfig().guided``, the same code ``sadnet-sfm register`` runs):
+  (1) one-stage HDM (delta 0.001, omega 0.5, mutual nearest neighbours, no threshold,
+  optional window prior); (2) a local-consistency check of those matches (the
   displacement of each agrees within 8 px with the median displacement of its neighbours
   within 48 px; >= 2 neighbours), a smooth displacement field interpolated from the
   survivors (Gaussian weights, sigma 24 px, up to 64 px away), and guided HDM: every
@@ -104,8 +111,10 @@ PAPER_ROWS = {
 }
 STRIDE = 8
 CORRECT_PX = 8.0
-TPS_REG = "gcv"
+TPS_REG = "ubre"
 TPS_REG_FIXED = 0.05
+#: per-axis noise of a grid-quantised match end (uniform over an 8 px cell): 8 / sqrt(12)
+QUANT_STD = STRIDE / math.sqrt(12.0)
 RANSAC_PX = 10.0
 HDM_DESCRIPTOR = "folded_orient_ms"
 
@@ -173,7 +182,8 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
                inv_gt: np.ndarray, vi_mask: np.ndarray, none_epe: float,
                fine: FineConfig) -> dict:
     """Median EPE inside the visible sROI of transforms fitted on the RANSAC inliers of the
-    matches (p0 in ir_warp, p1 in vi): TPS (reg by GCV), TPS (fixed reg 0.05), least-squares
+    matches (p0 in ir_warp, p1 in vi): TPS (reg by UBRE with the grid quantisation noise
+    8 / sqrt(12) px), TPS (fixed reg 0.05, the former setting), least-squares
     homography, each on the grid positions and after the fine level (the infrared end of
     every inlier refined, :func:`sadnet_sfm.matching.guided.refine_matches`)."""
     from sadnet_sfm.fusion.metrics import epe
@@ -194,7 +204,8 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     for suffix, irp in (("", grid_ir), ("_fine", fine_ir)):
         for key, reg in (("epe_tps", TPS_REG), ("epe_tps_fixed", TPS_REG_FIXED)):
             try:
-                bmap, _ = tps_backward_map(vis, irp, vi_mask.shape, reg=reg)
+                bmap, _ = tps_backward_map(vis, irp, vi_mask.shape, reg=reg,
+                                           noise_std=QUANT_STD)
                 out[key + suffix] = float(epe(bmap, inv_gt, vi_mask)["median"])
             except ValueError as exc:
                 logger.info("TPS fit failed (%s); scored as unregistered", exc)
@@ -259,17 +270,21 @@ def _markdown(res: dict) -> str:
         f"(visible: {res['grid_points_vi_per_pair']:.1f}). Window prior: "
         f"{res['window_px'] if res['window_px'] is not None else 'none'}. Correct = < 8 px. "
         "Accuracy = total correct / total matches (pooled). EPE: median over pairs of the "
-        "median end-point error in the visible sROI after TPS (homography on the same RANSAC "
-        f"inliers beside it); no registration: {_fmt(res['epe_none_median_px'])} px.",
+        "median end-point error in the visible sROI after TPS (reg by UBRE with the grid "
+        "quantisation noise) and a homography on the same RANSAC inliers, on the grid "
+        "positions and after the fine level (infrared ends refined; the match counts are "
+        f"the grid matches); no registration: {_fmt(res['epe_none_median_px'])} px.",
         "",
-        "| method | matches | correct | accuracy | pairs w/o matches | EPE TPS px | EPE hom. px |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| method | matches | correct | accuracy | pairs w/o matches | EPE TPS px | EPE hom. px "
+        "| EPE TPS fine px | EPE hom. fine px |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in res["methods"].items():
         lines.append(
             f"| {name} | {r['mean_matches']:.1f} | {r['mean_correct']:.1f} | "
             f"{r['accuracy']:.3f} | {r['pairs_without_matches']} | "
-            f"{_fmt(r['epe_median_px'])} | {_fmt(r['epe_homography_median_px'])} |")
+            f"{_fmt(r['epe_median_px'])} | {_fmt(r['epe_homography_median_px'])} | "
+            f"{_fmt(r['epe_fine_median_px'])} | {_fmt(r['epe_fine_homography_median_px'])} |")
     lines += ["", "Paper, Table II (38 registered MSRS pairs, learned sROI, not this data):", "",
               "| method | matches | correct | accuracy |", "|---|---:|---:|---:|"]
     for name, (m, c, a) in PAPER_ROWS.items():

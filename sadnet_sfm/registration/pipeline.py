@@ -79,7 +79,10 @@ class RegisterConfig:
         transform: ``"tps"`` (paper) or ``"homography"`` (ablation (ii)).
         tps_reg: TPS regularisation lambda (K + lambda I, eq. 21) in normalised units
             (scale-invariant, see ``registration.tps``); 0 interpolates every inlier;
-            ``"gcv"`` (default) chooses it per pair by generalised cross-validation.
+            ``"ubre"`` (default) chooses it per pair by the unbiased risk estimate with the
+            known quantisation noise of grid positions, stride / sqrt(12) working px per
+            axis (``registration.tps``; chosen over GCV and fixed values on synthetic warps
+            of TNO / LLVIP pairs, not on msrs_flow); ``"gcv"``: generalised cross-validation.
         tps_step: TPS dense evaluation step (px), bilinear in between.
         tps_max_points: at most this many inliers are TPS control points (a fixed-seed
             random subset; the TPS solve is O(N^3) and its evaluation O(N) per pixel).
@@ -114,7 +117,7 @@ class RegisterConfig:
     """
 
     transform: str = "tps"
-    tps_reg: float | str = "gcv"
+    tps_reg: float | str = "ubre"
     tps_step: int = 4
     tps_max_points: int = 1000
     tps_fallback: bool = True
@@ -144,10 +147,11 @@ class RegisterConfig:
         if self.working_height < 16:
             raise ValueError(f"working_height must be >= 16 px, got {self.working_height}")
         if isinstance(self.tps_reg, str):
-            if self.tps_reg != "gcv":
-                raise ValueError(f"tps_reg must be a number >= 0 or 'gcv', got {self.tps_reg!r}")
+            if self.tps_reg not in ("gcv", "ubre"):
+                raise ValueError(f"tps_reg must be a number >= 0, 'gcv' or 'ubre', got "
+                                 f"{self.tps_reg!r}")
         elif not self.tps_reg >= 0:
-            raise ValueError(f"tps_reg must be >= 0 or 'gcv', got {self.tps_reg}")
+            raise ValueError(f"tps_reg must be >= 0, 'gcv' or 'ubre', got {self.tps_reg}")
         if self.tps_max_points < 3:
             raise ValueError(f"tps_max_points must be >= 3, got {self.tps_max_points}")
         from sadnet_sfm.sroi.sources import TIGHTEN_MODES
@@ -348,8 +352,10 @@ def register_images(
             if sel.size > conf.tps_max_points:
                 rng = np.random.default_rng(0)
                 sel = np.sort(rng.choice(sel, conf.tps_max_points, replace=False))
+            # quantisation noise of a grid end, working px -> original infrared px
+            noise = conf.stride / np.sqrt(12.0) / float(np.sqrt(np.prod(scales["ir"])))
             bmap, tps = tps_backward_map(p_vis[sel], p_ir[sel], vis.shape, reg=conf.tps_reg,
-                                         step=conf.tps_step)
+                                         step=conf.tps_step, noise_std=noise)
             tps_used = tps.reg
         except ValueError as exc:
             if not conf.tps_fallback:
