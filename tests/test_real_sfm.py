@@ -1,0 +1,78 @@
+"""Object-only SfM on the shared real sets (lego, fox), against the issue's targets.
+
+Slow (several minutes each); skipped without ../shared/data. Targets not reached yet are
+``xfail(strict=True)`` with the measured figure in the reason, so that a fix shows up as an
+unexpected pass and the expectation is updated.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from datasets.multiview import multiview_root, prepare_fox, prepare_lego
+from sadnet_sfm.sfm.baseline import run_colmap_sift
+from sadnet_sfm.sfm.evaluate import evaluate_output
+from sadnet_sfm.sfm.pipeline import reconstruct
+
+pytestmark = pytest.mark.slow
+
+
+def _run(images: Path, masks: Path, reference: Path, out: Path) -> dict:
+    reconstruct(images, masks, out, overwrite=True)
+    evaluate_output(out, reference, masks_dir=masks)
+    return json.loads((out / "report.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def lego(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    root = multiview_root("lego")
+    if root is None:
+        pytest.skip("../shared/data/multiview/lego is absent (shared evaluation data)")
+    tmp = tmp_path_factory.mktemp("lego")
+    data = prepare_lego(root, tmp / "data")
+    return _run(data.images_dir, data.masks_dir, data.reference, tmp / "ours")
+
+
+@pytest.fixture(scope="module")
+def fox(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    root = multiview_root("fox")
+    if root is None:
+        pytest.skip("../shared/data/multiview/fox is absent (shared evaluation data)")
+    tmp = tmp_path_factory.mktemp("fox")
+    data = prepare_fox(root, tmp / "data")
+    ours = _run(data.images_dir, data.masks_dir, data.reference, tmp / "ours")
+    masked = run_colmap_sift(data.images_dir, tmp / "colmap_masked", masks_dir=data.masks_dir)
+    return {"ours": ours, "colmap_masked": masked.to_dict()}
+
+
+def test_lego_registers_every_view_on_the_object(lego: dict) -> None:
+    assert lego["num_registered"] == lego["num_images"] == 50
+    assert lego["object_fraction"] >= 0.98
+    assert lego["num_points3d"] > 3000
+
+
+@pytest.mark.xfail(strict=True, reason="issue 2: symmetric lego, 23 of 50 cameras are placed "
+                   "on the mirrored side (rotation errors ~180 deg)")
+def test_lego_every_camera_right(lego: dict) -> None:
+    assert lego["pose_error"]["rotation_deg_max"] <= 1.0
+    assert lego["pose_error"]["rotation_deg_median"] <= 0.3
+
+
+def test_fox_object_only_beats_masked_colmap(fox: dict) -> None:
+    ours, masked = fox["ours"], fox["colmap_masked"]
+    assert ours["num_registered"] == ours["num_images"] == 50
+    assert ours["object_fraction"] >= 0.98
+    object_points = ours["object_fraction"] * ours["num_points3d"]
+    assert object_points >= 2 * masked["num_points3d"]
+    # measured: median 0.654 deg, max 1.39 deg against transforms.json
+    assert ours["pose_error"]["rotation_deg_median"] <= 1.0
+    assert ours["pose_error"]["num_compared"] == 50
+
+
+@pytest.mark.xfail(strict=True, reason="issue 2: fox median rotation error 0.654 deg against "
+                   "transforms.json (COLMAP full-scene SIFT itself: 0.585 deg)")
+def test_fox_rotation_target(fox: dict) -> None:
+    assert fox["ours"]["pose_error"]["rotation_deg_median"] <= 0.2
