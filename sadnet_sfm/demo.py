@@ -115,7 +115,8 @@ def run_demo(
         "metrics against the rendered ground truth. `object` = sROI grid + HOL-Deep matching "
         "inside the masks; `baseline` = COLMAP's SIFT on the full images"
         + ("; `baseline_masked` = COLMAP's SIFT restricted to the masks" if masked_baseline
-           else "") + ".\n\n")
+           else "") + ". The surface error counts every point, so for the full-scene run it "
+        "measures the room, not the object.\n\n")
     (out_dir / "comparison.md").write_text(header + table)
     logger.info("demo finished in %.1f s", report["demo_total_s"])
     return report
