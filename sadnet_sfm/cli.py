@@ -97,8 +97,9 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ir-boxes", type=Path, default=None, help="YOLO boxes on the infrared image")
     p.add_argument("--vis-boxes", type=Path, default=None, help="YOLO boxes on the visible image")
     p.add_argument("--classes", default="0", help="YOLO classes to keep, comma separated")
-    p.add_argument("--roi", choices=["masks", "boxes", "full"], default=None,
-                   help="sROI source (default: inferred from the given files, else full)")
+    p.add_argument("--roi", choices=["masks", "boxes", "full", "hot"], default=None,
+                   help="sROI source (default: inferred from the given files, else full; "
+                   "hot: the infrared image's warmest objects)")
     p.add_argument("--transform", choices=["tps", "homography"], default="tps")
     p.add_argument("--overwrite", action="store_true")
 

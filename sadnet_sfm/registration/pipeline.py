@@ -64,7 +64,7 @@ RESIZE_POLICIES = ("height", "roi", "none")
 @dataclass(frozen=True)
 class SroiSpec:
     """Where an image's sROI comes from: a source of ``sadnet_sfm.sroi.sources`` by name
-    (``"mask"``, ``"boxes"``, ``"full"``) and its options (e.g. ``{"path": ...,
+    (``"mask"``, ``"boxes"``, ``"full"``, ``"hot"``) and its options (e.g. ``{"path": ...,
     "tighten": "hot"}``)."""
 
     source: str = "full"
@@ -454,14 +454,15 @@ def cli_sroi_specs(
     """The two sROI specs of the command line (``--roi``, ``--ir-mask`` ...).
 
     ``roi``: ``"masks"`` (both mask files required), ``"boxes"`` (both YOLO files
-    required), ``"full"``, or None = inferred per image: its mask if given, else its boxes,
-    else the whole image (giving both a mask and boxes for one image is ambiguous).
+    required), ``"full"``, ``"hot"`` (infrared: its warmest objects, from its own pixels;
+    visible: inferred as below), or None = inferred per image: its mask if given, else its
+    boxes, else the whole image (giving both a mask and boxes for one image is ambiguous).
 
     Raises:
         ValueError: a required file is missing, or the choice is ambiguous.
     """
-    if roi not in (None, "masks", "boxes", "full"):
-        raise ValueError(f"roi must be 'masks', 'boxes', 'full' or None, got {roi!r}")
+    if roi not in (None, "masks", "boxes", "full", "hot"):
+        raise ValueError(f"roi must be 'masks', 'boxes', 'full', 'hot' or None, got {roi!r}")
 
     def one(side: str, mask, boxes, tighten) -> SroiSpec:
         box_opts = {"path": boxes, "classes": classes, "tighten": tighten}
@@ -484,6 +485,12 @@ def cli_sroi_specs(
             return SroiSpec("boxes", box_opts)
         return SroiSpec("full")
 
+    if roi == "hot":
+        if ir_mask is not None or ir_boxes is not None:
+            raise ValueError("roi='hot' builds the infrared sROI from its own pixels; drop "
+                             "--ir-mask / --ir-boxes, or use roi='masks' / 'boxes'")
+        roi = None
+        return SroiSpec("hot"), one("vis", vis_mask, vis_boxes, vis_tighten)
     return (one("ir", ir_mask, ir_boxes, ir_tighten),
             one("vis", vis_mask, vis_boxes, vis_tighten))
 

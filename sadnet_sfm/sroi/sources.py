@@ -125,6 +125,37 @@ def mask_sroi(image: np.ndarray, path: str | Path | None = None) -> np.ndarray:
     return mask
 
 
+@register_sroi_source("hot")
+def hot_sroi(image: np.ndarray, fraction: float = 0.08, min_area: float = 0.001,
+             grow_px: int = 4) -> np.ndarray:
+    """sROI of an infrared image from its own pixels: the warmest objects.
+
+    Pixels above the ``1 - fraction`` intensity quantile, opened and closed with a 3x3
+    kernel, holes filled, components smaller than ``min_area`` of the image dropped, then
+    grown by ``grow_px``. For white-hot infrared (people, engines and tyres are bright);
+    invert a black-hot image first. Falls back to the whole image when nothing remains.
+    """
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"hot sROI: fraction must be in (0, 1), got {fraction}")
+    grey = _grey_u8(image)
+    fg = grey > np.quantile(grey, 1.0 - fraction)
+    kernel = np.ones((3, 3), np.uint8)
+    fg = cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_OPEN, kernel)
+    fg = ndimage.binary_fill_holes(cv2.morphologyEx(fg, cv2.MORPH_CLOSE, kernel) > 0)
+    labels, n = ndimage.label(fg)
+    if n:
+        sizes = np.bincount(labels.ravel())
+        keep = sizes >= min_area * fg.size
+        keep[0] = False
+        fg = keep[labels]
+    if not fg.any():
+        return np.ones(grey.shape, dtype=bool)
+    if grow_px > 0:
+        size = 2 * int(grow_px) + 1
+        fg = cv2.dilate(fg.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
+    return fg
+
+
 def _largest_component_filled(fg: np.ndarray) -> np.ndarray:
     labels, n = ndimage.label(fg)
     if n == 0:
