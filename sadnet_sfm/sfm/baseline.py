@@ -27,7 +27,7 @@ from sadnet_sfm.io.images import image_size, list_images, mask_path_for, read_ma
 from sadnet_sfm.io.outputs import prepare_output_dir
 from sadnet_sfm.sfm.export import export_points
 from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
-from sadnet_sfm.sfm.report import Report, report_from_reconstruction
+from sadnet_sfm.sfm.report import Report, write_run_report
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -172,16 +172,8 @@ def run_colmap_sift(
         extra["num_exported_points"] = info["num_points"]
         timings["export"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
-    report = report_from_reconstruction(
-        recs[0] if recs else None,
-        len(names),
-        timings,
-        masks,
-        num_models=len(recs),
-        method=f"colmap_sift_{mapper}",
-        extra=extra,
-    )
-    report.to_json(out_dir / "report.json")
+    report = write_run_report(out_dir, recs, len(names), timings, masks,
+                              f"colmap_sift_{mapper}", extra)
     logger.info(
         "COLMAP SIFT: %d/%d images registered, %d points, %.1f s",
         report.num_registered,

@@ -53,7 +53,7 @@ from sadnet_sfm.sfm.database import (
 )
 from sadnet_sfm.sfm.export import export_points
 from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
-from sadnet_sfm.sfm.report import Report, report_from_reconstruction
+from sadnet_sfm.sfm.report import Report, write_run_report
 from sadnet_sfm.types import ImageFeatures
 from sadnet_sfm.utils import parallel_map
 
@@ -371,16 +371,9 @@ def reconstruct(
         extra["num_exported_points"] = info["num_points"]
         timings["export"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
-    report = report_from_reconstruction(
-        recs[0] if recs else None,
-        len(names),
-        timings,
-        masks if masks_dir is not None else None,
-        num_models=len(recs),
-        method=f"{conf.matcher}_{conf.verification}_{conf.mapper}",
-        extra=extra,
-    )
-    report.to_json(out_dir / "report.json")
+    report = write_run_report(out_dir, recs, len(names), timings,
+                              masks if masks_dir is not None else None,
+                              f"{conf.matcher}_{conf.verification}_{conf.mapper}", extra)
     logger.info(
         "reconstruct: %d/%d images registered, %d points, object fraction %s, %.1f s (%s)",
         report.num_registered,

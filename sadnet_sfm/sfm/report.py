@@ -59,6 +59,25 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+def write_run_report(
+    out_dir: str | Path,
+    recs: list[pycolmap.Reconstruction],
+    num_images: int,
+    timings: dict[str, float],
+    masks: dict[str, np.ndarray] | None,
+    method: str,
+    extra: dict[str, Any],
+) -> Report:
+    """The report of a mapping run (largest model first in ``recs``, possibly empty),
+    written to ``out_dir/report.json``; shared by our pipeline and the COLMAP baseline."""
+    report = report_from_reconstruction(
+        recs[0] if recs else None, num_images, timings, masks,
+        num_models=len(recs), method=method, extra=extra,
+    )
+    report.to_json(Path(out_dir) / "report.json")
+    return report
+
+
 def load_report(path: str | Path) -> Report:
     """Read a ``report.json`` written by :meth:`Report.to_json`.
 
