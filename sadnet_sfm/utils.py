@@ -27,12 +27,13 @@ def torch_threads(num: int) -> Iterator[None]:
 
 
 def parallel_map(fn: Callable[[T], R], items: Iterable[T], num_workers: int | None = None,
-                 desc: str | None = None) -> list[R]:
-    """``[fn(x) for x in items]`` on ``num_workers`` threads (torch releases the GIL), each
-    torch op single-threaded; results in input order, with a progress bar."""
+                 desc: str | None = None, unit: str = "pair") -> list[R]:
+    """``[fn(x) for x in items]`` on ``num_workers`` threads (torch, OpenCV and numpy's
+    large ops release the GIL), each torch op single-threaded; results in input order, with
+    a progress bar when ``desc`` is given."""
     items = list(items)
     workers = max(1, num_workers or os.cpu_count() or 1)
-    bar = tqdm(total=len(items), desc=desc, unit="pair", disable=desc is None)
+    bar = tqdm(total=len(items), desc=desc, unit=unit, disable=desc is None)
     out: list[R] = []
     with torch_threads(1):
         if workers == 1:

@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from sadnet_sfm.sroi.grid import cell_centers, cell_mask_from_mask, sroi_grid_keypoints
+from sadnet_sfm.sroi.grid import (
+    cell_centers,
+    cell_mask_from_mask,
+    refine_keypoints,
+    sroi_grid_keypoints,
+)
 
 
 def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -107,3 +112,26 @@ def test_grid_errors_and_empty():
         sroi_grid_keypoints(np.zeros((16, 16), np.float32), np.ones((16, 16), bool), refine="x")
     f = sroi_grid_keypoints(np.zeros((16, 16), np.float32), np.zeros((16, 16), bool))
     assert len(f) == 0 and f.keypoints.shape == (0, 2) and f.cell_mask.shape == (2, 2)
+
+
+def test_refine_keypoints_finds_blob_centres_at_full_resolution():
+    # Gaussian blobs (sigma 4 px) at known sub-pixel centres on a 2x image; keypoints start
+    # up to 1.2 px off (what a half-resolution detection mapped to full resolution gives).
+    rng = np.random.default_rng(3)
+    h, w = 160, 240
+    yy, xx = np.mgrid[:h, :w].astype(np.float64)
+    centres = np.array([[30.3, 40.7], [90.6, 41.2], [150.45, 80.1], [200.8, 120.35],
+                        [60.2, 120.9], [120.7, 100.6]])
+    img = np.zeros((h, w))
+    for cx, cy in centres:
+        img += np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 4.0**2))
+    img = (img / img.max()).astype(np.float32)
+    start = centres + rng.uniform(-1.2, 1.2, centres.shape)
+    out = refine_keypoints(img, start, sigma=2.5, radius=2)
+    assert out.shape == (6, 2) and out.dtype == np.float32
+    err = np.linalg.norm(out - centres, axis=1)
+    assert err.max() < 0.2, err
+    assert np.all(np.abs(out - start) <= 2.49 + 1e-6)  # stays inside the search window
+    assert refine_keypoints(img, np.zeros((0, 2)), 2.5).shape == (0, 2)
+    with pytest.raises(ValueError, match="grey"):
+        refine_keypoints(np.zeros((4, 4, 3), np.float32), start, 2.5)

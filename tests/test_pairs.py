@@ -11,6 +11,7 @@ from sadnet_sfm.matching.pairs import (
     pairs_sequential,
     read_pairs_txt,
     select_pairs,
+    vlad_descriptors,
     write_pairs_txt,
 )
 
@@ -53,3 +54,30 @@ def test_select_pairs_switches_to_retrieval(tmp_path):
     assert read_pairs_txt(path) == p
     with pytest.raises(ValueError, match="whitespace"):
         write_pairs_txt([("a b", "c")], tmp_path / "x.txt")
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_vlad_retrieval_groups_views_of_the_same_content():
+    # Two "places", three images each: every image sees a random 80% of its place's 200
+    # descriptors, slightly perturbed. The most similar images must be from the same place.
+    rng = np.random.default_rng(1)
+    places = [_unit(rng.normal(size=(200, 32))) for _ in range(2)]
+    descs = []
+    for i in range(6):
+        base = places[i // 3]
+        keep = rng.choice(200, 160, replace=False)
+        descs.append(_unit(base[keep] + 0.05 * rng.normal(size=(160, 32))))
+    g = vlad_descriptors(descs, num_clusters=8)
+    assert g.shape == (6, 8 * 32) and g.dtype == np.float32
+    np.testing.assert_array_equal(g, vlad_descriptors(descs, num_clusters=8))  # deterministic
+    pairs = pairs_retrieval(g, NAMES, num_neighbors=2)
+    assert sorted(pairs) == [("0.png", "1.png"), ("0.png", "2.png"), ("1.png", "2.png"),
+                             ("3.png", "4.png"), ("3.png", "5.png"), ("4.png", "5.png")]
+    # an image without descriptors gets a zero row; mixed dimensions are refused
+    g2 = vlad_descriptors(descs[:2] + [np.zeros((0, 32), np.float32)], num_clusters=4)
+    assert not g2[2].any() and g2[0].any()
+    with pytest.raises(ValueError, match="same dimension"):
+        vlad_descriptors([descs[0], descs[1][:, :16]])

@@ -39,7 +39,6 @@ class RootSIFT:
             raise ValueError(f"RootSIFT patch_size must be > 0 px, got {patch_size}")
         self.patch_size = float(patch_size)
         self.upright = bool(upright)
-        self._sift = cv2.SIFT_create()
 
     def __repr__(self) -> str:
         return f"RootSIFT(patch_size={self.patch_size}, upright={self.upright})"
@@ -67,7 +66,8 @@ class RootSIFT:
         cv_kps = [cv2.KeyPoint(float(x), float(y), size, angle) for x, y in kps]
         if not self.upright:
             cv_kps = self._orient(img8, cv_kps)
-        out_kps, desc = self._sift.compute(img8, cv_kps)
+        # one extractor per call: the descriptor may be called from several threads
+        out_kps, desc = cv2.SIFT_create().compute(img8, cv_kps)
         if desc is None or len(out_kps) != n:
             raise ValueError(
                 f"OpenCV SIFT returned {0 if desc is None else len(out_kps)} descriptors for "

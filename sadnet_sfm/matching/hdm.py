@@ -253,7 +253,7 @@ def _shortlist_match(pair: _Pair, conf: HDMConfig) -> tuple[np.ndarray, np.ndarr
         sd = pair.deep_rows(i, j)
         vals, idx = torch.topk(sd, k, dim=1)
         rows = torch.arange(i, j)[:, None].expand(-1, k)
-        sc = pair.pair_scores(rows, idx, vals) if pair.has_hol else vals
+        sc = pair.candidate_scores(i, j, vals, idx) if pair.has_hol else vals
         rows_all.append(rows.reshape(-1))
         cols_all.append(idx.reshape(-1))
         vals_all.append(sc.reshape(-1))
@@ -468,20 +468,29 @@ class _Pair:
             out[t : t + step] = sd[t : t + step] - w * cost
         return out.reshape(shape)
 
-    def pruned_row_max(
-        self, i: int, j: int, sd: torch.Tensor, k: int, need_second: bool
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Exact row maxima of S on rows i:j from the top-k S_deep candidates (S <= S_deep)."""
-        vals, idx = torch.topk(sd, k, dim=1)
-        # Exact chi^2 (eq. 11) of each row against its k candidates; the row's own HOL is
-        # broadcast, only the candidates' HOL rows are gathered: (R, k, B) temporaries.
+    def candidate_scores(
+        self, i: int, j: int, vals: torch.Tensor, idx: torch.Tensor
+    ) -> torch.Tensor:
+        """S (eq. 13) of rows i:j against their candidate columns idx (R, k), S_deep vals.
+
+        Exact chi^2 (eq. 11) of each row against its k candidates; the row's own HOL is
+        broadcast, only the candidates' HOL rows are gathered: (R, k, B) temporaries.
+        """
+        k = idx.shape[1]
         a = self.t0[i:j, None, :]
         b = self.t1.index_select(0, idx.reshape(-1)).view(j - i, k, -1)
         tot = (a + b).clamp_(min=1.0)  # integer counts: a + b >= 1 wherever a != b
         q = b.sub_(a).square_().div_(tot)
         cost = 0.5 * q.sum(dim=2)
         w = self.w0[i:j, None] + self.w1[idx]
-        sc = vals - w * cost
+        return vals - w * cost
+
+    def pruned_row_max(
+        self, i: int, j: int, sd: torch.Tensor, k: int, need_second: bool
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Exact row maxima of S on rows i:j from the top-k S_deep candidates (S <= S_deep)."""
+        vals, idx = torch.topk(sd, k, dim=1)
+        sc = self.candidate_scores(i, j, vals, idx)
         best, local, second = _row_max(sc, need_second)
         arg = idx.gather(1, local[:, None])[:, 0]
         bound = vals[:, -1]  # every non-candidate has S <= S_deep <= bound

@@ -3,11 +3,13 @@
 Pairs are (name0, name1) tuples with name0 before name1 in the input order, no
 duplicates and no self pairs.
 
-Global descriptors for :func:`pairs_retrieval` are computed by the caller, one float
-(N, D) row per image; cosine similarity is used (rows are L2-normalised here). A cheap
-choice that needs no learned model is the L2-normalised mean of an image's RootSIFT (or
-dense) descriptors inside its mask; a VLAD-lite (residuals to a small k-means codebook,
-power- and L2-normalised) separates views better on large sets.
+Global descriptors for :func:`pairs_retrieval` are one float (N, D) row per image; cosine
+similarity is used (rows are L2-normalised there). :func:`vlad_descriptors` builds them
+from the images' local descriptors with no learned model: VLAD (Jegou et al. 2010) on a
+k-means codebook fitted to the image set itself, with intra-normalisation and signed square
+roots (Arandjelovic & Zisserman 2013). On fox (50 views, 416 verified pairs of 1225) 20
+neighbours per image keep 90% of the verified pairs (99.2% of their inliers) in 590 pairs;
+the plain mean descriptor keeps 83% (98.0%) in 596.
 """
 
 from __future__ import annotations
@@ -42,6 +44,71 @@ def pairs_sequential(names: list[str], overlap: int = 10) -> list[Pair]:
     names = _unique(names)
     n = len(names)
     return [(names[i], names[j]) for i in range(n) for j in range(i + 1, min(n, i + 1 + overlap))]
+
+
+def vlad_descriptors(
+    descriptors: list[np.ndarray],
+    num_clusters: int = 64,
+    iterations: int = 15,
+    sample_per_image: int = 300,
+    seed: int = 0,
+) -> np.ndarray:
+    """VLAD global descriptors of a set of images from their local descriptors.
+
+    The codebook is spherical k-means (cosine assignment) on up to ``sample_per_image``
+    descriptors of every image; each image's residuals to their nearest centre are summed
+    per centre, signed-square-rooted, L2-normalised per centre (intra-normalisation) and
+    flattened.
+
+    Args:
+        descriptors: one float (N_i, D) array per image (rows L2-normalised, e.g. RootSIFT);
+            an image with no descriptors gets a zero row.
+        num_clusters: codebook size K (clipped to the number of sampled descriptors).
+        iterations: k-means iterations.
+        sample_per_image: descriptors per image used to fit the codebook.
+        seed: random seed (sampling and initial centres): the result is deterministic.
+
+    Returns:
+        float32 (num_images, K * D).
+    """
+    if not descriptors:
+        raise ValueError("vlad_descriptors needs at least one image's descriptors")
+    dims = {int(d.shape[1]) for d in descriptors if np.asarray(d).ndim == 2 and len(d)}
+    if len(dims) > 1:
+        raise ValueError(f"all images' descriptors must have the same dimension, got {dims}")
+    if not dims:
+        return np.zeros((len(descriptors), 1), np.float32)
+    dim = dims.pop()
+    rng = np.random.default_rng(seed)
+    sample = []
+    for d in descriptors:
+        d = np.asarray(d, np.float32)
+        if len(d):
+            take = min(len(d), sample_per_image)
+            sample.append(d[rng.choice(len(d), take, replace=False)])
+    data = np.concatenate(sample)
+    k = max(1, min(num_clusters, len(data)))
+    centres = data[rng.choice(len(data), k, replace=False)].copy()
+    for _ in range(iterations):
+        assign = np.argmax(data @ centres.T, axis=1)
+        sums = np.zeros_like(centres)
+        np.add.at(sums, assign, data)
+        counts = np.bincount(assign, minlength=k)
+        filled = counts > 0
+        norms = np.linalg.norm(sums[filled], axis=1, keepdims=True)
+        centres[filled] = sums[filled] / np.maximum(norms, 1e-12)
+    out = np.zeros((len(descriptors), k * dim), np.float32)
+    for i, d in enumerate(descriptors):
+        d = np.asarray(d, np.float32)
+        if not len(d):
+            continue
+        assign = np.argmax(d @ centres.T, axis=1)
+        v = np.zeros((k, dim), np.float64)
+        np.add.at(v, assign, d - centres[assign])
+        v = np.sign(v) * np.sqrt(np.abs(v))
+        v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        out[i] = v.ravel()
+    return out
 
 
 def pairs_retrieval(

@@ -28,6 +28,8 @@ import cv2
 import numpy as np
 import pycolmap
 
+from sadnet_sfm.utils import parallel_map
+
 logger = logging.getLogger("sadnet_sfm")
 
 #: COLMAP's pixel origin (top-left corner) vs ours (top-left pixel centre).
@@ -197,7 +199,11 @@ class VerificationConfig:
     confidence: float = 0.9999
     max_iters: int = 10000
     min_num_inliers: int = 15
-    use_essential: bool = True  # E for cameras with a focal prior, else F
+    # Cameras with a focal prior: the geometry is CALIBRATED (E = K1^T F K0 with F fitted
+    # on undistorted pinhole pixels), else UNCALIBRATED (F on the raw pixels). OpenCV's
+    # five-point USAC (findEssentialMat) was measured on fox with the true OPENCV intrinsics:
+    # 50 of 205 pairs verified in 111 s, against 71 in 11.9 s for F on the same matches.
+    use_essential: bool = True
 
 
 def _unproject(camera: pycolmap.Camera, xy_colmap: np.ndarray) -> np.ndarray:
@@ -207,6 +213,13 @@ def _unproject(camera: pycolmap.Camera, xy_colmap: np.ndarray) -> np.ndarray:
 
 def _K(camera: pycolmap.Camera) -> np.ndarray:
     return np.asarray(camera.calibration_matrix(), dtype=np.float64)
+
+
+def _pinhole_pixels(camera: pycolmap.Camera, xy_colmap: np.ndarray) -> np.ndarray:
+    """COLMAP pixel coords (N, 2) -> undistorted pixel coords of the camera's pinhole K."""
+    n = _unproject(camera, xy_colmap)
+    K = _K(camera)
+    return n @ K[:2, :2].T + K[:2, 2]
 
 
 def estimate_two_view_geometry(
@@ -225,10 +238,11 @@ def estimate_two_view_geometry(
         camera0, camera1: the images' cameras (COLMAP conventions).
 
     Returns:
-        CALIBRATED (E and F = K1^-T E K0^-1) when both cameras have a focal prior and
-        ``conf.use_essential``; else UNCALIBRATED (F); DEGENERATE with no inliers when
-        fewer than ``conf.min_num_inliers`` survive. E/F map COLMAP coordinates of image 0
-        to image 1 (x1^T F x0 = 0), and ``inlier_matches`` index kps0 / kps1.
+        CALIBRATED when both cameras have a focal prior and ``conf.use_essential``: F is
+        fitted (MAGSAC++, ``max_error_px``) on undistorted pinhole pixels and
+        E = K1^T F K0; else UNCALIBRATED (F on the raw COLMAP pixels). DEGENERATE with no
+        inliers when fewer than ``conf.min_num_inliers`` survive. F maps (pinhole) pixels
+        of image 0 to image 1 (x1^T F x0 = 0), and ``inlier_matches`` index kps0 / kps1.
     """
     matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
     degenerate = pycolmap.TwoViewGeometry(
@@ -243,33 +257,18 @@ def estimate_two_view_geometry(
         conf.use_essential and camera0.has_prior_focal_length and camera1.has_prior_focal_length
     )
     if calibrated:
-        n0, n1 = _unproject(camera0, p0), _unproject(camera1, p1)
-        focal = 0.5 * (camera0.mean_focal_length() + camera1.mean_focal_length())
-        E, mask = cv2.findEssentialMat(
-            n0,
-            n1,
-            np.eye(3),
-            method=cv2.USAC_MAGSAC,
-            prob=conf.confidence,
-            threshold=conf.max_error_px / focal,
-            maxIters=conf.max_iters,
-        )
-        if E is None or E.shape != (3, 3) or mask is None:
-            return degenerate
-        F = np.linalg.inv(_K(camera1)).T @ E @ np.linalg.inv(_K(camera0))
-        F = F / (np.linalg.norm(F) + 1e-300)
-    else:
-        F, mask = cv2.findFundamentalMat(
-            p0,
-            p1,
-            method=cv2.USAC_MAGSAC,
-            ransacReprojThreshold=conf.max_error_px,
-            confidence=conf.confidence,
-            maxIters=conf.max_iters,
-        )
-        if F is None or F.shape != (3, 3) or mask is None:
-            return degenerate
-        E = None
+        p0, p1 = _pinhole_pixels(camera0, p0), _pinhole_pixels(camera1, p1)
+    F, mask = cv2.findFundamentalMat(
+        p0,
+        p1,
+        method=cv2.USAC_MAGSAC,
+        ransacReprojThreshold=conf.max_error_px,
+        confidence=conf.confidence,
+        maxIters=conf.max_iters,
+    )
+    if F is None or F.shape != (3, 3) or mask is None:
+        return degenerate
+    E = _K(camera1).T @ F @ _K(camera0) if calibrated else None
     inliers = matches[mask.ravel().astype(bool)]
     if len(inliers) < conf.min_num_inliers:
         return degenerate
@@ -288,23 +287,26 @@ def estimate_two_view_geometries(
     matches: dict[Pair, np.ndarray],
     conf: VerificationConfig = VerificationConfig(),
     progress: bool = False,
+    num_workers: int | None = 1,
 ) -> dict[Pair, pycolmap.TwoViewGeometry]:
-    """Our own verification of every pair (see :func:`estimate_two_view_geometry`).
+    """Our own verification of every pair (see :func:`estimate_two_view_geometry`), on
+    ``num_workers`` threads (None = one per CPU core; OpenCV releases the GIL).
 
     Returns only the pairs that pass (not DEGENERATE), keyed like ``matches``.
     """
     items = list(matches.items())
-    if progress:
-        from tqdm import tqdm
 
-        items = tqdm(items, desc="verify", unit="pair")
-    out: dict[Pair, pycolmap.TwoViewGeometry] = {}
-    for (n0, n1), m in items:
-        tvg = estimate_two_view_geometry(
+    def verify(item: tuple[Pair, np.ndarray]) -> pycolmap.TwoViewGeometry:
+        (n0, n1), m = item
+        return estimate_two_view_geometry(
             keypoints[n0], keypoints[n1], m, cameras[n0], cameras[n1], conf
         )
+
+    tvgs = parallel_map(verify, items, num_workers, "verify" if progress else None)
+    out: dict[Pair, pycolmap.TwoViewGeometry] = {}
+    for (pair, _), tvg in zip(items, tvgs, strict=True):
         if tvg.config != pycolmap.TwoViewGeometryConfiguration.DEGENERATE:
-            out[(n0, n1)] = tvg
+            out[pair] = tvg
     logger.info("our verification: %d / %d pairs verified", len(out), len(matches))
     return out
 

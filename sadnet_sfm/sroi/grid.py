@@ -14,7 +14,7 @@ import numpy as np
 
 from sadnet_sfm.types import ImageFeatures
 
-__all__ = ["cell_mask_from_mask", "sroi_grid_keypoints", "cell_centers"]
+__all__ = ["cell_mask_from_mask", "sroi_grid_keypoints", "cell_centers", "refine_keypoints"]
 
 
 def _check_mask(mask: np.ndarray, stride: int) -> np.ndarray:
@@ -175,24 +175,9 @@ def sroi_grid_keypoints(
         h, w = resp.shape
         rp = np.pad(resp, 1, mode="edge")
 
-        # 2-D quadratic (Newton) step on the 3 x 3 neighbourhood, as in SIFT: H d = -g.
-        c = rp[py + 1, px + 1].astype(np.float64)
-        xm, xp = rp[py + 1, px], rp[py + 1, px + 2]
-        ym, yp = rp[py, px + 1], rp[py + 2, px + 1]
-        gx, gy = 0.5 * (xp - xm), 0.5 * (yp - ym)
-        hxx, hyy = xp - 2.0 * c + xm, yp - 2.0 * c + ym
-        hxy = 0.25 * (rp[py + 2, px + 2] - rp[py + 2, px] - rp[py, px + 2] + rp[py, px])
-        det = hxx * hyy - hxy * hxy
-        ok = (det > 1e-12) & (hxx < 0)  # a proper maximum
-        safe = np.where(ok, det, 1.0)
-        dx = np.where(ok, -(hyy * gx - hxy * gy) / safe, 0.0)
-        dy = np.where(ok, -(hxx * gy - hxy * gx) / safe, 0.0)
-        # Fall back to separable 1-D fits where the 2-D fit is degenerate or leaves the pixel.
-        far = ~ok | (np.abs(dx) > 0.6) | (np.abs(dy) > 0.6)
-        dx1 = np.divide(-gx, hxx, out=np.zeros_like(c), where=hxx < -1e-12)
-        dy1 = np.divide(-gy, hyy, out=np.zeros_like(c), where=hyy < -1e-12)
-        dx = np.clip(np.where(far, dx1, dx), -0.49, 0.49)
-        dy = np.clip(np.where(far, dy1, dy), -0.49, 0.49)
+        # 2-D quadratic (Newton) step on the 3 x 3 neighbourhood, as in SIFT: H d = -g
+        # (separable 1-D fits where the 2-D fit is degenerate or leaves the pixel).
+        dx, dy = _quadratic_offsets(rp, px, py)
         # Peaks on the image border have a replicated neighbour: keep them integer.
         dx[(px == 0) | (px == w - 1)] = 0.0
         dy[(py == 0) | (py == h - 1)] = 0.0
@@ -205,3 +190,72 @@ def sroi_grid_keypoints(
         cell_mask=cell_mask,
         stride=stride,
     )
+
+
+def _quadratic_offsets(rp: np.ndarray, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Sub-pixel (dx, dy) in [-0.49, 0.49] of maxima at integer (px, py) of the response
+    ``rp`` padded by one pixel (edge mode): a 2-D Newton step on the 3 x 3 neighbourhood,
+    separable 1-D fits where it is degenerate or leaves the pixel."""
+    c = rp[py + 1, px + 1].astype(np.float64)
+    xm, xp = rp[py + 1, px], rp[py + 1, px + 2]
+    ym, yp = rp[py, px + 1], rp[py + 2, px + 1]
+    gx, gy = 0.5 * (xp - xm), 0.5 * (yp - ym)
+    hxx, hyy = xp - 2.0 * c + xm, yp - 2.0 * c + ym
+    hxy = 0.25 * (rp[py + 2, px + 2] - rp[py + 2, px] - rp[py, px + 2] + rp[py, px])
+    det = hxx * hyy - hxy * hxy
+    ok = (det > 1e-12) & (hxx < 0)
+    safe = np.where(ok, det, 1.0)
+    dx = np.where(ok, -(hyy * gx - hxy * gy) / safe, 0.0)
+    dy = np.where(ok, -(hxx * gy - hxy * gx) / safe, 0.0)
+    far = ~ok | (np.abs(dx) > 0.6) | (np.abs(dy) > 0.6)
+    dx1 = np.divide(-gx, hxx, out=np.zeros_like(c), where=hxx < -1e-12)
+    dy1 = np.divide(-gy, hyy, out=np.zeros_like(c), where=hyy < -1e-12)
+    dx = np.clip(np.where(far, dx1, dx), -0.49, 0.49)
+    dy = np.clip(np.where(far, dy1, dy), -0.49, 0.49)
+    return dx, dy
+
+
+def refine_keypoints(
+    image: np.ndarray, keypoints: np.ndarray, sigma: float, radius: int = 1
+) -> np.ndarray:
+    """Move keypoints to the nearest fixed-scale |DoG| maximum of a (finer) image.
+
+    Used to place the grid keypoints found at the working resolution on the original
+    image: the |DoG| of ``image`` at ``sigma`` (vs 1.6 sigma) is searched in the
+    (2 radius + 1)^2 window around each keypoint's nearest pixel, and the best pixel is
+    refined by the quadratic step of :func:`sroi_grid_keypoints`.
+
+    Args:
+        image: float32 (H, W) grey in [0, 1] (e.g. the original-resolution image).
+        keypoints: float (N, 2) (x, y) in ``image`` pixels (pixel centres at integers).
+        sigma: DoG scale in ``image`` pixels (``stride / 4`` divided by the working scale).
+        radius: search radius in pixels.
+
+    Returns:
+        float32 (N, 2): refined keypoints, within ``radius + 0.49`` px of the input.
+    """
+    img = np.asarray(image, np.float32)
+    if img.ndim != 2:
+        raise ValueError(f"image must be grey (H, W), got shape {img.shape}")
+    kps = np.asarray(keypoints, np.float64).reshape(-1, 2)
+    if len(kps) == 0:
+        return kps.astype(np.float32)
+    g1 = cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+    g2 = cv2.GaussianBlur(img, (0, 0), 1.6 * sigma, borderType=cv2.BORDER_REFLECT)
+    resp = np.abs(g1 - g2)
+    h, w = resp.shape
+    x0 = np.clip(np.floor(kps[:, 0] + 0.5).astype(int), 0, w - 1)
+    y0 = np.clip(np.floor(kps[:, 1] + 0.5).astype(int), 0, h - 1)
+    best_v = np.full(len(kps), -np.inf)
+    bx, by = x0.copy(), y0.copy()
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            xs, ys = np.clip(x0 + dx, 0, w - 1), np.clip(y0 + dy, 0, h - 1)
+            v = resp[ys, xs]
+            better = v > best_v
+            best_v[better], bx[better], by[better] = v[better], xs[better], ys[better]
+    rp = np.pad(resp, 1, mode="edge")
+    ddx, ddy = _quadratic_offsets(rp, bx, by)
+    ddx[(bx == 0) | (bx == w - 1)] = 0.0
+    ddy[(by == 0) | (by == h - 1)] = 0.0
+    return np.stack([bx + ddx, by + ddy], axis=1).astype(np.float32)
