@@ -168,3 +168,33 @@ def prepare_fox(root: str | Path, out_dir: str | Path) -> PreparedSet:
         raise FileNotFoundError(f"fox: no masks folder {Path(root) / 'masks'}")
     ref_path = save_reference(fox.cameras, Path(out_dir) / "reference.json")
     return PreparedSet(fox.image_dir, fox.masks_dir, ref_path)
+
+
+def reference_intrinsics(reference: str | Path) -> tuple[str, list[float]]:
+    """The shared intrinsics of a reference file, as COLMAP's model name and parameters.
+
+    OPENCV (fx, fy, cx, cy, k1, k2, p1, p2) when the reference has distortion, else PINHOLE
+    (fx, fy, cx, cy); the reference's K is in COLMAP's pixel convention already. For
+    ``sadnet-sfm reconstruct/baseline --camera-model M --camera-params P``.
+
+    Raises:
+        ValueError: the cameras of the reference do not share one set of intrinsics.
+    """
+    ref = load_reference(reference)
+    cams = list(ref.cameras.values())
+    if not cams:
+        raise ValueError(f"{reference} has no cameras")
+
+    def params(c: CameraReference) -> list[float]:
+        K = np.asarray(c.K, dtype=float)
+        p = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+        if c.distortion is not None:
+            p += [float(v) for v in c.distortion]
+        return p
+
+    first = params(cams[0])
+    for c in cams[1:]:
+        p = params(c)
+        if len(p) != len(first) or not np.allclose(p, first, rtol=1e-6, atol=1e-6):
+            raise ValueError(f"{reference}: the cameras do not share one set of intrinsics")
+    return ("OPENCV" if len(first) == 8 else "PINHOLE"), first

@@ -54,6 +54,8 @@ def main() -> None:
                         help="also run COLMAP SIFT restricted to the masks")
     parser.add_argument("--camera-model", default=None, help="known intrinsics, given to all runs")
     parser.add_argument("--camera-params", default=None, help="COLMAP order, comma separated")
+    parser.add_argument("--known-intrinsics", action="store_true",
+                        help="give every run the reference's intrinsics (--dataset only)")
     parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
                         help="extra options for `sadnet-sfm reconstruct`")
     args = parser.parse_args()
@@ -68,6 +70,11 @@ def main() -> None:
             raise SystemExit(f"{root} not found: the benchmark needs ../shared/data")
         prepared = (prepare_fox if args.dataset == "fox" else prepare_lego)(root, args.out / "data")
         images, masks, reference = prepared.images_dir, prepared.masks_dir, prepared.reference
+        if args.known_intrinsics:
+            from datasets.multiview import reference_intrinsics
+
+            model, params = reference_intrinsics(reference)
+            args.camera_model, args.camera_params = model, ",".join(f"{p:.10g}" for p in params)
     if images is None or masks is None:
         raise SystemExit("give --dataset, or --images and --masks")
 

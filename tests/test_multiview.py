@@ -14,9 +14,15 @@ from datasets.multiview import (
     prepare_fox,
     prepare_lego,
     read_lego_rgba,
+    reference_intrinsics,
 )
 from sadnet_sfm.io.images import read_mask
-from sadnet_sfm.io.reference import colmap_w2c_to_opengl_c2w, load_reference
+from sadnet_sfm.io.reference import (
+    CameraReference,
+    colmap_w2c_to_opengl_c2w,
+    load_reference,
+    save_reference,
+)
 
 LEGO = multiview_root("lego")
 FOX = multiview_root("fox")
@@ -130,3 +136,19 @@ def test_fox_loader(tmp_path) -> None:
     ref = load_reference(prepared.reference)
     assert ref.names == fox.image_names
     np.testing.assert_allclose(ref.cameras["0001.jpg"].t, cam.t)
+
+
+def test_reference_intrinsics(tmp_path):
+    K = np.array([[500.0, 0, 320.5], [0, 502.0, 240.25], [0, 0, 1]])
+    cam = CameraReference(np.eye(3), np.zeros(3), K, 640, 480)
+    save_reference({"a.png": cam, "b.png": cam}, tmp_path / "pin.json")
+    assert reference_intrinsics(tmp_path / "pin.json") == ("PINHOLE", [500.0, 502.0, 320.5,
+                                                                       240.25])
+    dist = CameraReference(np.eye(3), np.zeros(3), K, 640, 480, np.array([0.1, -0.2, 0, 0.01]))
+    save_reference({"a.png": dist}, tmp_path / "cv.json")
+    model, params = reference_intrinsics(tmp_path / "cv.json")
+    assert model == "OPENCV" and np.allclose(params, [500, 502, 320.5, 240.25, 0.1, -0.2, 0, 0.01])
+    other = CameraReference(np.eye(3), np.zeros(3), K * [[1.1], [1], [1]], 640, 480)
+    save_reference({"a.png": cam, "b.png": other}, tmp_path / "mixed.json")
+    with pytest.raises(ValueError, match="do not share"):
+        reference_intrinsics(tmp_path / "mixed.json")
