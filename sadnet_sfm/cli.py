@@ -52,6 +52,9 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                    help="known camera model for every image (COLMAP name, e.g. PINHOLE, OPENCV)")
     p.add_argument("--camera-params", default=None,
                    help="its parameters in COLMAP's order, comma separated (e.g. fx,fy,cx,cy)")
+    p.add_argument("--refine-intrinsics", action=argparse.BooleanOptionalAction, default=None,
+                   help="refine focal length and distortion in bundle adjustment (default: "
+                   "yes, unless --camera-params gives them)")
     p.add_argument("--remove-outliers", action="store_true", help="statistical outlier removal "
                    "on the exported point cloud")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty OUT")
@@ -159,6 +162,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         values["shared_camera"] = {"auto": None, "single": True, "per-image": False}[args.camera]
     if args.remove_outliers:
         values["remove_outliers"] = True
+    if args.refine_intrinsics is not None:
+        values["refine_intrinsics"] = args.refine_intrinsics
     model, params = _camera(args)
     if params is not None:
         values["intrinsics"] = {"model": model or "PINHOLE", "params": params}

@@ -101,3 +101,17 @@ def test_fox_first_12_views(tmp_path, matcher):
     assert rep.object_fraction > 0.95
     rec = pycolmap.Reconstruction(tmp_path / "out" / "sparse" / "0")
     assert sim3_centre_error(rec, names, np.array([centres[n] for n in names])) < 5e-2
+
+
+def test_given_intrinsics_are_kept_fixed_unless_asked():
+    from sadnet_sfm.sfm.pipeline import ReconstructConfig, _mapping_options
+
+    free = _mapping_options(ReconstructConfig())
+    assert free.ba_refine_focal_length and free.ba_refine_extra_params
+    known = {"model": "PINHOLE", "params": [500.0, 500.0, 320.0, 240.0]}
+    fixed = _mapping_options(ReconstructConfig(intrinsics=known))
+    assert not (fixed.ba_refine_focal_length or fixed.ba_refine_extra_params
+                or fixed.ba_refine_principal_point)
+    asked = _mapping_options(ReconstructConfig(intrinsics=known, refine_intrinsics=True))
+    assert asked.ba_refine_focal_length and asked.ba_refine_extra_params
+    assert not _mapping_options(ReconstructConfig(refine_intrinsics=False)).ba_refine_focal_length

@@ -54,9 +54,12 @@ def test_lego_registers_every_view_on_the_object(lego: dict) -> None:
     assert lego["num_points3d"] > 3000
 
 
-@pytest.mark.xfail(strict=True, reason="issue 2: symmetric lego, 23 of 50 cameras are placed "
-                   "on the mirrored side (rotation errors ~180 deg)")
 def test_lego_every_camera_right(lego: dict) -> None:
+    # Without the silhouette model check (sfm/silhouette.py) 23 of 50 cameras were placed
+    # on the mirrored side (rotation errors ~180 deg); measured with it: max 0.96 deg,
+    # median 0.27 deg (offline, on the session-1 database).
+    assert lego["extra"]["silhouette_check"]["misplaced"] == []
+    assert lego["pose_error"]["num_compared"] == 50
     assert lego["pose_error"]["rotation_deg_max"] <= 1.0
     assert lego["pose_error"]["rotation_deg_median"] <= 0.3
 

@@ -7,8 +7,8 @@ Stages (each a plain function from the modules it wires):
 2. features: ``matcher="hdm"``: sROI grid keypoints + dense descriptor + HOL
    (:func:`sadnet_sfm.matching.hdm.extract_features`, paper Sec. III-B);
    ``matcher="sift"``: OpenCV SIFT detected inside the mask, RootSIFT descriptors;
-3. pairs: exhaustive up to ``max_exhaustive`` images, else retrieval on the L2-normalised
-   mean descriptor of each image (:func:`sadnet_sfm.matching.pairs.select_pairs`);
+3. pairs: exhaustive up to ``max_exhaustive`` images, else retrieval on VLAD global
+   descriptors of each image's local descriptors (:mod:`sadnet_sfm.matching.pairs`);
 4. matching: HDM (eqs. 13-16) or mutual nearest neighbours + Lowe ratio;
 5. database (keypoints in original-image pixels; the +0.5 is added by
    :mod:`sadnet_sfm.sfm.database`), verification (``"ours"``: OpenCV MAGSAC++;
@@ -21,6 +21,7 @@ others in ``sparse/1..``), ``points.ply``, ``points.glb``, ``report.json``, ``co
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -29,7 +30,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from sadnet_sfm.config import from_dict, to_dict, write_config
 from sadnet_sfm.features.base import get_descriptor
@@ -43,7 +43,7 @@ from sadnet_sfm.io.images import (
 )
 from sadnet_sfm.io.outputs import prepare_output_dir
 from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
-from sadnet_sfm.matching.pairs import select_pairs, write_pairs_txt
+from sadnet_sfm.matching.pairs import select_pairs, vlad_descriptors, write_pairs_txt
 from sadnet_sfm.sfm.database import (
     VerificationConfig,
     estimate_two_view_geometries,
@@ -54,6 +54,8 @@ from sadnet_sfm.sfm.database import (
 from sadnet_sfm.sfm.export import export_points
 from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
 from sadnet_sfm.sfm.report import Report, write_run_report
+from sadnet_sfm.sfm.silhouette import map_with_silhouette_check
+from sadnet_sfm.sroi.grid import refine_keypoints
 from sadnet_sfm.types import ImageFeatures
 from sadnet_sfm.utils import parallel_map
 
@@ -86,6 +88,10 @@ class ReconstructConfig:
         max_image_size: features are computed with max(W, H) <= this (None = full size);
             keypoints are written in original-image pixels.
         stride, descriptor, refine, min_coverage: sROI grid options (HDM matcher).
+        refine_original: when features are computed on a downscaled image, move each
+            grid keypoint to the nearest fixed-scale |DoG| maximum of the original image
+            (same physical scale) before it is written to the database
+            (:func:`sadnet_sfm.sroi.grid.refine_keypoints`).
         hdm: HOL-Deep matching options (eqs. 13-16).
         sift_max_features, sift_ratio: SIFT matcher options.
         pairs, max_exhaustive, num_neighbors: pair selection ("auto": exhaustive up to
@@ -96,12 +102,22 @@ class ReconstructConfig:
             ``verify.min_num_inliers`` are also used for COLMAP's.
         shared_camera: None = one shared camera when all images have the same size.
         intrinsics: optional known intrinsics for every image (see ``camera_for_image``).
+        refine_intrinsics: refine focal length and distortion in bundle adjustment (as
+            ``mapping`` says). None = refine unless ``intrinsics`` gives full parameters:
+            given intrinsics are then trusted and kept fixed. Measured on fox with the true
+            OPENCV intrinsics: median rotation error 0.31 deg fixed, 0.44 deg refined.
         mapping: mapper options.
         num_workers: image pairs matched at once, each with one torch thread (None = one
             per CPU core). Small per-pair tensors scale badly with intra-op threads: on the
             2-core machine one fox pair takes 0.34 s with 2 torch threads under load and
             0.11 s with one.
         remove_outliers, outlier_nb_neighbors, outlier_std_ratio: export filtering.
+        silhouette_check: with masks, check the largest model against the silhouettes
+            (epipolar tangency of every pair of registered cameras,
+            :func:`sadnet_sfm.sfm.silhouette.map_with_silhouette_check`) and, while some
+            cameras disagree with the consistent group (lego: 23 of 50 placed on the
+            mirrored side), delete the verified pairs that support their placement and map
+            again (the check itself takes about a second for 50 cameras).
     """
 
     matcher: str = "hdm"
@@ -111,6 +127,7 @@ class ReconstructConfig:
     descriptor: str = "rootsift"
     refine: str = "dog"
     min_coverage: float = 0.5
+    refine_original: bool = False
     hdm: HDMConfig = field(default_factory=lambda: SFM_HDM)
     sift_max_features: int = 4096
     sift_ratio: float = 0.8
@@ -121,11 +138,13 @@ class ReconstructConfig:
     verify: VerificationConfig = field(default_factory=VerificationConfig)
     shared_camera: bool | None = None
     intrinsics: dict[str, Any] | None = None
+    refine_intrinsics: bool | None = None
     mapping: MappingConfig = field(default_factory=MappingConfig)
     num_workers: int | None = None
     remove_outliers: bool = False
     outlier_nb_neighbors: int = 20
     outlier_std_ratio: float = 2.0
+    silhouette_check: bool = True
 
     def __post_init__(self) -> None:
         if self.matcher not in MATCHERS:
@@ -141,6 +160,17 @@ class ReconstructConfig:
 
 
 _NESTED = {"hdm": HDMConfig, "verify": VerificationConfig, "mapping": MappingConfig}
+
+
+def _mapping_options(conf: ReconstructConfig) -> MappingConfig:
+    """``conf.mapping`` with the intrinsics refinement that ``conf.refine_intrinsics`` asks."""
+    refine = conf.refine_intrinsics
+    if refine is None:
+        refine = not (conf.intrinsics and "params" in conf.intrinsics)
+    if refine:
+        return conf.mapping
+    return dataclasses.replace(conf.mapping, ba_refine_focal_length=False,
+                               ba_refine_principal_point=False, ba_refine_extra_params=False)
 
 
 def reconstruct_config_from_dict(values: dict[str, Any] | None) -> ReconstructConfig:
@@ -275,8 +305,11 @@ def reconstruct(
     descriptor = get_descriptor(conf.descriptor) if conf.matcher == "hdm" else None
     dim = int(descriptor.dim) if descriptor is not None else 128
     keypoints: dict[str, np.ndarray] = {}
-    global_descs = []
-    for n in tqdm(names, desc="features", unit="img"):
+    local_descs: list[np.ndarray] = []  # for the global (retrieval) descriptors
+
+    def image_features(n: str) -> tuple[Any, np.ndarray, np.ndarray]:
+        """(ImageFeatures or SIFT (xy, desc) at the working resolution, keypoints in
+        original pixels, descriptors) of one image, all inside its original mask."""
         grey, scale = read_grey(images_dir / n, conf.max_image_size)
         mask = _resize_mask(masks[n], grey.shape)
         if conf.matcher == "hdm":
@@ -284,28 +317,40 @@ def reconstruct(
                 grey, mask, descriptor, conf.stride, conf.refine, conf.min_coverage
             )
             f.scale = scale
+            kps = f.keypoints_original()
+            if conf.refine_original and scale < 1.0 and conf.refine == "dog":
+                full, _ = read_grey(images_dir / n, None)
+                kps = refine_keypoints(full, kps, conf.stride / 4.0 / scale,
+                                       max(1, round(0.5 / scale)))
             # The grid lives on the resized mask; keep only points whose original-resolution
             # pixel is in the original mask, so that every observation is an object pixel.
-            f = f.subset(_inside(masks[n], f.keypoints_original()))
+            inside = _inside(masks[n], kps)
+            f = f.subset(inside)
+            desc = f.descriptors if f.descriptors is not None else np.zeros((0, dim), np.float32)
+            return f, kps[inside].astype(np.float32), desc
+        xy, desc = sift_features(grey, mask, conf.sift_max_features)
+        xy_orig = ((xy + 0.5) / scale - 0.5).astype(np.float32)
+        inside = _inside(masks[n], xy_orig)
+        return (xy[inside], desc[inside]), xy_orig[inside], desc[inside]
+
+    for n, (f, kps, desc) in zip(
+        names, parallel_map(image_features, names, conf.num_workers, "features", "img"),
+        strict=True,
+    ):
+        if conf.matcher == "hdm":
             feats[n] = f
-            keypoints[n] = f.keypoints_original().astype(np.float32)
-            desc = f.descriptors
         else:
-            xy, desc = sift_features(grey, mask, conf.sift_max_features)
-            xy_orig = ((xy + 0.5) / scale - 0.5).astype(np.float32)
-            inside = _inside(masks[n], xy_orig)
-            sift[n] = (xy[inside], desc[inside])
-            keypoints[n] = xy_orig[inside]
-            desc = desc[inside]
-        g = desc.mean(axis=0) if desc is not None and len(desc) else np.zeros(dim, np.float32)
-        global_descs.append(g)
+            sift[n] = f
+        keypoints[n] = kps
+        local_descs.append(desc)
     timings["features"] = time.perf_counter() - t
     num_kps = {n: len(k) for n, k in keypoints.items()}
     logger.info("features: mean %.0f keypoints per image", np.mean(list(num_kps.values())))
 
     t = time.perf_counter()
-    pairs = select_pairs(names, np.stack(global_descs), conf.max_exhaustive, conf.num_neighbors,
-                         mode=conf.pairs)
+    pairs = select_pairs(names, vlad_descriptors(local_descs), conf.max_exhaustive,
+                         conf.num_neighbors, mode=conf.pairs)
+    local_descs.clear()
     pairs_txt = write_pairs_txt(pairs, out_dir / "pairs.txt")
     def match_pair(pair: tuple[str, str]) -> np.ndarray:
         a, b = pair
@@ -326,7 +371,8 @@ def reconstruct(
     database = out_dir / "database.db"
     write_database(database, [(n, cameras[n]) for n in names], keypoints, matches, shared)
     if conf.verification == "ours":
-        tvgs = estimate_two_view_geometries(cameras, keypoints, matches, conf.verify, True)
+        tvgs = estimate_two_view_geometries(cameras, keypoints, matches, conf.verify, True,
+                                            conf.num_workers)
         write_two_view_geometries(database, tvgs)
         num_verified = len(tvgs)
     else:
@@ -352,8 +398,14 @@ def reconstruct(
     }
     t = time.perf_counter()
     recs = []
+    mapping = _mapping_options(conf)
     try:
-        recs = run_mapping_models(database, images_dir, out_dir, conf.mapper, conf.mapping)
+        if conf.silhouette_check and masks_dir is not None:
+            recs, extra["silhouette_check"] = map_with_silhouette_check(
+                database, images_dir, out_dir, masks, conf.mapper, mapping
+            )
+        else:
+            recs = run_mapping_models(database, images_dir, out_dir, conf.mapper, mapping)
     except RuntimeError as exc:
         logger.error("%s", exc)
         extra["error"] = str(exc)

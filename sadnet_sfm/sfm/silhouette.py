@@ -1,0 +1,615 @@
+"""Silhouette consistency of two-view geometries (epipolar tangency, frontier points).
+
+An epipolar plane that is tangent to the object touches it at a *frontier point*, which
+projects onto the outline of the silhouette in both images (Cipolla et al. 1995; Sinha &
+Pollefeys, "Camera network calibration and synchronization from silhouettes", 2010). So
+the two epipolar lines through the epipole e0 that are tangent to silhouette 0 must be
+the epipolar lines (through e1) that are tangent to silhouette 1: the pencil of epipolar
+planes meets the object in one interval, seen the same from both cameras.
+
+For a fundamental matrix F (x1^T F x0 = 0) and the convex hulls of the two masks:
+
+1. the two hull vertices of each silhouette whose lines through the epipole leave all
+   other vertices on one side are the tangent vertices (a projective test, valid for
+   epipoles far away or at infinity, where an angle parametrisation of the pencil is
+   badly conditioned);
+2. they are paired by the cyclic order (tangent, interior, tangent) of their lines in
+   the pencil through e1 (silhouette 0 transferred through F: lines F p), which F must
+   preserve; each of the two tangent correspondences (p_a <-> q_a, p_b <-> q_b) is scored
+   with its symmetric epipolar distance in pixels,
+   max(d(q, F p), d(p, F^T q)) — like a point match, it is 0 for the true F;
+3. a tangent whose vertex lies on the image border in either image is not used (the
+   silhouette is cut off there). When the epipole lies inside the hull of a silhouette
+   every epipolar plane meets the object and there are no tangents; this must then hold
+   in *both* images (the baseline meets the object's hull), else the pair fails.
+
+A ghost pair (matches on a repeated or symmetric part of the object, e.g. the two tracks
+of the lego bulldozer) yields an F that is consistent with the matched part but not with
+the whole outline, so its tangents usually disagree by many pixels; views whose outline is
+itself symmetric (lego from straight above: the rectangular base plate) cannot tell.
+
+Two uses:
+
+- pair level (:func:`filter_two_view_geometries`): the F of each verified pair. With the
+  true F the errors stay below 1.3 px on all 1225 lego pairs. On the 411 lego pairs verified
+  by our MAGSAC++ F (8 px): 142 of 200 ghost pairs (relative rotation > 30 deg off) fail,
+  7 of 157 pairs within 5 deg, and 44 of the 54 pairs 5-30 deg off, many of which have
+  right *matches* (median ~1 px from the true epipolar line) and an F fitted to a small
+  part of the object. Pairs within 5 deg leave 17 views disconnected from the other 33,
+  and mapping after this filter registers 47/50 with 20 still mirrored. So the pipeline
+  does not use this filter;
+- model level (:func:`map_with_silhouette_check`, used by the pipeline): the relative
+  pose of *every* pair of registered cameras, matched or not, from the model. A camera
+  placed on the mirrored side of a symmetric object is inconsistent with nearly all
+  cameras of the other side (lego: 99.6% of the cross pairs fail at 10 px, 8% of the
+  same-side pairs), which splits the model into a consistent group and misplaced cameras;
+  the verified pairs that the model explains between the two are the ghost pairs that put
+  them there.
+
+Coordinates: COLMAP pixel coordinates (origin at the top-left pixel's corner), like the F
+of :mod:`sadnet_sfm.sfm.database`; the hull is that of the mask's pixel *squares*.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pycolmap
+
+logger = logging.getLogger("sadnet_sfm")
+
+Pair = tuple[str, str]
+
+
+@dataclass(frozen=True)
+class SilhouetteConfig:
+    """Options of the epipolar-tangency test.
+
+    Attributes:
+        max_error_px: a pair fails when a usable tangent's symmetric epipolar distance
+            exceeds this (original-image pixels).
+        border_px: hull vertices closer than this to the image border are cut-off
+            silhouette, their tangents are not used.
+    """
+
+    max_error_px: float = 8.0
+    border_px: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not self.max_error_px > 0:
+            raise ValueError(f"max_error_px must be > 0, got {self.max_error_px}")
+        if self.border_px < 0:
+            raise ValueError(f"border_px must be >= 0, got {self.border_px}")
+
+
+@dataclass(frozen=True)
+class Outline:
+    """Convex hull of a mask's pixel squares, in COLMAP pixel coordinates.
+
+    Attributes:
+        vertices: float64 (M, 2) hull vertices (x, y), counter-clockwise in image axes.
+        on_border: bool (M,) vertices within ``border_px`` of the image border.
+        size: (W, H) of the image.
+    """
+
+    vertices: np.ndarray
+    on_border: np.ndarray
+    size: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class TangencyResult:
+    """Outcome of :func:`tangency_errors` for one pair.
+
+    Attributes:
+        errors_px: float64 (2,) symmetric epipolar distance of the two tangent
+            correspondences (start, end of the pencil interval); NaN where unusable.
+        epipole_inside: (image 0, image 1) whether the epipole lies inside the hull.
+        consistent: False when the errors exceed the threshold or the epipole is inside
+            the hull in only one image; True otherwise (also when nothing was testable).
+    """
+
+    errors_px: np.ndarray
+    epipole_inside: tuple[bool, bool]
+    consistent: bool
+
+    @property
+    def max_error_px(self) -> float:
+        """Largest usable error (NaN when no tangent was usable)."""
+        e = self.errors_px[np.isfinite(self.errors_px)]
+        return float(e.max()) if len(e) else float("nan")
+
+
+def mask_outline(mask: np.ndarray, border_px: float = 2.0) -> Outline | None:
+    """Convex hull of the object pixels of ``mask`` (bool (H, W)); None for an empty mask."""
+    mask = np.asarray(mask, dtype=bool)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be 2-D (H, W), got shape {mask.shape}")
+    h, w = mask.shape
+    contours, _ = cv2.findContours(
+        mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+    )
+    if not contours:
+        return None
+    centres = np.concatenate([c.reshape(-1, 2) for c in contours]).astype(np.float64)
+    # pixel (col, row) covers [col, col+1] x [row, row+1] in COLMAP coordinates
+    corners = np.concatenate([centres + d for d in ((0, 0), (1, 0), (0, 1), (1, 1))])
+    hull = cv2.convexHull(corners.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    b = float(border_px)
+    on_border = (
+        (hull[:, 0] <= b) | (hull[:, 1] <= b) | (hull[:, 0] >= w - b) | (hull[:, 1] >= h - b)
+    )
+    return Outline(hull, on_border, (w, h))
+
+
+def normalised_outline(outline: Outline, camera: pycolmap.Camera) -> Outline:
+    """The outline in normalised (undistorted) camera coordinates of ``camera``."""
+    xy = np.asarray(camera.cam_from_img(outline.vertices), dtype=np.float64)
+    return Outline(xy, outline.on_border, outline.size)
+
+
+def _homog(xy: np.ndarray) -> np.ndarray:
+    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+
+
+def _null_vector(M: np.ndarray) -> np.ndarray:
+    """Unit right null vector of a rank-2 (3, 3) matrix."""
+    return np.linalg.svd(M)[2][-1]
+
+
+def _inside_hull(e: np.ndarray, outline: Outline) -> bool:
+    """Whether the homogeneous point ``e`` (3,) lies inside the convex hull."""
+    if abs(e[2]) < 1e-12 * np.linalg.norm(e):
+        return False
+    xy = e[:2] / e[2]
+    return bool(cv2.pointPolygonTest(outline.vertices.astype(np.float32), tuple(xy), False) >= 0)
+
+
+def _tangents(e: np.ndarray, outline: Outline) -> tuple[int, int]:
+    """Indices of the two hull vertices whose lines through ``e`` are tangent to the hull.
+
+    Vertex i is a tangent vertex when every other vertex lies on one side of the line
+    e x v_i: the "+" tangent has them all on its positive side, the "-" tangent on its
+    negative side. The test is projective (no angle parametrisation), so it also holds for
+    epipoles far away or at infinity. ``e`` (3,) must lie outside the hull.
+    """
+    v = _homog(outline.vertices)
+    lines = np.cross(e[None, :] / np.linalg.norm(e), v)  # (M, 3)
+    d = (lines @ v.T) / np.maximum(np.linalg.norm(lines[:, :2], axis=1, keepdims=True), 1e-300)
+    return int(np.argmax(d.min(axis=1))), int(np.argmin(d.max(axis=1)))
+
+
+def _orientation(l0: np.ndarray, l1: np.ndarray, l2: np.ndarray, e: np.ndarray) -> float:
+    """Sign of the cyclic order of three lines (3,) of the pencil through ``e`` (3,).
+
+    For lines of one pencil, l x m is a multiple of e, and (l x m) . e is the determinant of
+    their pencil coordinates; the product over the three pairs does not depend on the
+    lines' signs and flips under an orientation-reversing map of the pencil.
+    """
+    dets = [np.dot(np.cross(a, b), e) for a, b in ((l0, l1), (l1, l2), (l2, l0))]
+    return float(np.sign(dets[0] * dets[1] * dets[2]))
+
+
+def _line_distance(lines: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Distance in pixels of points (N, 2) to lines (N, 3)."""
+    num = np.abs(np.sum(lines * _homog(xy), axis=1))
+    return num / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-300)
+
+
+def tangency_errors(
+    F: np.ndarray,
+    outline0: Outline,
+    outline1: Outline,
+    max_error_px: float = 8.0,
+    px_per_unit: float = 1.0,
+) -> TangencyResult:
+    """Epipolar-tangency errors of a fundamental matrix (module docstring, steps 1-3).
+
+    Args:
+        F: (3, 3) with x1^T F x0 = 0 in the outlines' coordinates (COLMAP pixels, or
+            normalised camera coordinates with F = E, see :func:`normalised_outline`).
+        outline0, outline1: the two silhouettes' hulls (:func:`mask_outline`).
+        max_error_px: threshold on the usable errors for ``consistent``.
+        px_per_unit: pixels per unit of the coordinates (1 for pixels, the focal length
+            for normalised coordinates); the errors are reported in pixels.
+    """
+    F = np.asarray(F, dtype=np.float64)
+    e0, e1 = _null_vector(F), _null_vector(F.T)
+    inside = (_inside_hull(e0, outline0), _inside_hull(e1, outline1))
+    nan = np.full(2, np.nan)
+    if inside[0] or inside[1]:
+        return TangencyResult(nan, inside, inside[0] and inside[1])
+    p, q = outline0.vertices, outline1.vertices
+    tp, tq = _tangents(e0, outline0), _tangents(e1, outline1)
+    # match the tangents by the cyclic order (tangent+, interior, tangent-) in pencil 1
+    g0, g1 = _homog(p.mean(axis=0, keepdims=True))[0], _homog(q.mean(axis=0, keepdims=True))[0]
+    o_transfer = _orientation(F @ _homog(p[[tp[0]]])[0], F @ g0, F @ _homog(p[[tp[1]]])[0], e1)
+    o_own = _orientation(*[np.cross(e1, x) for x in (_homog(q[[tq[0]]])[0], g1,
+                                                     _homog(q[[tq[1]]])[0])], e1)
+    i0 = np.array(tp)
+    i1 = np.array(tq if o_transfer == o_own else tq[::-1])
+    d1 = _line_distance(_homog(p[i0]) @ F.T, q[i1])  # in image 1: q to F p
+    d0 = _line_distance(_homog(q[i1]) @ F, p[i0])  # in image 0: p to F^T q
+    errors = np.maximum(d0, d1) * float(px_per_unit)
+    usable = ~(outline0.on_border[i0] | outline1.on_border[i1])
+    errors = np.where(usable, errors, np.nan)
+    finite = errors[np.isfinite(errors)]
+    consistent = bool(np.all(finite <= max_error_px))
+    return TangencyResult(errors, inside, consistent)
+
+
+def filter_two_view_geometries(
+    two_view_geometries: dict[Pair, pycolmap.TwoViewGeometry],
+    masks: dict[str, np.ndarray],
+    conf: SilhouetteConfig = SilhouetteConfig(),
+) -> tuple[dict[Pair, pycolmap.TwoViewGeometry], dict[Pair, TangencyResult]]:
+    """Drop the verified pairs whose F is inconsistent with the two silhouettes.
+
+    Args:
+        two_view_geometries: verified pairs keyed (name0, name1); their ``F`` maps COLMAP
+            coordinates of image name0 to name1.
+        masks: bool (H, W) mask per image name at original resolution.
+
+    Returns:
+        (kept geometries, per-pair :class:`TangencyResult` of every tested pair).
+    """
+    outlines: dict[str, Outline | None] = {}
+    kept: dict[Pair, pycolmap.TwoViewGeometry] = {}
+    results: dict[Pair, TangencyResult] = {}
+    for (n0, n1), tvg in two_view_geometries.items():
+        for n in (n0, n1):
+            if n not in outlines:
+                outlines[n] = mask_outline(masks[n], conf.border_px)
+        o0, o1 = outlines[n0], outlines[n1]
+        F = np.asarray(tvg.F, dtype=np.float64)
+        if o0 is None or o1 is None or not np.all(np.isfinite(F)) or np.allclose(F, 0):
+            kept[(n0, n1)] = tvg
+            continue
+        res = tangency_errors(F, o0, o1, conf.max_error_px)
+        results[(n0, n1)] = res
+        if res.consistent:
+            kept[(n0, n1)] = tvg
+    logger.info(
+        "silhouette tangency: %d / %d verified pairs kept (max error %.1f px)",
+        len(kept),
+        len(two_view_geometries),
+        conf.max_error_px,
+    )
+    return kept, results
+
+
+# ---------------------------------------------------------------------------------------
+# Model level: every pair of registered cameras, registered or matched or not.
+
+
+@dataclass(frozen=True)
+class ModelCheckConfig:
+    """Options of the model-level silhouette check (:func:`map_with_silhouette_check`).
+
+    Attributes:
+        max_error_px: tangency threshold for a pair of registered cameras (pixels).
+        border_px: see :class:`SilhouetteConfig`.
+        min_agreement: a camera belongs to the consistent group when it is consistent with
+            at least this share of the group's other members, else it is *misplaced*. On
+            lego a camera placed on the mirrored side agrees with 0-25% of the group (views
+            from straight above, whose silhouettes are symmetric, with both sides), a right
+            one with 97-100%.
+        max_rounds: re-mapping rounds at most.
+        support_px: a verified pair between the group and a misplaced camera *supports*
+            the wrong placement when at least ``support_fraction`` of its inliers lie
+            within this distance of the model's epipolar lines; such pairs are deleted
+            before re-mapping.
+        support_fraction: see ``support_px``.
+        protect_consistent: never delete a pair whose own F passes the pair-level
+            tangency test (:func:`tangency_errors` with ``pair_max_error_px``): on lego the
+            true pairs of a camera on a symmetric view would otherwise be deleted with the
+            ghost pairs of the cameras it is matched to.
+        pair_max_error_px: see ``protect_consistent``.
+    """
+
+    max_error_px: float = 10.0
+    border_px: float = 2.0
+    min_agreement: float = 0.5
+    max_rounds: int = 4
+    support_px: float = 4.0
+    support_fraction: float = 0.2
+    protect_consistent: bool = False
+    pair_max_error_px: float = 8.0
+
+
+def _pose(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
+    T = image.cam_from_world()
+    M = np.asarray(T.matrix(), dtype=np.float64)
+    return M[:, :3], M[:, 3]
+
+
+def _essential(image0: pycolmap.Image, image1: pycolmap.Image) -> np.ndarray:
+    """E (3, 3) of two registered images: x1^T E x0 = 0 in normalised coordinates."""
+    (R0, t0), (R1, t1) = _pose(image0), _pose(image1)
+    R = R1 @ R0.T
+    t = t1 - R @ t0
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return tx @ R
+
+
+def model_consistency(
+    rec: pycolmap.Reconstruction,
+    masks: dict[str, np.ndarray],
+    conf: ModelCheckConfig = ModelCheckConfig(),
+) -> tuple[list[str], np.ndarray]:
+    """Epipolar-tangency consistency of every pair of registered images of a model.
+
+    Returns:
+        (names of the registered images (M,), bool (M, M) consistency matrix, True on the
+        diagonal). A pair whose epipoles lie inside both hulls counts as consistent.
+    """
+    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    names = [im.name for im in images]
+    outlines = []
+    for im in images:
+        o = mask_outline(masks[im.name], conf.border_px)
+        outlines.append(None if o is None else normalised_outline(o, rec.cameras[im.camera_id]))
+    focal = [float(rec.cameras[im.camera_id].mean_focal_length()) for im in images]
+    m = len(images)
+    ok = np.eye(m, dtype=bool)
+    for i in range(m):
+        for j in range(i + 1, m):
+            if outlines[i] is None or outlines[j] is None:
+                ok[i, j] = ok[j, i] = True
+                continue
+            E = _essential(images[i], images[j])
+            res = tangency_errors(E, outlines[i], outlines[j], conf.max_error_px,
+                                  0.5 * (focal[i] + focal[j]))
+            ok[i, j] = ok[j, i] = res.consistent
+    return names, ok
+
+
+def consistent_group(consistency: np.ndarray, min_agreement: float = 0.5) -> np.ndarray:
+    """The largest group of cameras that agree with each other; bool (M,).
+
+    From every seed camera: start with it and its consistent partners, then iterate (a
+    camera is in the group when it is consistent with at least ``min_agreement`` of the
+    group's other members) until stable; the largest group over all seeds is returned.
+    Seeding from each camera matters: a view whose silhouette is itself symmetric (e.g.
+    seen from straight above) is consistent with both interpretations.
+    """
+    ok = np.asarray(consistency, dtype=bool)
+    m = len(ok)
+    best = np.zeros(m, dtype=bool)
+    for seed in range(m):
+        group = ok[seed].copy()
+        group[seed] = True
+        for _ in range(50):
+            new = _agreement(ok, group) >= min_agreement
+            new[seed] = True
+            if np.array_equal(new, group):
+                break
+            group = new
+        if group.sum() > best.sum():
+            best = group
+    return best
+
+
+def _agreement(consistency: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Share of the group's other members each camera is consistent with; float (M,)."""
+    m = len(group)
+    ok = (np.asarray(consistency, dtype=bool) & ~np.eye(m, dtype=bool)).astype(np.float64)
+    g = np.asarray(group, dtype=np.float64)
+    n_other = np.maximum(g.sum() - g, 1.0)
+    return (ok @ g) / n_other
+
+
+def supporting_pairs(
+    rec: pycolmap.Reconstruction,
+    database_path: str | Path,
+    group: set[str],
+    misplaced: set[str],
+    conf: ModelCheckConfig = ModelCheckConfig(),
+    masks: dict[str, np.ndarray] | None = None,
+) -> list[Pair]:
+    """Verified pairs between ``group`` and ``misplaced`` images that the model explains.
+
+    A pair supports the (wrong) relative placement when at least ``conf.support_fraction``
+    of its inlier matches lie within ``conf.support_px`` of the model's epipolar lines
+    (symmetric distance, pixels). With ``masks`` and ``conf.protect_consistent``, pairs
+    whose own F passes the pair-level tangency test are left out. Returns the pairs, keyed
+    as in the database.
+    """
+    from sadnet_sfm.sfm.database import read_database
+
+    contents = read_database(database_path)  # COLMAP coordinates, like the model
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+    out: list[Pair] = []
+    for (a, b), tvg in contents.two_view_geometries.items():
+        if not ((a in group and b in misplaced) or (a in misplaced and b in group)):
+            continue
+        inl = np.asarray(tvg.inlier_matches, dtype=np.int64).reshape(-1, 2)
+        if len(inl) == 0:
+            continue
+        ia, ib = by_name[a], by_name[b]
+        ca, cb = rec.cameras[ia.camera_id], rec.cameras[ib.camera_id]
+        xa = np.asarray(ca.cam_from_img(contents.keypoints[a][inl[:, 0]].astype(np.float64)))
+        xb = np.asarray(cb.cam_from_img(contents.keypoints[b][inl[:, 1]].astype(np.float64)))
+        E = _essential(ia, ib)
+        d1 = _line_distance(_homog(xa) @ E.T, xb) * float(cb.mean_focal_length())
+        d0 = _line_distance(_homog(xb) @ E, xa) * float(ca.mean_focal_length())
+        if np.mean(np.maximum(d0, d1) <= conf.support_px) < conf.support_fraction:
+            continue
+        if masks is not None and conf.protect_consistent:
+            o0, o1 = mask_outline(masks[a], conf.border_px), mask_outline(masks[b], conf.border_px)
+            if o0 is not None and o1 is not None and tangency_errors(
+                np.asarray(tvg.F, dtype=np.float64), o0, o1, conf.pair_max_error_px
+            ).consistent:
+                continue
+        out.append((a, b))
+    return out
+
+
+@dataclass(frozen=True)
+class ModelCheck:
+    """What :func:`check_model` found: image names in the consistent group / misplaced."""
+
+    group: list[str]
+    misplaced: list[str]
+
+
+def check_model(
+    rec: pycolmap.Reconstruction,
+    masks: dict[str, np.ndarray],
+    conf: ModelCheckConfig = ModelCheckConfig(),
+) -> ModelCheck:
+    """Split a model's registered images into the silhouette-consistent group
+    (:func:`consistent_group`) and the misplaced rest."""
+    names, ok = model_consistency(rec, masks, conf)
+    group = consistent_group(ok, conf.min_agreement)
+    return ModelCheck([n for n, g in zip(names, group, strict=True) if g],
+                      [n for n, g in zip(names, group, strict=True) if not g])
+
+
+def map_with_silhouette_check(
+    database_path: str | Path,
+    image_dir: str | Path,
+    output_dir: str | Path,
+    masks: dict[str, np.ndarray],
+    mapper: str = "incremental",
+    options: Any = None,
+    conf: ModelCheckConfig = ModelCheckConfig(),
+) -> tuple[list[pycolmap.Reconstruction], dict[str, Any]]:
+    """Mapping, then re-mapping while the largest model has misplaced cameras.
+
+    Each round: map (:func:`sadnet_sfm.sfm.mapping.run_mapping_models`), split the largest
+    model's cameras (:func:`check_model`); if some are misplaced, delete the verified pairs
+    that support their placement (:func:`supporting_pairs`) from the database and map
+    again. A new model is kept only when its consistent group is larger; otherwise the
+    deleted pairs are written back, the previous models are restored and the loop stops.
+
+    Returns:
+        (models, largest first, as :func:`run_mapping_models`; info dict with
+        ``rounds``, ``deleted_pairs``, ``misplaced`` (names in the returned model) and
+        ``consistent`` (size of its consistent group)).
+    """
+    from sadnet_sfm.sfm.database import read_database, write_two_view_geometries
+    from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
+
+    options = options if options is not None else MappingConfig()
+    database_path, output_dir = Path(database_path), Path(output_dir)
+    recs = run_mapping_models(database_path, image_dir, output_dir, mapper, options)
+    check = check_model(recs[0], masks, conf)
+    info: dict[str, Any] = {"rounds": 1, "deleted_pairs": 0, "restored_pairs": 0}
+    deleted: dict[Pair, pycolmap.TwoViewGeometry] = {}
+    logger.info("silhouette model check: %d consistent, %d misplaced cameras",
+                len(check.group), len(check.misplaced))
+    for _ in range(conf.max_rounds - 1):
+        if not check.misplaced:
+            break
+        pairs = supporting_pairs(recs[0], database_path, set(check.group),
+                                 set(check.misplaced), conf, masks)
+        if not pairs:
+            logger.info("silhouette model check: no verified pair supports the misplaced "
+                        "cameras; keeping the model")
+            break
+        saved = read_database(database_path).two_view_geometries
+        saved = {p: saved[p] for p in pairs}
+        with pycolmap.Database.open(database_path) as db:
+            ids = {im.name: int(im.image_id) for im in db.read_all_images()}
+            for a, b in pairs:
+                db.delete_two_view_geometry(ids[a], ids[b])
+        logger.info("silhouette model check: %d misplaced cameras, deleted %d supporting "
+                    "pairs, mapping again", len(check.misplaced), len(pairs))
+        try:
+            new = run_mapping_models(database_path, image_dir, output_dir, mapper, options)
+        except RuntimeError as exc:
+            logger.warning("silhouette model check: re-mapping failed (%s)", exc)
+            new = []
+        new_check = check_model(new[0], masks, conf) if new else None
+        info["rounds"] += 1
+        if new_check is None or len(new_check.group) <= len(check.group):
+            logger.info("silhouette model check: no improvement; restoring the previous model")
+            write_two_view_geometries(database_path, saved)
+            _write_models(recs, output_dir)
+            break
+        info["deleted_pairs"] += len(pairs)
+        deleted.update(saved)
+        recs, check = new, new_check
+        logger.info("silhouette model check: %d consistent, %d misplaced cameras",
+                    len(check.group), len(check.misplaced))
+    if deleted and not check.misplaced:
+        recs, check = _restore_unregistered(recs, check, deleted, database_path, image_dir,
+                                            output_dir, masks, mapper, options, conf, info)
+    info["misplaced"] = list(check.misplaced)
+    info["consistent"] = len(check.group)
+    return recs, info
+
+
+def _restore_unregistered(
+    recs: list[pycolmap.Reconstruction],
+    check: ModelCheck,
+    deleted: dict[Pair, pycolmap.TwoViewGeometry],
+    database_path: Path,
+    image_dir: str | Path,
+    output_dir: Path,
+    masks: dict[str, np.ndarray],
+    mapper: str,
+    options: Any,
+    conf: ModelCheckConfig,
+    info: dict[str, Any],
+) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
+    """Write back deleted pairs of images left out of the model whose own F passes the
+    pair-level tangency test, map again and keep the result when its consistent group is
+    larger and has no misplaced camera (a camera on a symmetric view can lose its true
+    pairs with the ghost pairs of its partners)."""
+    from sadnet_sfm.sfm.database import write_two_view_geometries
+    from sadnet_sfm.sfm.mapping import run_mapping_models
+
+    registered = {im.name for im in recs[0].images.values() if im.has_pose}
+    back = {}
+    for (a, b), tvg in deleted.items():
+        if a in registered and b in registered:
+            continue
+        o0, o1 = mask_outline(masks[a], conf.border_px), mask_outline(masks[b], conf.border_px)
+        if o0 is None or o1 is None:
+            continue
+        F = np.asarray(tvg.F, dtype=np.float64)
+        if tangency_errors(F, o0, o1, conf.pair_max_error_px).consistent:
+            back[(a, b)] = tvg
+    if not back:
+        return recs, check
+    write_two_view_geometries(database_path, back)
+    logger.info("silhouette model check: restored %d pairs of unregistered images, mapping "
+                "again", len(back))
+    try:
+        new = run_mapping_models(database_path, image_dir, output_dir, mapper, options)
+    except RuntimeError:
+        new = []
+    new_check = check_model(new[0], masks, conf) if new else None
+    info["rounds"] += 1
+    if new_check is not None and not new_check.misplaced and len(new_check.group) > len(
+        check.group
+    ):
+        info["restored_pairs"] = len(back)
+        return new, new_check
+    logger.info("silhouette model check: no improvement; restoring the previous model")
+    with pycolmap.Database.open(database_path) as db:
+        ids = {im.name: int(im.image_id) for im in db.read_all_images()}
+        for a, b in back:
+            db.delete_two_view_geometry(ids[a], ids[b])
+    _write_models(recs, output_dir)
+    return recs, check
+
+
+def _write_models(recs: list[pycolmap.Reconstruction], output_dir: Path) -> None:
+    """Rewrite ``output_dir/sparse/<k>`` with ``recs`` (as the mapper's output)."""
+    import shutil
+
+    sparse = output_dir / "sparse"
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    for k, rec in enumerate(recs):
+        d = sparse / str(k)
+        d.mkdir(parents=True)
+        rec.write(d)

@@ -1,0 +1,185 @@
+"""Epipolar tangency of silhouettes (sadnet_sfm/sfm/silhouette.py) on synthetic cameras.
+
+The object is a union of spheres (no symmetry); a sphere's silhouette is the convex hull of
+its projected surface samples, so the masks are exact up to rasterisation (< 1 px).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from sadnet_sfm.sfm.silhouette import (
+    SilhouetteConfig,
+    consistent_group,
+    mask_outline,
+    tangency_errors,
+)
+
+SIZE = 400
+K = np.array([[500.0, 0.0, SIZE / 2], [0.0, 500.0, SIZE / 2], [0.0, 0.0, 1.0]])  # COLMAP px
+SPHERES = [((0.0, 0.0, 0.0), 1.0), ((1.5, 0.2, 0.3), 0.5), ((-0.3, 0.9, 0.8), 0.4)]
+
+
+def _look_at(centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cam_from_world (R, t) of a camera at ``centre`` looking at the origin (z up)."""
+    z = -centre / np.linalg.norm(centre)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ centre
+
+
+def _camera(azimuth_deg: float, elevation_deg: float, dist: float = 6.0):
+    a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
+    return _look_at(dist * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]))
+
+
+def _render(R: np.ndarray, t: np.ndarray, size: int = SIZE, K_: np.ndarray = K) -> np.ndarray:
+    """bool (size, size) silhouette of the spheres."""
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    img = np.zeros((size, size), np.uint8)
+    for c, r in SPHERES:
+        X = np.asarray(c) + r * d
+        x = (X @ R.T + t) @ K_.T
+        xy = x[:, :2] / x[:, 2:]  # COLMAP coordinates; pixel centres at +0.5
+        hull = cv2.convexHull((xy - 0.5).astype(np.float32))
+        cv2.fillConvexPoly(img, np.round(hull).astype(np.int32), 1)
+    return img.astype(bool)
+
+
+def _F(P0: tuple[np.ndarray, np.ndarray], P1: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    (R0, t0), (R1, t1) = P0, P1
+    R = R1 @ R0.T
+    t = t1 - R @ t0
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    Kinv = np.linalg.inv(K)
+    return Kinv.T @ tx @ R @ Kinv
+
+
+def _mirrored(P: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The camera turned by 180 deg about the object's vertical axis (a 'ghost' pose)."""
+    S = np.diag([-1.0, -1.0, 1.0])
+    return P[0] @ S, P[1]
+
+
+VIEWS = [(0, 20), (35, 30), (80, 10), (150, 45), (200, 25), (300, 60)]
+
+
+@pytest.mark.parametrize("i,j", [(0, 1), (0, 2), (1, 3), (2, 4), (3, 5), (0, 5)])
+def test_true_fundamental_matrix_is_consistent(i: int, j: int) -> None:
+    P0, P1 = _camera(*VIEWS[i]), _camera(*VIEWS[j])
+    o0, o1 = mask_outline(_render(*P0)), mask_outline(_render(*P1))
+    res = tangency_errors(_F(P0, P1), o0, o1, max_error_px=2.0)
+    assert res.epipole_inside == (False, False)
+    assert np.all(np.isfinite(res.errors_px))
+    assert res.max_error_px < 2.0
+    assert res.consistent
+
+
+@pytest.mark.parametrize("i,j", [(0, 1), (0, 2), (1, 3), (2, 4), (3, 5)])
+def test_mirrored_pose_is_inconsistent(i: int, j: int) -> None:
+    P0, P1 = _camera(*VIEWS[i]), _camera(*VIEWS[j])
+    o0, o1 = mask_outline(_render(*P0)), mask_outline(_render(*P1))
+    res = tangency_errors(_F(P0, _mirrored(P1)), o0, o1, max_error_px=8.0)
+    assert not res.consistent
+    if not any(res.epipole_inside):
+        assert res.max_error_px > 8.0
+
+
+def test_perturbed_fundamental_matrix_fails() -> None:
+    P0, P1 = _camera(*VIEWS[0]), _camera(*VIEWS[1])
+    o0, o1 = mask_outline(_render(*P0)), mask_outline(_render(*P1))
+    R1, t1 = P1
+    c, s = np.cos(np.radians(8.0)), np.sin(np.radians(8.0))
+    Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])  # 8 deg in-plane roll of camera 1
+    res = tangency_errors(_F(P0, (Rz @ R1, Rz @ t1)), o0, o1, max_error_px=8.0)
+    assert not res.consistent
+
+
+def test_far_epipole_sideways_motion() -> None:
+    """Translation parallel to the image plane puts the epipoles (nearly) at infinity."""
+    R, t = _camera(0, 0)
+    P1 = (R, t + np.array([1.0, 0.0, 0.0]))
+    P0 = (R, t + np.array([0.0, 0.0, 1e-9]))
+    o0, o1 = mask_outline(_render(*P0)), mask_outline(_render(*P1))
+    res = tangency_errors(_F(P0, P1), o0, o1, max_error_px=2.0)
+    assert res.consistent and res.max_error_px < 2.0
+    wrong = (R, t + np.array([1.0, 0.15, 0.0]))  # tilted baseline: ~8.5 deg
+    assert not tangency_errors(_F(P0, wrong), o0, o1, max_error_px=4.0).consistent
+
+
+def test_epipole_inside_one_hull_only_fails() -> None:
+    P0, P1 = _camera(*VIEWS[0]), _camera(*VIEWS[1])
+    o0, o1 = mask_outline(_render(*P0)), mask_outline(_render(*P1))
+    # camera 1 moved straight towards the object along its axis: e1 is the image centre
+    # (inside hull 1) and e0 the projection of camera 1's centre (outside hull 0)
+    R1, t1 = P1
+    c1 = -R1.T @ t1
+    forward = (R1, -R1 @ (0.7 * c1))
+    res_fw = tangency_errors(_F(P1, forward), o1, o1, max_error_px=8.0)
+    assert res_fw.epipole_inside == (True, True) and res_fw.consistent  # forward motion
+    F = _F(P0, P1)
+    e1 = np.linalg.svd(F.T)[2][-1]
+    # a fake F whose epipole in image 0 is the hull centre, keeping e1 outside hull 1
+    centre0 = np.append(o0.vertices.mean(axis=0), 1.0)
+    A = np.linalg.svd(F)[2][-1]
+    H = np.eye(3) + np.outer(centre0 - A / A[2], [0, 0, 1])  # moves e0 to the centre
+    fake = F @ np.linalg.inv(H)
+    res = tangency_errors(fake, o0, o1)
+    assert res.epipole_inside[0] and not res.epipole_inside[1]
+    assert not res.consistent
+    e1_fake = np.linalg.svd(fake.T)[2][-1]
+    assert abs(abs(e1_fake @ e1) - 1.0) < 1e-9  # only the epipole in image 0 moved
+
+
+def test_cut_off_tangents_are_not_used() -> None:
+    P0, P1 = _camera(*VIEWS[0]), _camera(*VIEWS[2])
+    m0 = _render(*P0)
+    bottom = np.argwhere(m0.any(axis=1))[-1, 0]
+    cut = m0.copy()
+    cut[bottom - 20 :, :] = False  # the image ends 20 rows above the object's bottom
+    cut = cut[: bottom - 20]
+    o_cut = mask_outline(cut, border_px=2.0)
+    assert o_cut.on_border.any()
+    o1 = mask_outline(_render(*P1))
+    res = tangency_errors(_F(P0, P1), o_cut, o1, max_error_px=2.0)
+    # the tangent that touches the cut-off rows is NaN, the other one still agrees
+    assert np.isnan(res.errors_px).sum() == 1
+    assert res.max_error_px < 2.0 and res.consistent
+
+
+def test_mask_outline_pixel_squares() -> None:
+    m = np.zeros((20, 22), bool)
+    m[4:7, 5:9] = True  # rows 4-6, cols 5-8 -> COLMAP square [5, 9] x [4, 7]
+    o = mask_outline(m)
+    assert o.vertices[:, 0].min() == 5 and o.vertices[:, 0].max() == 9
+    assert o.vertices[:, 1].min() == 4 and o.vertices[:, 1].max() == 7
+    assert not o.on_border.any()
+    assert mask_outline(m, border_px=4.0).on_border.any()  # y = 4 is within 4 px
+    assert mask_outline(np.zeros((5, 5), bool)) is None
+    with pytest.raises(ValueError, match="2-D"):
+        mask_outline(np.zeros((2, 2, 2), bool))
+    with pytest.raises(ValueError, match="max_error_px"):
+        SilhouetteConfig(max_error_px=0)
+
+
+def test_consistent_group_two_interpretations() -> None:
+    """27 right cameras, 20 on the mirrored side, 1 symmetric view consistent with all."""
+    rng = np.random.default_rng(1)
+    n_a, n_b = 27, 20
+    lab = np.r_[np.zeros(n_a, int), np.ones(n_b, int), [2]]
+    m = len(lab)
+    ok = (lab[:, None] == lab[None, :]) & (rng.random((m, m)) < 0.9)
+    ok[lab == 2, :] = ok[:, lab == 2] = True
+    cross = (lab[:, None] != lab[None, :]) & (rng.random((m, m)) < 0.05)
+    ok = ok | cross
+    ok = ok & ok.T
+    np.fill_diagonal(ok, True)
+    group = consistent_group(ok)
+    assert group[:n_a].all() and not group[n_a : n_a + n_b].any() and group[-1]
+    assert consistent_group(np.ones((4, 4), bool)).all()
