@@ -27,6 +27,7 @@ class ImageFeatures:
     descriptors: np.ndarray | None = None  # float32 (N, D), L2-normalised deep/dense descriptor
     hol: np.ndarray | None = None  # float32 (N, 116), HOL histograms (eqs. 9-10)
     scale: float = 1.0  # working-resolution pixel = scale * original pixel; divide to go back
+    scores: np.ndarray | None = None  # float32 (N,), keypoint strength (|DoG| peak), or None
 
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
@@ -42,6 +43,7 @@ class ImageFeatures:
             descriptors=None if self.descriptors is None else self.descriptors[keep],
             hol=None if self.hol is None else self.hol[keep],
             scale=self.scale,
+            scores=None if self.scores is None else self.scores[keep],
         )
 
     def keypoints_original(self) -> np.ndarray:

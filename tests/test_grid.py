@@ -72,6 +72,13 @@ def test_keypoints_in_cell_and_mask(refine):
         moved = np.abs(f.keypoints[~flat] - centres[~flat]).max(axis=1) > 0.1
         assert moved.mean() > 0.9
         assert np.abs(f.keypoints - np.rint(f.keypoints)).max() > 0.05  # sub-pixel
+        # scores: the |DoG| peak of each cell; the textured cells are far stronger
+        assert f.scores.shape == (len(f),) and f.scores.dtype == np.float32
+        if flat.any():
+            assert np.median(f.scores[~flat]) > 10 * np.median(f.scores[flat]) + 1e-6
+        assert f.subset(~flat).scores.shape == ((~flat).sum(),)
+    else:
+        assert f.scores is None
 
 
 def test_center_mode_full_mask():

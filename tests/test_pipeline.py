@@ -115,3 +115,15 @@ def test_given_intrinsics_are_kept_fixed_unless_asked():
     asked = _mapping_options(ReconstructConfig(intrinsics=known, refine_intrinsics=True))
     assert asked.ba_refine_focal_length and asked.ba_refine_extra_params
     assert not _mapping_options(ReconstructConfig(refine_intrinsics=False)).ba_refine_focal_length
+
+
+def test_strongest_keeps_the_top_fraction_of_candidates():
+    from sadnet_sfm.sfm.pipeline import _strongest
+
+    scores = np.array([0.5, 0.9, 0.1, 0.7, 0.3, 0.8], np.float32)
+    cand = np.array([True, True, True, True, True, False])  # the 0.8 point is off the mask
+    keep = _strongest(scores, cand, 0.6)  # ceil(0.6 * 5) = 3 of the 5 candidates
+    np.testing.assert_array_equal(keep, [True, True, False, True, False, False])
+    assert not _strongest(scores, np.zeros(6, bool), 0.5).any()
+    with pytest.raises(ValueError, match="keypoint_fraction"):
+        ReconstructConfig(keypoint_fraction=0.0)

@@ -12,16 +12,17 @@ from pathlib import Path
 
 import pytest
 
-from datasets.multiview import multiview_root, prepare_fox, prepare_lego
+from datasets.multiview import multiview_root, prepare_fox, prepare_lego, reference_intrinsics
 from sadnet_sfm.sfm.baseline import run_colmap_sift
 from sadnet_sfm.sfm.evaluate import evaluate_output
-from sadnet_sfm.sfm.pipeline import reconstruct
+from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct
 
 pytestmark = pytest.mark.slow
 
 
-def _run(images: Path, masks: Path, reference: Path, out: Path) -> dict:
-    reconstruct(images, masks, out, overwrite=True)
+def _run(images: Path, masks: Path, reference: Path, out: Path,
+         conf: ReconstructConfig | None = None) -> dict:
+    reconstruct(images, masks, out, conf, overwrite=True)
     evaluate_output(out, reference, masks_dir=masks)
     return json.loads((out / "report.json").read_text())
 
@@ -43,8 +44,14 @@ def fox(tmp_path_factory: pytest.TempPathFactory) -> dict:
         pytest.skip("../shared/data/multiview/fox is absent (shared evaluation data)")
     tmp = tmp_path_factory.mktemp("fox")
     data = prepare_fox(root, tmp / "data")
-    ours = _run(data.images_dir, data.masks_dir, data.reference, tmp / "ours")
-    masked = run_colmap_sift(data.images_dir, tmp / "colmap_masked", masks_dir=data.masks_dir)
+    # transforms.json gives the cameras' OPENCV intrinsics: both runs get them (a user with
+    # calibrated cameras); without them every method is ~0.6 deg off this reference, whose
+    # principal point is 14.6 px off the image centre.
+    model, params = reference_intrinsics(data.reference)
+    conf = ReconstructConfig(intrinsics={"model": model, "params": params})
+    ours = _run(data.images_dir, data.masks_dir, data.reference, tmp / "ours", conf)
+    masked = run_colmap_sift(data.images_dir, tmp / "colmap_masked", masks_dir=data.masks_dir,
+                             camera_model=model, camera_params=params)
     return {"ours": ours, "colmap_masked": masked.to_dict()}
 
 
@@ -70,12 +77,15 @@ def test_fox_object_only_beats_masked_colmap(fox: dict) -> None:
     assert ours["object_fraction"] >= 0.98
     object_points = ours["object_fraction"] * ours["num_points3d"]
     assert object_points >= 2 * masked["num_points3d"]
-    # measured: median 0.654 deg, max 1.39 deg against transforms.json
-    assert ours["pose_error"]["rotation_deg_median"] <= 1.0
+    # measured with the true intrinsics: median 0.28-0.31 deg, max 0.98-1.52 deg against
+    # transforms.json (COLMAP masked SIFT, same intrinsics: 37/50 registered, 0.276 deg)
+    assert ours["pose_error"]["rotation_deg_median"] <= 0.5
     assert ours["pose_error"]["num_compared"] == 50
 
 
-@pytest.mark.xfail(strict=True, reason="issue 2: fox median rotation error 0.654 deg against "
-                   "transforms.json (COLMAP full-scene SIFT itself: 0.585 deg)")
+@pytest.mark.xfail(strict=True, reason="issue 2: fox median rotation error 0.28-0.31 deg "
+                   "against transforms.json with the true intrinsics; object-only COLMAP "
+                   "(masked SIFT) gets 0.276 deg, full-scene SIFT 0.022 deg (the reference "
+                   "is a full-scene COLMAP model)")
 def test_fox_rotation_target(fox: dict) -> None:
     assert fox["ours"]["pose_error"]["rotation_deg_median"] <= 0.2

@@ -88,6 +88,12 @@ class ReconstructConfig:
         max_image_size: features are computed with max(W, H) <= this (None = full size);
             keypoints are written in original-image pixels.
         stride, descriptor, refine, min_coverage: sROI grid options (HDM matcher).
+        keypoint_fraction: share of each image's sROI grid points kept for matching, the
+            strongest by |DoG| peak (``refine="dog"``); the sROI itself (HOL, eq. 15 areas)
+            stays the whole mask. On fox, grid points in the weakest |DoG| decile are 3x
+            less often in a track than those of the strongest (15% vs 44%) and have a
+            larger reprojection error (1.30 vs 0.99 px median); matching cost grows with
+            the square of the number of points.
         refine_original: when features are computed on a downscaled image, move each
             grid keypoint to the nearest fixed-scale |DoG| maximum of the original image
             (same physical scale) before it is written to the database
@@ -128,6 +134,7 @@ class ReconstructConfig:
     refine: str = "dog"
     min_coverage: float = 0.5
     refine_original: bool = False
+    keypoint_fraction: float = 1.0
     hdm: HDMConfig = field(default_factory=lambda: SFM_HDM)
     sift_max_features: int = 4096
     sift_ratio: float = 0.8
@@ -155,11 +162,24 @@ class ReconstructConfig:
             )
         if self.mapper not in ("incremental", "global"):
             raise ValueError(f"mapper must be 'incremental' or 'global', got {self.mapper!r}")
+        if not 0.0 < self.keypoint_fraction <= 1.0:
+            raise ValueError(f"keypoint_fraction must be in (0, 1], got {self.keypoint_fraction}")
         if self.max_image_size is not None and self.max_image_size < 16:
             raise ValueError(f"max_image_size must be >= 16 or None, got {self.max_image_size}")
 
 
 _NESTED = {"hdm": HDMConfig, "verify": VerificationConfig, "mapping": MappingConfig}
+
+
+def _strongest(scores: np.ndarray, candidates: np.ndarray, fraction: float) -> np.ndarray:
+    """bool (N,): the ``fraction`` of the ``candidates`` (bool (N,)) with the largest scores."""
+    keep = np.zeros(len(scores), dtype=bool)
+    idx = np.flatnonzero(candidates)
+    k = int(np.ceil(fraction * len(idx)))
+    if k > 0:
+        order = np.argsort(-scores[idx], kind="stable")[:k]
+        keep[idx[order]] = True
+    return keep
 
 
 def _mapping_options(conf: ReconstructConfig) -> MappingConfig:
@@ -325,6 +345,8 @@ def reconstruct(
             # The grid lives on the resized mask; keep only points whose original-resolution
             # pixel is in the original mask, so that every observation is an object pixel.
             inside = _inside(masks[n], kps)
+            if conf.keypoint_fraction < 1.0 and f.scores is not None:
+                inside &= _strongest(f.scores, inside, conf.keypoint_fraction)
             f = f.subset(inside)
             desc = f.descriptors if f.descriptors is not None else np.zeros((0, dim), np.float32)
             return f, kps[inside].astype(np.float32), desc

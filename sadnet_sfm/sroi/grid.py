@@ -123,7 +123,8 @@ def sroi_grid_keypoints(
 
     Returns:
         ImageFeatures with keypoints float32 (N, 2), cells int32 (N, 2) (col, row) in row-major
-        cell order, cell_mask bool (Hc, Wc), stride, ``descriptors`` and ``hol`` None.
+        cell order, cell_mask bool (Hc, Wc), stride, ``scores`` float32 (N,) the |DoG| peak
+        of each cell (``"dog"``; None for ``"center"``), ``descriptors`` and ``hol`` None.
     """
     image = np.asarray(image)
     mask = _check_mask(mask, stride)
@@ -189,6 +190,7 @@ def sroi_grid_keypoints(
         cells=cells,
         cell_mask=cell_mask,
         stride=stride,
+        scores=peak.astype(np.float32) if refine == "dog" else None,
     )
 
 
