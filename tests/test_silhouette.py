@@ -183,3 +183,24 @@ def test_consistent_group_two_interpretations() -> None:
     group = consistent_group(ok)
     assert group[:n_a].all() and not group[n_a : n_a + n_b].any() and group[-1]
     assert consistent_group(np.ones((4, 4), bool)).all()
+
+
+def test_warm_start_model_only_for_few_misplaced() -> None:
+    import pycolmap
+
+    from sadnet_sfm.sfm.silhouette import ModelCheckConfig, _start_model
+
+    opts = pycolmap.SyntheticDatasetOptions()
+    opts.num_rigs, opts.num_frames_per_rig = 1, 20
+    rec = pycolmap.synthesize_dataset(opts)
+    names = sorted(im.name for im in rec.images.values())
+    conf = ModelCheckConfig(warm_start_max_fraction=0.1)
+    start = _start_model(rec, set(names[:2]), "incremental", conf)
+    assert start is not None and start.num_reg_images() == 18
+    assert {im.name for im in start.images.values() if im.has_pose} == set(names[2:])
+    assert rec.num_reg_images() == 20  # the input is not changed
+    assert _start_model(rec, set(), "incremental", conf).num_reg_images() == 20
+    assert _start_model(rec, set(names[:3]), "incremental", conf) is None  # 3 > 0.1 * 20
+    assert _start_model(rec, set(names[:2]), "global", conf) is None
+    never = ModelCheckConfig(warm_start_max_fraction=-1.0)
+    assert _start_model(rec, set(), "incremental", never) is None

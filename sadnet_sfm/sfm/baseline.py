@@ -31,6 +31,10 @@ from sadnet_sfm.sfm.report import Report, write_run_report
 
 logger = logging.getLogger("sadnet_sfm")
 
+#: COLMAP's stock mapper settings for the baseline (global BAs to their iteration limit, no
+#: extra final BA), so that the comparison is with COLMAP as users run it.
+COLMAP_MAPPING = MappingConfig(ba_global_function_tolerance=0.0, final_ba=False)
+
 
 @dataclass(frozen=True)
 class SiftBaselineConfig:
@@ -43,7 +47,7 @@ class SiftBaselineConfig:
     camera_mode: str
     max_num_features: int = 8192
     num_threads: int = -1
-    mapping: MappingConfig = MappingConfig()
+    mapping: MappingConfig = COLMAP_MAPPING
     camera_model: str | None = None
     camera_params: list[float] | None = None
 
@@ -83,7 +87,8 @@ def run_colmap_sift(
             nonzero = object); SIFT features outside are dropped by COLMAP.
         max_image_size: SIFT extraction resizes so max(W, H) <= this (None = full size).
         mapper: "incremental" (COLMAP) or "global" (GLOMAP).
-        mapping: mapper options (``MappingConfig()`` when None).
+        mapping: mapper options (when None: ``COLMAP_MAPPING``, COLMAP's stock incremental
+            mapper, without our faster global-BA tolerance and final BA).
         camera_model, camera_params: known intrinsics for every image in COLMAP's model
             and parameter order (``ImageReaderOptions.camera_model/camera_params``), as
             ``reconstruct``'s ``intrinsics``; None = COLMAP's defaults (EXIF or 1.2 max(W, H)).
@@ -94,7 +99,7 @@ def run_colmap_sift(
         ``extra["error"]``.
     """
     t_start = time.perf_counter()
-    mapping = mapping if mapping is not None else MappingConfig()
+    mapping = mapping if mapping is not None else COLMAP_MAPPING
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     names = list_images(images_dir)
     prepare_output_dir(out_dir, overwrite)

@@ -8,6 +8,7 @@ temporary ``output_dir/.mapping_tmp`` that is removed afterwards.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import shutil
 from dataclasses import dataclass
@@ -21,7 +22,19 @@ logger = logging.getLogger("sadnet_sfm")
 
 @dataclass(frozen=True)
 class MappingConfig:
-    """Options of the mapper (mapped onto pycolmap's option objects)."""
+    """Options of the mapper (mapped onto pycolmap's option objects).
+
+    ``ba_global_function_tolerance`` (incremental; pycolmap's default 0 runs each global BA
+    to its iteration limit): Ceres stops a global BA when the cost changes by less than
+    this fraction. 1e-4 cut the mapping CPU time on fox (50 images, fixed intrinsics)
+    from 26-29 s to 16-20 s with rotation error median 0.30 / max 0.8-1.0 deg (two runs;
+    0 gave 0.28-0.34 / 1.5-2.4, the max varying between multi-threaded runs); 1e-3 saved
+    little more (17.5 s, 0.35 / 1.3). Raising ``ba_global_frames_ratio`` /
+    ``points_ratio`` to 1.3 saved another ~2 s but raised the median to 0.33-0.38.
+    ``final_ba`` then runs one more global BA to convergence (tolerance 0) on every
+    incremental model: 0.2-0.5 s for 50 images; lego (silhouette check, cold rounds)
+    0.306 / 1.18 -> 0.297 / 1.00 deg, fox 0.305 / 1.00 -> 0.293 / 0.91.
+    """
 
     min_num_matches: int = 15  # min verified inliers for a pair to be used
     min_model_size: int = 3  # min registered images for a model to be kept
@@ -31,6 +44,8 @@ class MappingConfig:
     init_min_tri_angle: float = 16.0  # incremental: degrees
     abs_pose_min_num_inliers: int = 30  # incremental: registration of a new image
     filter_max_reproj_error: float = 4.0  # incremental: px
+    ba_global_function_tolerance: float = 1e-4  # incremental: relative cost change (above)
+    final_ba: bool = True  # incremental: a last global BA to convergence (above)
     ba_refine_focal_length: bool = True
     ba_refine_principal_point: bool = False
     ba_refine_extra_params: bool = True
@@ -62,10 +77,22 @@ def incremental_options(
     o.mapper.init_min_tri_angle = conf.init_min_tri_angle
     o.mapper.abs_pose_min_num_inliers = conf.abs_pose_min_num_inliers
     o.mapper.filter_max_reproj_error = conf.filter_max_reproj_error
+    o.ba_global_function_tolerance = conf.ba_global_function_tolerance
     o.mapper.num_threads = conf.num_threads
     o.mapper.random_seed = conf.random_seed
     o.triangulation.random_seed = conf.random_seed
     return o
+
+
+def final_bundle_adjustment(
+    rec: pycolmap.Reconstruction, conf: MappingConfig, image_dir: Path | str = "."
+) -> None:
+    """Global BA of ``rec`` in place with the incremental mapper's global-BA options from
+    ``conf`` (intrinsics refinement, loss) but run to convergence (function tolerance 0)."""
+    o = incremental_options(dataclasses.replace(conf, ba_global_function_tolerance=0.0),
+                            Path(image_dir))
+    pycolmap.bundle_adjustment(rec, o.get_global_bundle_adjustment())
+    rec.update_point_3d_errors()
 
 
 def global_options(conf: MappingConfig, image_dir: Path) -> pycolmap.GlobalPipelineOptions:
@@ -129,6 +156,7 @@ def run_mapping_models(
     output_dir: str | Path,
     mapper: Literal["incremental", "global"] = "incremental",
     options: MappingConfig = MappingConfig(),
+    input_model: pycolmap.Reconstruction | None = None,
 ) -> list[pycolmap.Reconstruction]:
     """Run the mapper on a database with verified two-view geometries.
 
@@ -138,6 +166,10 @@ def run_mapping_models(
         image_dir: the image folder (for point colours).
         output_dir: models go to ``output_dir/sparse/<k>``, largest first.
         mapper: "incremental" (COLMAP) or "global" (GLOMAP).
+        input_model: incremental only: a model built from this database whose registered
+            images are kept as the start (pycolmap's ``input_path``); the mapper registers
+            the other images into it (and may start further models from the rest) instead
+            of starting from an initial pair.
 
     Returns:
         all non-empty models, largest first (``sparse/0``, ``sparse/1``, ...).
@@ -150,14 +182,24 @@ def run_mapping_models(
         raise FileNotFoundError(f"database {database_path} does not exist")
     if mapper not in ("incremental", "global"):
         raise ValueError(f"mapper must be 'incremental' or 'global', got {mapper!r}")
+    if input_model is not None and mapper != "incremental":
+        raise ValueError(f"input_model needs mapper='incremental', got {mapper!r}")
     tmp = output_dir / ".mapping_tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     logger.info("mapping (%s): %s", mapper, options)
     if mapper == "incremental":
+        input_path = ""
+        if input_model is not None:
+            input_path = str(tmp / "input")
+            Path(input_path).mkdir()
+            input_model.write(input_path)
+            logger.info("mapping: starting from a model with %d registered images",
+                        input_model.num_reg_images())
         models = pycolmap.incremental_mapping(
-            database_path, image_dir, tmp, incremental_options(options, image_dir)
+            database_path, image_dir, tmp, incremental_options(options, image_dir),
+            input_path=input_path,
         )
     else:
         if options.calibrate_view_graph:
@@ -168,6 +210,9 @@ def run_mapping_models(
     shutil.rmtree(tmp, ignore_errors=True)
     recs = sorted(models.values(), key=_model_key, reverse=True)
     recs = [r for r in recs if r.num_reg_images() > 0]
+    if mapper == "incremental" and options.final_ba:
+        for rec in recs:
+            final_bundle_adjustment(rec, options, image_dir)
     if not recs:
         with pycolmap.Database.open(database_path) as db:
             n_img, n_ver = db.num_images(), db.num_verified_image_pairs()

@@ -310,6 +310,17 @@ class ModelCheckConfig:
             true pairs of a camera on a symmetric view would otherwise be deleted with the
             ghost pairs of the cameras it is matched to.
         pair_max_error_px: see ``protect_consistent``.
+        warm_start_max_fraction: incremental mapper: a re-mapping round whose misplaced
+            cameras are at most this share of the registered ones starts from the previous
+            model without them (the consistent group keeps its poses and points) and only
+            registers the rest, instead of mapping from scratch. < 0: never. Fox (1 of
+            50 misplaced, round rejected): 1.2 s instead of ~16 s. Warm starts of lego's
+            big rounds (23 and 13 of 50 misplaced) cost 25-30 s less but left a camera on
+            a symmetric view flipped by 180 deg (undetectable by the check) in one of two
+            runs and rotation max 2.2 deg in the other, hence the default.
+        warm_start_restore: also warm-start the round that restores pairs of unregistered
+            images (:func:`_restore_unregistered`). Lego: 1.7 s instead of ~9 s, but
+            rotation median / max 0.235 / 1.12 deg (2 identical runs) against 0.31 / 0.99 cold.
     """
 
     max_error_px: float = 10.0
@@ -320,6 +331,8 @@ class ModelCheckConfig:
     support_fraction: float = 0.2
     protect_consistent: bool = False
     pair_max_error_px: float = 8.0
+    warm_start_max_fraction: float = 0.1
+    warm_start_restore: bool = False
 
 
 def _pose(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
@@ -487,6 +500,8 @@ def map_with_silhouette_check(
     that support their placement (:func:`supporting_pairs`) from the database and map
     again. A new model is kept only when its consistent group is larger; otherwise the
     deleted pairs are written back, the previous models are restored and the loop stops.
+    A round with few misplaced cameras starts from the previous model without them
+    (``conf.warm_start_max_fraction``), which costs a fraction of mapping from scratch.
 
     Returns:
         (models, largest first, as :func:`run_mapping_models`; info dict with
@@ -521,8 +536,10 @@ def map_with_silhouette_check(
                 db.delete_two_view_geometry(ids[a], ids[b])
         logger.info("silhouette model check: %d misplaced cameras, deleted %d supporting "
                     "pairs, mapping again", len(check.misplaced), len(pairs))
+        start = _start_model(recs[0], set(check.misplaced), mapper, conf)
         try:
-            new = run_mapping_models(database_path, image_dir, output_dir, mapper, options)
+            new = run_mapping_models(database_path, image_dir, output_dir, mapper, options,
+                                     start)
         except RuntimeError as exc:
             logger.warning("silhouette model check: re-mapping failed (%s)", exc)
             new = []
@@ -582,8 +599,9 @@ def _restore_unregistered(
     write_two_view_geometries(database_path, back)
     logger.info("silhouette model check: restored %d pairs of unregistered images, mapping "
                 "again", len(back))
+    start = _start_model(recs[0], set(), mapper, conf) if conf.warm_start_restore else None
     try:
-        new = run_mapping_models(database_path, image_dir, output_dir, mapper, options)
+        new = run_mapping_models(database_path, image_dir, output_dir, mapper, options, start)
     except RuntimeError:
         new = []
     new_check = check_model(new[0], masks, conf) if new else None
@@ -600,6 +618,24 @@ def _restore_unregistered(
             db.delete_two_view_geometry(ids[a], ids[b])
     _write_models(recs, output_dir)
     return recs, check
+
+
+def _start_model(
+    rec: pycolmap.Reconstruction, drop: set[str], mapper: str, conf: ModelCheckConfig
+) -> pycolmap.Reconstruction | None:
+    """A copy of ``rec`` without the images ``drop`` (their frames deregistered) as the
+    start of a re-mapping round; None (map from scratch) unless the mapper is incremental
+    and ``drop`` is small enough (``conf.warm_start_max_fraction``)."""
+    n_reg = rec.num_reg_images()
+    if mapper != "incremental" or conf.warm_start_max_fraction < 0 or (
+        drop and len(drop) > conf.warm_start_max_fraction * n_reg
+    ):
+        return None
+    start = pycolmap.Reconstruction(rec)
+    for im in rec.images.values():
+        if im.name in drop and im.has_pose:
+            start.deregister_frame(im.frame_id)
+    return start
 
 
 def _write_models(recs: list[pycolmap.Reconstruction], output_dir: Path) -> None:

@@ -1,0 +1,66 @@
+"""Mapping options and starting the incremental mapper from an existing model."""
+
+from __future__ import annotations
+
+import pycolmap
+import pytest
+
+from sadnet_sfm.sfm.database import (
+    VerificationConfig,
+    estimate_two_view_geometries,
+    write_database,
+    write_two_view_geometries,
+)
+from sadnet_sfm.sfm.mapping import MappingConfig, incremental_options, run_mapping_models
+from tests.test_database import _camera, _sim3_centre_error, synthetic_scene
+
+CONF = MappingConfig(ba_refine_focal_length=False, ba_refine_extra_params=False)
+
+
+def _database(tmp_path, n_images: int = 6):
+    names, centres, kps, matches = synthetic_scene(n_images=n_images)
+    cams = {n: _camera() for n in names}
+    db_path = tmp_path / "database.db"
+    write_database(db_path, [(n, cams[n]) for n in names], kps, matches, shared_camera=True)
+    write_two_view_geometries(db_path, estimate_two_view_geometries(cams, kps, matches,
+                                                                    VerificationConfig()))
+    (tmp_path / "images").mkdir()
+    return db_path, names, centres
+
+
+def test_incremental_options_global_ba_tolerance():
+    assert incremental_options(CONF, "img").ba_global_function_tolerance == pytest.approx(
+        CONF.ba_global_function_tolerance
+    )
+    zero = MappingConfig(ba_global_function_tolerance=0.0)
+    assert incremental_options(zero, "img").ba_global_function_tolerance == 0.0
+
+
+def test_mapping_from_input_model_registers_the_rest(tmp_path):
+    db_path, names, centres = _database(tmp_path)
+    rec = run_mapping_models(db_path, tmp_path / "images", tmp_path / "a", options=CONF)[0]
+    assert rec.num_reg_images() == len(names)
+    start = pycolmap.Reconstruction(rec)
+    dropped = [im for im in rec.images.values() if im.name in names[-2:]]
+    for im in dropped:
+        start.deregister_frame(im.frame_id)
+    assert start.num_reg_images() == len(names) - 2
+    kept_pose = {im.name: im.cam_from_world().matrix() for im in start.images.values()
+                 if im.has_pose}
+    recs = run_mapping_models(db_path, tmp_path / "images", tmp_path / "b", options=CONF,
+                              input_model=start)
+    new = recs[0]
+    assert new.num_reg_images() == len(names)
+    assert _sim3_centre_error(new, names, centres) < 1e-3
+    # the start model's frame is kept (up to the BA's refinement), not re-initialised
+    by_name = {im.name: im for im in new.images.values()}
+    n = next(iter(kept_pose))
+    assert abs(by_name[n].cam_from_world().matrix() - kept_pose[n]).max() < 1e-3
+    assert not (tmp_path / "b" / ".mapping_tmp").exists()
+
+
+def test_input_model_needs_incremental(tmp_path):
+    db_path, _, _ = _database(tmp_path, n_images=3)
+    with pytest.raises(ValueError, match="incremental"):
+        run_mapping_models(db_path, tmp_path / "images", tmp_path / "o", "global", CONF,
+                           pycolmap.Reconstruction())
