@@ -84,6 +84,18 @@ def incremental_options(
     return o
 
 
+def write_models(recs: list[pycolmap.Reconstruction], output_dir: str | Path) -> None:
+    """(Re)write ``output_dir/sparse/<k>`` with ``recs``, largest first (the mapper's
+    output layout); an existing ``sparse`` folder is replaced."""
+    sparse = Path(output_dir) / "sparse"
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    for k, rec in enumerate(recs):
+        d = sparse / str(k)
+        d.mkdir(parents=True)
+        rec.write(d)
+
+
 def final_bundle_adjustment(
     rec: pycolmap.Reconstruction, conf: MappingConfig, image_dir: Path | str = "."
 ) -> None:
@@ -223,13 +235,7 @@ def run_mapping_models(
             f"init_min_num_inliers={options.init_min_num_inliers}), too little baseline "
             "(init_min_tri_angle), or wrong intrinsics; try lowering those thresholds."
         )
-    sparse = output_dir / "sparse"
-    if sparse.exists():
-        shutil.rmtree(sparse)
-    for k, rec in enumerate(recs):
-        d = sparse / str(k)
-        d.mkdir(parents=True)
-        rec.write(d)
+    write_models(recs, output_dir)
     best = recs[0]
     logger.info(
         "mapping: %d model(s); largest has %d registered images, %d points",

@@ -61,6 +61,8 @@ import cv2
 import numpy as np
 import pycolmap
 
+from sadnet_sfm.sfm.mapping import write_models
+
 logger = logging.getLogger("sadnet_sfm")
 
 Pair = tuple[str, str]
@@ -548,7 +550,7 @@ def map_with_silhouette_check(
         if new_check is None or len(new_check.group) <= len(check.group):
             logger.info("silhouette model check: no improvement; restoring the previous model")
             write_two_view_geometries(database_path, saved)
-            _write_models(recs, output_dir)
+            write_models(recs, output_dir)
             break
         info["deleted_pairs"] += len(pairs)
         deleted.update(saved)
@@ -616,7 +618,7 @@ def _restore_unregistered(
         ids = {im.name: int(im.image_id) for im in db.read_all_images()}
         for a, b in back:
             db.delete_two_view_geometry(ids[a], ids[b])
-    _write_models(recs, output_dir)
+    write_models(recs, output_dir)
     return recs, check
 
 
@@ -636,16 +638,3 @@ def _start_model(
         if im.name in drop and im.has_pose:
             start.deregister_frame(im.frame_id)
     return start
-
-
-def _write_models(recs: list[pycolmap.Reconstruction], output_dir: Path) -> None:
-    """Rewrite ``output_dir/sparse/<k>`` with ``recs`` (as the mapper's output)."""
-    import shutil
-
-    sparse = output_dir / "sparse"
-    if sparse.exists():
-        shutil.rmtree(sparse)
-    for k, rec in enumerate(recs):
-        d = sparse / str(k)
-        d.mkdir(parents=True)
-        rec.write(d)
