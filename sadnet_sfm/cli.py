@@ -104,6 +104,9 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
                    help="sROI source (default: inferred from the given files, else full; "
                    "hot: the infrared image's warmest objects)")
     p.add_argument("--transform", choices=["tps", "homography"], default="tps")
+    p.add_argument("--dense-stride", type=int, default=None,
+                   help="px between the visible points of the dense coarse-to-fine stage "
+                   "(default 4; 0 = off: the transform is fitted on the grid inliers)")
     p.add_argument("--overwrite", action="store_true")
 
 
@@ -204,7 +207,12 @@ def cmd_register(args: argparse.Namespace) -> int:
     from .config import from_dict
     from .registration.pipeline import RegisterConfig, register
 
-    conf = from_dict(RegisterConfig, {"transform": args.transform})
+    values: dict = {"transform": args.transform}
+    if args.dense_stride is not None:
+        if args.dense_stride < 0:
+            raise ValueError(f"--dense-stride must be >= 0, got {args.dense_stride}")
+        values["dense"] = {"stride": args.dense_stride}
+    conf = from_dict(RegisterConfig, values)
     classes = tuple(int(c) for c in args.classes.split(",") if c.strip())
     report = register(args.ir, args.vis, args.out, ir_mask=args.ir_mask, vis_mask=args.vis_mask,
                       ir_boxes=args.ir_boxes, vis_boxes=args.vis_boxes, roi=args.roi,

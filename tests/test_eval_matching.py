@@ -111,6 +111,10 @@ def test_hdm_beats_identity(far_results: dict) -> None:
     hdm = far_results["methods"]["hdm"]
     assert hdm["accuracy"] > far_results["methods"]["identity"]["accuracy"] + 0.5
     assert hdm["mean_correct"] > 20
+    # the dense coarse-to-fine control points beat the 8 px grid ends (smooth known warp)
+    assert hdm["num_dense_per_pair"] > 100
+    assert hdm["epe_dense_median_px"] < 1.0 < hdm["epe_median_px"], hdm
+    assert far_results["methods"]["identity"]["epe_dense_median_px"] is None  # not run
 
 
 def test_rejects_bad_arguments(tmp_path: Path) -> None:
@@ -130,7 +134,8 @@ def test_real_msrs_flow(tmp_path: Path) -> None:
     matches / 96.2 correct / 0.696, hdm_plain 90.8 / 64.6 / 0.712, identity 179.6 / 25.2 /
     0.140, dense_sift 62.8 / 18.9 / 0.301. hdm EPE (median over pairs, px): TPS 5.27 /
     homography 4.95 on the grid ends, 5.14 / 4.12 after the fine level (no registration:
-    14.8). Floors below those figures."""
+    14.8); after the dense coarse-to-fine stage (registration/dense.py, settings from the
+    TNO / LLVIP development set) 4.31 / 4.30. Floors below those figures."""
     res = eval_matching(DATA, tmp_path / "out", methods=["hdm", "identity", "dense_sift"])
     m = res["methods"]
     assert res["num_pairs"] == 13 and res["num_skipped"] == 7
@@ -143,6 +148,8 @@ def test_real_msrs_flow(tmp_path: Path) -> None:
                 "epe_fine_homography_median_px"):
         assert m["hdm"][key] < 0.45 * none, (key, m["hdm"][key], none)
     assert m["hdm"]["epe_fine_homography_median_px"] < m["hdm"]["epe_homography_median_px"]
+    assert m["hdm"]["epe_dense_median_px"] < 4.8 < m["hdm"]["epe_median_px"]
+    assert m["hdm"]["epe_dense_homography_median_px"] < 0.45 * none
 
 
 def test_guided_matcher_and_fine_level_on_synthetic_pair() -> None:

@@ -82,6 +82,7 @@ def test_register_images_recovers_warp(synthetic_pair):
     inner[60:181, 125:196] = True  # the sROI without its outer margin
     e = epe(res.backward_map, gt, inner)
     assert e["median"] < 1.0 and e["mean"] < 1.5, e  # measured 0.24 / 0.34 px
+    assert res.num_dense > 100 and len(res.control_vis) == res.num_dense  # dense stage ran
     err = np.linalg.norm(_ir_to_vis(res.pts_ir.astype(np.float64)) - res.pts_vis, axis=1)
     assert np.mean(err[res.inliers] < 3.0) > 0.9
 
@@ -110,6 +111,7 @@ def test_register_writes_outputs(synthetic_pair, tmp_path):
     disk = json.loads((out / "report.json").read_text())
     assert disk["num_matches"] == rep["num_matches"] >= disk["num_inliers"] > 0
     assert disk["transform"] == "tps"
+    assert disk["num_dense_matches"] > 0
     assert set(disk["metrics"]) == {"AG", "CE", "EI", "MI", "SSIM", "CT"}
     assert "total" in disk["timings_s"]
     with pytest.raises(FileExistsError):
@@ -158,6 +160,7 @@ def test_msrs_day_pairs_register(tmp_path):
     hdm = res["methods"]["hdm"]
     assert hdm["accuracy"] > 0.75 and hdm["mean_correct"] > 80
     assert hdm["epe_median_px"] < 5.0 and hdm["epe_fine_median_px"] < 5.0
+    assert hdm["epe_dense_median_px"] < 4.0 and hdm["num_dense_per_pair"] > 50  # 3.41, 388
 
 
 def test_folded_descriptor_is_contrast_inversion_invariant():
@@ -182,9 +185,10 @@ def test_config_from_dict_and_sroi_spec(synthetic_pair, tmp_path):
 
     conf = from_dict(RegisterConfig, {"transform": "homography",
                                       "guided": {"stage1": {"theta": 0.1}},
-                                      "fine": {"radius": 4}})
+                                      "fine": {"radius": 4}, "dense": {"stride": 0}})
     assert conf.guided.stage1.theta == 0.1 and to_dict(conf)["guided"]["stage1"]["theta"] == 0.1
-    assert conf.fine.radius == 4
+    assert conf.fine.radius == 4 and conf.dense.stride == 0
+    assert to_dict(conf)["dense"]["stride"] == 0
     with pytest.raises(ValueError, match="tps_reg"):
         RegisterConfig(tps_reg="loo")
     with pytest.raises(ValueError, match="unknown option"):

@@ -41,6 +41,14 @@ registered TNO and LLVIP pairs (not on msrs_flow, which is kept for scoring); th
 NOT reduce the control-point error (3.25 px on the grid, 4.7 px refined; background regions
 of TNO / LLVIP have little shared structure), while on msrs_flow person boxes it lowered the
 registration EPE (see ``registration/eval_matching.py``); report both when changing it.
+
+Dense re-matching (:func:`dense_rematch`, used by ``registration/dense.py``): visible points
+every 4 px inside the visible sROI are matched by the same orientation correlation in a
++-6 px window around the infrared position predicted by a TPS of the (fine) grid inliers,
+with a sub-pixel peak, a backward check (1.5 px) and a local-consistency check (1 px from
+the median correction within 24 px). It uses neither HOL nor the sROI shapes, so it is free
+of the pull of eqs. 9-11 towards the (differently sized) sROI outlines; the kept matches are
+the control points of the final TPS.
 """
 
 from __future__ import annotations
@@ -63,6 +71,8 @@ __all__ = [
     "orientation_field",
     "refine_points_orientation",
     "refine_matches",
+    "DenseConfig",
+    "dense_rematch",
 ]
 
 
@@ -449,3 +459,126 @@ def refine_matches(
     desc = conf.make_descriptor(descriptor)
     d1 = np.asarray(desc(np.asarray(image1, np.float32), np.asarray(pts1, np.float32)))
     return refine_points(desc, np.asarray(image0, np.float32), pts0, d1, conf.radius)[0]
+
+
+@dataclass(frozen=True)
+class DenseConfig:
+    """Dense re-matching around a predicted transform (:func:`dense_rematch`).
+
+    The classical coarse-to-fine step after the grid matches: visible points on a finer
+    grid are matched in a small window around the infrared position that the current
+    transform predicts, by the HOL-free orientation correlation of the fine level, with a
+    sub-pixel peak, a backward (infrared -> visible) check and a local-consistency check.
+
+    Attributes:
+        stride: visible sample spacing (px, working resolution); 0 = off.
+        radius: search radius (px) around the prediction (1 px steps).
+        half_patch: correlation patch half side (px).
+        smoothing, norm_sigma: orientation field options (see :func:`orientation_field`).
+        min_score: minimum normalised correlation at the peak.
+        backward_tol_px: the backward search from the infrared match must land within this
+            distance of the visible point (0 = no backward check).
+        consistency_radius_px, consistency_tol_px: a correction (match - prediction) must lie
+            within ``tol`` of the median correction of the kept points within ``radius``.
+        iterations: re-match / refit rounds.
+        noise_std_px: per-axis noise of a dense match end (working px), for the UBRE choice
+            of the TPS regularisation of the refit. Larger than the measured spread of the
+            dense matches (1-2.5 px): their errors are correlated between neighbours, and a
+            smoother TPS did better.
+
+    Defaults chosen on the synthetic-warp TNO / LLVIP development set
+    (``datasets/ir_vis_dev.py``, every other pair, 35 pairs; msrs_flow kept for testing):
+    median EPE of the TPS on the dense control points 2.72 px against 3.65 px on the
+    fine-level grid inliers (homography: 3.37 / 3.53). Tried there: half_patch 8 / 12 / 16 /
+    20 (3.27 / 3.28 / 3.16 / 2.97 at tol 2 or noise 2), radius 9 (3.32), stride 3 (3.14),
+    2 iterations (2.86 vs 2.94), consistency tol 1 vs 2 px (3.06 vs 3.16), noise_std_px
+    0.5 / 1 / 2 / 3 / 4 / 6 (3.11 / 3.06 / 2.94 / 2.75 / 2.72 / 2.67), min_score 0.15
+    (no change), starting from the grid ends instead of the fine level (3.15).
+    """
+
+    stride: int = 4
+    radius: int = 6
+    half_patch: int = 16
+    smoothing: float = 1.0
+    norm_sigma: float = 4.0
+    min_score: float = 0.0
+    backward_tol_px: float = 1.5
+    consistency_radius_px: float = 24.0
+    consistency_tol_px: float = 1.0
+    iterations: int = 1
+    noise_std_px: float = 4.0
+
+    def __post_init__(self) -> None:
+        if self.stride < 0 or self.radius < 1 or self.half_patch < 2:
+            raise ValueError(f"DenseConfig: stride must be >= 0, radius >= 1, half_patch >= 2; "
+                             f"got {self.stride}, {self.radius}, {self.half_patch}")
+        if self.iterations < 1 or not self.noise_std_px > 0:
+            raise ValueError(f"DenseConfig: iterations must be >= 1 and noise_std_px > 0, got "
+                             f"{self.iterations}, {self.noise_std_px}")
+
+
+def _median_consistency(pts: np.ndarray, corr: np.ndarray, radius: float, tol: float,
+                        ok: np.ndarray) -> np.ndarray:
+    """bool (K,): corr[k] within ``tol`` of the median correction of the ``ok`` points within
+    ``radius`` of pts[k] (including itself); points with fewer than 3 such neighbours fail."""
+    from scipy.spatial import cKDTree
+
+    keep = np.zeros(len(pts), bool)
+    idx_ok = np.flatnonzero(ok)
+    if idx_ok.size < 3:
+        return keep
+    tree = cKDTree(pts[idx_ok])
+    for k in idx_ok:
+        nb = idx_ok[tree.query_ball_point(pts[k], radius)]
+        if nb.size < 3:
+            continue
+        keep[k] = np.linalg.norm(corr[k] - np.median(corr[nb], axis=0)) <= tol
+    return keep
+
+
+def dense_rematch(
+    image0: np.ndarray, image1: np.ndarray, mask1: np.ndarray, predict, conf: DenseConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dense matches of image 1 (visible) points in image 0 (infrared) near a prediction.
+
+    Args:
+        image0: float32 (H0, W0) grey infrared image; image1: float32 (H1, W1) visible.
+        mask1: bool (H1, W1) visible sROI; samples on a ``conf.stride`` grid inside it.
+        predict: callable float (M, 2) visible points -> (M, 2) predicted infrared points
+            (e.g. the TPS of the grid matches).
+        conf: options.
+
+    Returns:
+        (pts0 float32 (K, 2) infrared, pts1 float32 (K, 2) visible, score float32 (K,)) of
+        the kept matches (K may be 0).
+    """
+    empty = (np.zeros((0, 2), np.float32),) * 2 + (np.zeros(0, np.float32),)
+    if conf.stride <= 0:
+        return empty
+    h1, w1 = mask1.shape
+    off = conf.stride // 2
+    ys, xs = np.mgrid[off:h1:conf.stride, off:w1:conf.stride]
+    inside = mask1[ys, xs]
+    pts1 = np.stack([xs[inside], ys[inside]], 1).astype(np.float64)
+    if len(pts1) < 3:
+        return empty
+    pred = np.asarray(predict(pts1), np.float64)
+    h0, w0 = image0.shape[:2]
+    ok = (pred[:, 0] >= 0) & (pred[:, 0] <= w0 - 1) & (pred[:, 1] >= 0) & (pred[:, 1] <= h0 - 1)
+    pts1, pred = pts1[ok], pred[ok]
+    if len(pts1) < 3:
+        return empty
+    opts = dict(radius=conf.radius, half_patch=conf.half_patch, smoothing=conf.smoothing,
+                norm_sigma=conf.norm_sigma)
+    pts0, score = refine_points_orientation(image0, image1, pred, pts1, **opts)
+    pts0 = pts0.astype(np.float64)
+    corr = pts0 - pred
+    good = (score >= conf.min_score) & (np.abs(corr).max(1) < conf.radius - 0.5)
+    if conf.backward_tol_px > 0 and good.any():
+        back, _ = refine_points_orientation(image1, image0, pts1[good], pts0[good], **opts)
+        bad = np.linalg.norm(back - pts1[good], axis=1) > conf.backward_tol_px
+        good[np.flatnonzero(good)[bad]] = False
+    good &= _median_consistency(pts1, corr, conf.consistency_radius_px,
+                                conf.consistency_tol_px, good)
+    return (pts0[good].astype(np.float32), pts1[good].astype(np.float32),
+            score[good].astype(np.float32))

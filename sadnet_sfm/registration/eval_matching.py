@@ -18,7 +18,12 @@ correspondence (the paper's rule). Per method we report
   same inliers; ``epe_tps_fixed_reg_median_px``: TPS with the former fixed reg 0.05;
   ``epe_fine_*``: the same three after the fine level (the infrared end of every inlier
   refined, ``matching/guided.py``: what ``sadnet-sfm register`` fits). The fine level does
-  not change the match counts (Table II counts grid matches).
+  not change the match counts (Table II counts grid matches);
+  ``epe_dense_median_px`` / ``epe_dense_homography_median_px``: TPS (UBRE with the dense
+  match noise) / least-squares homography on the control points of the dense coarse-to-fine
+  stage started from the fine-level inliers (``registration/dense.py``, what
+  ``sadnet-sfm register`` fits by default; settings chosen on the synthetic-warp TNO / LLVIP
+  development set of ``datasets/ir_vis_dev.py``, not on msrs_flow); ``num_dense`` per pair.
   A pair with too few inliers (< 4) is scored as unregistered (identity map) and counted in
   ``epe_fallback_pairs``.
 
@@ -72,6 +77,7 @@ from sadnet_sfm.features import get_descriptor
 from sadnet_sfm.features import orient_ms as _orient_ms  # noqa: F401  (registers the backend)
 from sadnet_sfm.io.outputs import prepare_output_dir
 from sadnet_sfm.matching.guided import (
+    DenseConfig,
     FineConfig,
     GuidedConfig,
     guided_hdm_match,
@@ -79,6 +85,7 @@ from sadnet_sfm.matching.guided import (
     refine_matches,
 )
 from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
+from sadnet_sfm.registration.dense import dense_control_points
 from sadnet_sfm.registration.pipeline import RegisterConfig
 from sadnet_sfm.registration.ransac import ransac_inliers
 from sadnet_sfm.registration.warp import homography_backward_map, tps_backward_map
@@ -180,7 +187,7 @@ def _in_mask(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
                inv_gt: np.ndarray, vi_mask: np.ndarray, none_epe: float,
-               fine: FineConfig) -> dict:
+               fine: FineConfig, dense: DenseConfig | None = None) -> dict:
     """Median EPE inside the visible sROI of transforms fitted on the RANSAC inliers of the
     matches (p0 in ir_warp, p1 in vi): TPS (reg by UBRE with the grid quantisation noise
     8 / sqrt(12) px), TPS (fixed reg 0.05, the former setting), least-squares
@@ -189,9 +196,13 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     from sadnet_sfm.fusion.metrics import epe
 
     keys = ("epe_tps", "epe_tps_fixed", "epe_hom", "epe_tps_fine", "epe_tps_fixed_fine",
-            "epe_hom_fine")
+            "epe_hom_fine", "epe_tps_dense", "epe_hom_dense")
     out = dict.fromkeys(keys, none_epe)
     out["epe_fallback"] = True
+    out["num_dense"] = 0
+    dense = DenseConfig(stride=0) if dense is None else dense
+    if dense.stride <= 0:  # not run for this method
+        out["epe_tps_dense"] = out["epe_hom_dense"] = None
     if len(p0) < 4:
         return out
     inl = ransac_inliers(p0, p1, model="homography", threshold=RANSAC_PX)
@@ -201,11 +212,19 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     vis = p1[inl].astype(np.float64)
     grid_ir = p0[inl].astype(np.float64)
     fine_ir = refine_matches(ir, vi, p0[inl], p1[inl], fine).astype(np.float64)
-    for suffix, irp in (("", grid_ir), ("_fine", fine_ir)):
+    d_vis, d_ir, used = dense_control_points(ir, vi, vi_mask, vis, fine_ir, dense, QUANT_STD)
+    out["num_dense"] = int(len(d_vis)) if used else 0
+    sets = [("", vis, grid_ir, QUANT_STD), ("_fine", vis, fine_ir, QUANT_STD)]
+    if dense.stride > 0:
+        noise = dense.noise_std_px if used else QUANT_STD
+        sets.append(("_dense", d_vis.astype(np.float64), d_ir.astype(np.float64), noise))
+    for suffix, vis, irp, noise in sets:
         for key, reg in (("epe_tps", TPS_REG), ("epe_tps_fixed", TPS_REG_FIXED)):
+            if key + suffix not in out:
+                continue
             try:
                 bmap, _ = tps_backward_map(vis, irp, vi_mask.shape, reg=reg,
-                                           noise_std=QUANT_STD)
+                                           noise_std=noise)
                 out[key + suffix] = float(epe(bmap, inv_gt, vi_mask)["median"])
             except ValueError as exc:
                 logger.info("TPS fit failed (%s); scored as unregistered", exc)
@@ -238,6 +257,10 @@ def _summarise(rows: list[dict]) -> dict:
         "epe_fine_median_px": med("epe_tps_fine"),
         "epe_fine_homography_median_px": med("epe_hom_fine"),
         "epe_fine_tps_fixed_reg_median_px": med("epe_tps_fixed_fine"),
+        "epe_dense_median_px": med("epe_tps_dense"),
+        "epe_dense_homography_median_px": med("epe_hom_dense"),
+        "epe_dense_tps_per_pair_px": [r["epe_tps_dense"] for r in rows],
+        "num_dense_per_pair": float(np.mean([r["num_dense"] for r in rows])) if n else 0.0,
         "epe_fallback_pairs": int(sum(1 for r in rows if r["epe_fallback"])),
         "seconds_per_pair": float(np.mean([r["seconds"] for r in rows])) if n else 0.0,
     }
@@ -276,15 +299,17 @@ def _markdown(res: dict) -> str:
         f"the grid matches); no registration: {_fmt(res['epe_none_median_px'])} px.",
         "",
         "| method | matches | correct | accuracy | pairs w/o matches | EPE TPS px | EPE hom. px "
-        "| EPE TPS fine px | EPE hom. fine px |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| EPE TPS fine px | EPE hom. fine px | EPE TPS dense px | EPE hom. dense px |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in res["methods"].items():
         lines.append(
             f"| {name} | {r['mean_matches']:.1f} | {r['mean_correct']:.1f} | "
             f"{r['accuracy']:.3f} | {r['pairs_without_matches']} | "
             f"{_fmt(r['epe_median_px'])} | {_fmt(r['epe_homography_median_px'])} | "
-            f"{_fmt(r['epe_fine_median_px'])} | {_fmt(r['epe_fine_homography_median_px'])} |")
+            f"{_fmt(r['epe_fine_median_px'])} | {_fmt(r['epe_fine_homography_median_px'])} | "
+            f"{_fmt(r['epe_dense_median_px'], 2)} | "
+            f"{_fmt(r['epe_dense_homography_median_px'], 2)} |")
     lines += ["", "Paper, Table II (38 registered MSRS pairs, learned sROI, not this data):", "",
               "| method | matches | correct | accuracy |", "|---|---:|---:|---:|"]
     for name, (m, c, a) in PAPER_ROWS.items():
@@ -372,6 +397,7 @@ def eval_matching(
                     enabled=True)
     plain_conf = gconf.stage1
     fine_conf = reg_conf.fine if reg_conf.fine.radius > 0 else FineConfig()
+    dense_conf = reg_conf.dense if reg_conf.dense.stride > 0 else DenseConfig()
     sift_conf = HDMConfig(delta=0.0, use_hol=False, theta=None, mutual=True, window_px=window_px)
 
     rows: dict[str, list[dict]] = {m: [] for m in methods}
@@ -435,7 +461,8 @@ def eval_matching(
             p0, p1 = runners[meth]()
             secs = time.perf_counter() - t0
             ok = is_correct(p0, p1, pair.gt, CORRECT_PX) if len(p0) else np.zeros(0, bool)
-            scores = _epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, fine_conf)
+            scores = _epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, fine_conf,
+                                dense_conf if meth.startswith("hdm") else DenseConfig(stride=0))
             rows[meth].append({"name": name, "matches": int(len(p0)), "correct": int(ok.sum()),
                                **scores, "seconds": secs})
         logger.info("eval-matching %s: %s", name, {m: (rows[m][-1]["matches"],

@@ -5,11 +5,14 @@ Stages: sROI of each image -> resize to a working size (+ CLAHE) -> sROI grid fe
 (:func:`sadnet_sfm.matching.guided.guided_hdm_match`, the same code and defaults as the
 Table II protocol of ``eval_matching.py``) -> RANSAC gate on the grid matches -> fine level:
 the infrared end of each inlier refined at 1 px steps with a sub-pixel fit
-(:func:`sadnet_sfm.matching.guided.refine_matches`) -> TPS (eq. 21, regularisation by
+(:func:`sadnet_sfm.matching.guided.refine_matches`) -> dense coarse-to-fine stage: visible
+points every 4 px re-matched by orientation correlation around the prediction of a TPS on
+those inliers (:mod:`sadnet_sfm.registration.dense`) -> TPS (eq. 21, regularisation by
 generalised cross-validation; or a homography for the ablation) fitted in ORIGINAL pixel
 coordinates from visible to infrared -> backward warp of the infrared image into the
 visible frame -> fusion -> metrics. ``num_matches`` / ``num_inliers`` count the grid
-matches (what Table II counts); the fine level only moves the transform's control points.
+matches (what Table II counts); the fine level and the dense stage only change the
+transform's control points (``num_dense_matches`` in the report).
 
 Input handling (different sizes, fields of view, grey or colour):
 - both images are read as RGB (grey files are replicated), matched on grey;
@@ -42,7 +45,14 @@ import numpy as np
 from sadnet_sfm.config import to_dict, write_config
 from sadnet_sfm.fusion.classical import fuse
 from sadnet_sfm.fusion.metrics import fusion_metrics
-from sadnet_sfm.matching.guided import FineConfig, GuidedConfig, guided_hdm_match, refine_matches
+from sadnet_sfm.matching.guided import (
+    DenseConfig,
+    FineConfig,
+    GuidedConfig,
+    guided_hdm_match,
+    refine_matches,
+)
+from sadnet_sfm.registration.dense import dense_control_points
 from sadnet_sfm.registration.ransac import ransac_inliers
 from sadnet_sfm.registration.warp import (
     fit_homography,
@@ -105,6 +115,11 @@ class RegisterConfig:
             the paper's one-shot HDM).
         fine: the sub-cell fine level of the inlier matches (``matching.guided.FineConfig``;
             ``radius=0`` = off, control points stay on the 8 px grid).
+        dense: the dense coarse-to-fine stage (``matching.guided.DenseConfig``,
+            ``registration.dense``): visible points every ``stride`` px re-matched by
+            orientation correlation around the prediction of a TPS fitted on the (fine)
+            grid inliers; the kept dense matches are the TPS control points. ``stride=0`` =
+            off (the grid inliers are the control points).
         clahe: equalise both working images (CLAHE, 8 x 8 tiles, clip 2) before
             description (default on: it lifts dark night-time visible images; on
             msrs_flow it turned 3 catastrophic night pairs (EPE 75-177 px) into 11-34 px).
@@ -132,6 +147,7 @@ class RegisterConfig:
     grid_refine: str = "center"
     guided: GuidedConfig = GuidedConfig()
     fine: FineConfig = FineConfig()
+    dense: DenseConfig = DenseConfig()
     clahe: bool = True
     fusion: str = "laplacian"
     metrics_region: str = "bbox"
@@ -166,6 +182,8 @@ class RegisterConfig:
             object.__setattr__(self, "guided", from_dict(GuidedConfig, self.guided))
         if isinstance(self.fine, dict):
             object.__setattr__(self, "fine", from_dict(FineConfig, self.fine))
+        if isinstance(self.dense, dict):
+            object.__setattr__(self, "dense", from_dict(DenseConfig, self.dense))
 
 
 @dataclass
@@ -187,6 +205,9 @@ class RegistrationResult:
             on the sROI grid): with ``pts_vis`` the matches Table II counts.
         match_stats: counts of the guided matcher (``stage1``, ``consistent``, ``guided``).
         tps_reg: the TPS regularisation used (GCV's choice), None without a TPS.
+        control_ir, control_vis: float32 (N, 2) the control points of the transform
+            (original px): the dense matches when the dense stage ran, else the inliers.
+        num_dense: number of dense matches used (0 = the dense stage was off or fell back).
     """
 
     backward_map: np.ndarray
@@ -205,6 +226,9 @@ class RegistrationResult:
     grid_pts_ir: np.ndarray | None = None
     match_stats: dict[str, int] = field(default_factory=dict)
     tps_reg: float | None = None
+    control_ir: np.ndarray | None = None
+    control_vis: np.ndarray | None = None
+    num_dense: int = 0
 
 
 def _grey01(img: np.ndarray) -> np.ndarray:
@@ -341,6 +365,20 @@ def register_images(
             "sROI, or resize='roi' for different fields of view")
     p_ir = _to_original(w_ir, scales["ir"])
     p_vis = _to_original(w_vis, scales["vis"])
+    # quantisation noise of a grid end, working px -> original infrared px
+    s_ir = float(np.sqrt(np.prod(scales["ir"])))
+    noise = conf.stride / np.sqrt(12.0) / s_ir
+
+    t0 = time.perf_counter()
+    c_vis, c_ir, dense_used = dense_control_points(
+        g_ir, g_vis, m_vis, w_vis[inl], w_ir[inl], conf.dense, conf.stride / np.sqrt(12.0))
+    num_dense = len(c_vis) if dense_used else 0
+    if dense_used:
+        c_vis, c_ir = _to_original(c_vis, scales["vis"]), _to_original(c_ir, scales["ir"])
+        noise = conf.dense.noise_std_px / s_ir
+    else:
+        c_vis, c_ir = p_vis[inl], p_ir[inl]
+    t["dense"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     transform = conf.transform
@@ -348,13 +386,11 @@ def register_images(
     tps_used = None
     if transform == "tps":
         try:
-            sel = np.flatnonzero(inl)
+            sel = np.arange(len(c_vis))
             if sel.size > conf.tps_max_points:
                 rng = np.random.default_rng(0)
                 sel = np.sort(rng.choice(sel, conf.tps_max_points, replace=False))
-            # quantisation noise of a grid end, working px -> original infrared px
-            noise = conf.stride / np.sqrt(12.0) / float(np.sqrt(np.prod(scales["ir"])))
-            bmap, tps = tps_backward_map(p_vis[sel], p_ir[sel], vis.shape, reg=conf.tps_reg,
+            bmap, tps = tps_backward_map(c_vis[sel], c_ir[sel], vis.shape, reg=conf.tps_reg,
                                          step=conf.tps_step, noise_std=noise)
             tps_used = tps.reg
         except ValueError as exc:
@@ -363,7 +399,7 @@ def register_images(
             logger.warning("TPS fit failed (%s); falling back to a homography", exc)
             transform = "homography (tps fallback)"
     if bmap is None:
-        hom, _ = fit_homography(p_vis[inl], p_ir[inl], conf.homography_threshold)
+        hom, _ = fit_homography(c_vis, c_ir, conf.homography_threshold)
         bmap = homography_backward_map(hom, vis.shape)
     warped = warp_image(ir, bmap)
     valid = valid_region(bmap, ir.shape)
@@ -372,7 +408,8 @@ def register_images(
         backward_map=bmap, warped_ir=warped, valid=valid, pts_ir=p_ir, pts_vis=p_vis,
         inliers=inl, transform=transform, scales=scales, work_pts_ir=w_ir, work_pts_vis=w_vis,
         work_ir=g_ir, work_vis=g_vis, timings_s=t, grid_pts_ir=_to_original(grid_ir, scales["ir"]),
-        match_stats=match_stats, tps_reg=tps_used)
+        match_stats=match_stats, tps_reg=tps_used, control_ir=c_ir, control_vis=c_vis,
+        num_dense=num_dense)
 
 
 def draw_matches(ir: np.ndarray, vis: np.ndarray, pts_ir: np.ndarray, pts_vis: np.ndarray,
@@ -589,6 +626,7 @@ def register(
         "inlier_ratio": round(float(res.inliers.mean()), 4),
         "transform": res.transform,
         "tps_reg": res.tps_reg,
+        "num_dense_matches": res.num_dense,
         "match_stats": res.match_stats,
         "metrics": metrics,
         "metrics_region": f"{conf.metrics_region} of the visible sROI (inside the warp domain)",
