@@ -64,3 +64,27 @@ def test_input_model_needs_incremental(tmp_path):
     with pytest.raises(ValueError, match="incremental"):
         run_mapping_models(db_path, tmp_path / "images", tmp_path / "o", "global", CONF,
                            pycolmap.Reconstruction())
+
+
+def test_robust_final_ba_resists_a_gross_observation(tmp_path):
+    from sadnet_sfm.sfm.mapping import final_bundle_adjustment
+
+    db_path, names, centres = _database(tmp_path)
+    rec = run_mapping_models(db_path, tmp_path / "images", tmp_path / "a", options=CONF)[0]
+    # move one observation of 20% of the points by 30 px (wrong matches kept in the tracks)
+    ids = sorted(rec.point3D_ids())[::5]
+    for pid in ids:
+        el = rec.points3D[pid].track.elements[0]
+        p2 = rec.images[el.image_id].points2D[el.point2D_idx]
+        p2.xy = p2.xy + 30.0
+    errors = {}
+    for loss in ("trivial", "cauchy"):
+        r = pycolmap.Reconstruction(rec)
+        final_bundle_adjustment(r, MappingConfig(ba_refine_focal_length=False,
+                                                 ba_refine_extra_params=False,
+                                                 final_ba_loss=loss))
+        errors[loss] = _sim3_centre_error(r, names, centres)
+    assert errors["trivial"] > 1e-3  # the corrupted observations do pull a squared loss
+    assert errors["cauchy"] < 0.5 * errors["trivial"], errors
+    with pytest.raises(ValueError, match="final_ba_loss"):
+        MappingConfig(final_ba_loss="l2")

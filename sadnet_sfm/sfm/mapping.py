@@ -34,6 +34,14 @@ class MappingConfig:
     ``final_ba`` then runs one more global BA to convergence (tolerance 0) on every
     incremental model: 0.2-0.5 s for 50 images; lego (silhouette check, cold rounds)
     0.306 / 1.18 -> 0.297 / 1.00 deg, fox 0.305 / 1.00 -> 0.293 / 0.91.
+    ``final_ba_loss``: COLMAP's global BA uses a squared loss, so the residual ghost matches
+    of a symmetric object pull on the cameras. A Cauchy loss (scale 1.5 px) in the final BA,
+    measured on finished models (rotation median / max, deg): lego, three models
+    0.235 / 1.12 -> 0.167 / 0.67, 0.306 / 1.18 -> 0.184 / 0.64, 0.310 / 0.99 -> 0.180 / 0.59;
+    fox with the true intrinsics 0.278 / 1.52 -> 0.252 / 1.10, 0.327 / 0.82 -> 0.285 / 0.78,
+    0.310 / 0.98 -> 0.268 / 1.11; fox with refined SIMPLE_RADIAL intrinsics
+    0.654 / 1.39 -> 0.678 / 2.29 (worse: the principal-point error dominates there).
+    Scale 1.0 px: lego better still (max 0.51-0.55) but fox max up to 2.8.
     """
 
     min_num_matches: int = 15  # min verified inliers for a pair to be used
@@ -46,6 +54,9 @@ class MappingConfig:
     filter_max_reproj_error: float = 4.0  # incremental: px
     ba_global_function_tolerance: float = 1e-4  # incremental: relative cost change (above)
     final_ba: bool = True  # incremental: a last global BA to convergence (above)
+    # loss of that final BA: "cauchy" (robust, scale in px), "soft_l1", "huber" or "trivial"
+    final_ba_loss: str = "cauchy"
+    final_ba_loss_scale: float = 1.5
     ba_refine_focal_length: bool = True
     ba_refine_principal_point: bool = False
     ba_refine_extra_params: bool = True
@@ -55,6 +66,13 @@ class MappingConfig:
     # global: when < half the cameras have a focal prior, first run COLMAP's view-graph
     # calibration (focal lengths from the fundamental matrices; updates the database)
     calibrate_view_graph: bool = True
+
+    def __post_init__(self) -> None:
+        if self.final_ba_loss not in ("trivial", "soft_l1", "cauchy", "huber"):
+            raise ValueError("final_ba_loss must be 'trivial', 'soft_l1', 'cauchy' or 'huber', "
+                             f"got {self.final_ba_loss!r}")
+        if not self.final_ba_loss_scale > 0:
+            raise ValueError(f"final_ba_loss_scale must be > 0 px, got {self.final_ba_loss_scale}")
 
 
 def incremental_options(
@@ -84,6 +102,14 @@ def incremental_options(
     return o
 
 
+_LOSSES = {
+    "trivial": pycolmap.LossFunctionType.TRIVIAL,
+    "soft_l1": pycolmap.LossFunctionType.SOFT_L1,
+    "cauchy": pycolmap.LossFunctionType.CAUCHY,
+    "huber": pycolmap.LossFunctionType.HUBER,
+}
+
+
 def write_models(recs: list[pycolmap.Reconstruction], output_dir: str | Path) -> None:
     """(Re)write ``output_dir/sparse/<k>`` with ``recs``, largest first (the mapper's
     output layout); an existing ``sparse`` folder is replaced."""
@@ -103,7 +129,10 @@ def final_bundle_adjustment(
     ``conf`` (intrinsics refinement, loss) but run to convergence (function tolerance 0)."""
     o = incremental_options(dataclasses.replace(conf, ba_global_function_tolerance=0.0),
                             Path(image_dir))
-    pycolmap.bundle_adjustment(rec, o.get_global_bundle_adjustment())
+    ba = o.get_global_bundle_adjustment()
+    ba.ceres.loss_function_type = _LOSSES[conf.final_ba_loss]
+    ba.ceres.loss_function_scale = float(conf.final_ba_loss_scale)
+    pycolmap.bundle_adjustment(rec, ba)
     rec.update_point_3d_errors()
 
 
