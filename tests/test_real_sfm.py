@@ -61,16 +61,15 @@ def test_lego_registers_every_view_on_the_object(lego: dict) -> None:
     assert lego["num_points3d"] > 3000
 
 
-def test_lego_no_mirrored_camera(lego: dict) -> None:
+def test_lego_every_camera_right(lego: dict) -> None:
     # Without the silhouette model check (sfm/silhouette.py) 23 of 50 cameras were placed
-    # on the mirrored side (rotation errors ~180 deg). With it, over 7 runs of the default
-    # mapping (multi-threaded BA is not bit-repeatable): 0 misplaced in all, rotation
-    # median 0.21-0.31 deg, max 0.84-1.18 deg; the issue's "every camera <= 1 deg, median
-    # <= 0.3 deg" held in 2 of the 7, so it is not asserted here (see BENCHMARKS.md).
+    # on the mirrored side (rotation errors ~180 deg). With it and the robust final BA,
+    # three full runs: median 0.170-0.190 deg, max 0.546-0.674 deg (before the robust BA the
+    # max was 0.84-1.18 over 7 runs; multi-threaded BA is not bit-repeatable).
     assert lego["extra"]["silhouette_check"]["misplaced"] == []
     assert lego["pose_error"]["num_compared"] == 50
-    assert lego["pose_error"]["rotation_deg_max"] <= 2.0
-    assert lego["pose_error"]["rotation_deg_median"] <= 0.4
+    assert lego["pose_error"]["rotation_deg_max"] <= 1.0
+    assert lego["pose_error"]["rotation_deg_median"] <= 0.3
 
 
 def test_fox_object_only_beats_masked_colmap(fox: dict) -> None:

@@ -294,7 +294,13 @@ class ModelCheckConfig:
     """Options of the model-level silhouette check (:func:`map_with_silhouette_check`).
 
     Attributes:
-        max_error_px: tangency threshold for a pair of registered cameras (pixels).
+        max_error_px: tangency threshold for a pair of registered cameras (pixels), at
+            least ``max_error_rel`` times the images' diagonal. Mask outlines are less
+            exact on large images: on fox (1080 x 1920, segmented masks) right cameras
+            agree with only 33-58% of the others at 10 px (camera 0097 then looks
+            misplaced), 57% and more at 22 px (1% of the diagonal); lego's 800 x 800
+            renders give 11 px.
+        max_error_rel: see ``max_error_px``.
         border_px: see :class:`SilhouetteConfig`.
         min_agreement: a camera belongs to the consistent group when it is consistent with
             at least this share of the group's other members, else it is *misplaced*. On
@@ -326,6 +332,7 @@ class ModelCheckConfig:
     """
 
     max_error_px: float = 10.0
+    max_error_rel: float = 0.01
     border_px: float = 2.0
     min_agreement: float = 0.5
     max_rounds: int = 4
@@ -370,6 +377,9 @@ def model_consistency(
         o = mask_outline(masks[im.name], conf.border_px)
         outlines.append(None if o is None else normalised_outline(o, rec.cameras[im.camera_id]))
     focal = [float(rec.cameras[im.camera_id].mean_focal_length()) for im in images]
+    d = np.array([np.hypot(rec.cameras[im.camera_id].width, rec.cameras[im.camera_id].height)
+                  for im in images], dtype=np.float64)
+    diag = 0.5 * (d[:, None] + d[None, :])
     m = len(images)
     ok = np.eye(m, dtype=bool)
     for i in range(m):
@@ -378,7 +388,8 @@ def model_consistency(
                 ok[i, j] = ok[j, i] = True
                 continue
             E = _essential(images[i], images[j])
-            res = tangency_errors(E, outlines[i], outlines[j], conf.max_error_px,
+            res = tangency_errors(E, outlines[i], outlines[j],
+                                  max(conf.max_error_px, conf.max_error_rel * diag[i, j]),
                                   0.5 * (focal[i] + focal[j]))
             ok[i, j] = ok[j, i] = res.consistent
     return names, ok
