@@ -72,13 +72,20 @@ def test_keypoints_in_cell_and_mask(refine):
         moved = np.abs(f.keypoints[~flat] - centres[~flat]).max(axis=1) > 0.1
         assert moved.mean() > 0.9
         assert np.abs(f.keypoints - np.rint(f.keypoints)).max() > 0.05  # sub-pixel
-        # scores: the |DoG| peak of each cell; the textured cells are far stronger
         assert f.scores.shape == (len(f),) and f.scores.dtype == np.float32
-        if flat.any():
-            assert np.median(f.scores[~flat]) > 10 * np.median(f.scores[flat]) + 1e-6
         assert f.subset(~flat).scores.shape == ((~flat).sum(),)
     else:
         assert f.scores is None
+
+
+def test_scores_are_the_dog_peak_of_each_cell():
+    img = _texture(64, 96)
+    img[:, :48] = 0.5  # left half texture-less
+    f = sroi_grid_keypoints(img, np.ones((64, 96), bool), stride=8)
+    left = f.cells[:, 0] * 8 + 7 < 48 - 12  # >= 12 px (6 DoG sigmas) from the texture
+    right = f.cells[:, 0] * 8 >= 48 + 12
+    assert left.sum() >= 8 and right.sum() >= 8
+    assert f.scores[left].max() < 1e-6 < f.scores[right].min()
 
 
 def test_center_mode_full_mask():

@@ -81,3 +81,17 @@ def test_vlad_retrieval_groups_views_of_the_same_content():
     assert not g2[2].any() and g2[0].any()
     with pytest.raises(ValueError, match="same dimension"):
         vlad_descriptors([descs[0], descs[1][:, :16]])
+
+
+def test_select_pairs_computes_global_descriptors_only_for_retrieval():
+    calls = []
+    d = np.random.default_rng(0).normal(size=(6, 8))
+
+    def lazy() -> np.ndarray:
+        calls.append(1)
+        return d
+
+    assert select_pairs(NAMES, lazy) == pairs_exhaustive(NAMES) and not calls
+    assert select_pairs(NAMES, lazy, max_exhaustive=3, num_neighbors=1) == select_pairs(
+        NAMES, d, max_exhaustive=3, num_neighbors=1)
+    assert calls == [1]

@@ -27,23 +27,24 @@ def _run(images: Path, masks: Path, reference: Path, out: Path,
     return json.loads((out / "report.json").read_text())
 
 
+def _prepared(name: str, prepare, tmp_path_factory: pytest.TempPathFactory):
+    """(prepared set, temporary folder) of a shared multi-view set; skips when absent."""
+    root = multiview_root(name)
+    if root is None:
+        pytest.skip(f"../shared/data/multiview/{name} is absent (shared evaluation data)")
+    tmp = tmp_path_factory.mktemp(name)
+    return prepare(root, tmp / "data"), tmp
+
+
 @pytest.fixture(scope="module")
 def lego(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    root = multiview_root("lego")
-    if root is None:
-        pytest.skip("../shared/data/multiview/lego is absent (shared evaluation data)")
-    tmp = tmp_path_factory.mktemp("lego")
-    data = prepare_lego(root, tmp / "data")
+    data, tmp = _prepared("lego", prepare_lego, tmp_path_factory)
     return _run(data.images_dir, data.masks_dir, data.reference, tmp / "ours")
 
 
 @pytest.fixture(scope="module")
 def fox(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    root = multiview_root("fox")
-    if root is None:
-        pytest.skip("../shared/data/multiview/fox is absent (shared evaluation data)")
-    tmp = tmp_path_factory.mktemp("fox")
-    data = prepare_fox(root, tmp / "data")
+    data, tmp = _prepared("fox", prepare_fox, tmp_path_factory)
     # transforms.json gives the cameras' OPENCV intrinsics: both runs get them (a user with
     # calibrated cameras); without them every method is ~0.6 deg off this reference, whose
     # principal point is 14.6 px off the image centre.
@@ -78,13 +79,13 @@ def test_fox_object_only_beats_masked_colmap(fox: dict) -> None:
     assert ours["object_fraction"] >= 0.98
     object_points = ours["object_fraction"] * ours["num_points3d"]
     assert object_points >= 2 * masked["num_points3d"]
-    # measured with the true intrinsics: median 0.28-0.31 deg, max 0.98-1.52 deg against
-    # transforms.json (COLMAP masked SIFT, same intrinsics: 37/50 registered, 0.276 deg)
+    # measured with the true intrinsics: median 0.266-0.273 deg, max 0.93-1.03 deg against
+    # transforms.json (COLMAP masked SIFT, same intrinsics: 37/50 registered, 0.262 deg)
     assert ours["pose_error"]["rotation_deg_median"] <= 0.5
     assert ours["pose_error"]["num_compared"] == 50
 
 
-@pytest.mark.xfail(strict=True, reason="issue 2: fox median rotation error 0.28-0.31 deg "
+@pytest.mark.xfail(strict=True, reason="issue 2: fox median rotation error 0.27 deg "
                    "against transforms.json with the true intrinsics; object-only COLMAP "
                    "(masked SIFT) gets 0.276 deg, full-scene SIFT 0.022 deg (the reference "
                    "is a full-scene COLMAP model)")

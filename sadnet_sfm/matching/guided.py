@@ -46,9 +46,11 @@ Dense re-matching (:func:`dense_rematch`, used by ``registration/dense.py``): vi
 every 4 px inside the visible sROI are matched by the same orientation correlation in a
 +-6 px window around the infrared position predicted by a TPS of the (fine) grid inliers,
 with a sub-pixel peak, a backward check (1.5 px) and a local-consistency check (1 px from
-the median correction within 24 px). It uses neither HOL nor the sROI shapes, so it is free
-of the pull of eqs. 9-11 towards the (differently sized) sROI outlines; the kept matches are
-the control points of the final TPS.
+the median correction within 24 px). It uses neither HOL nor the sROI shapes, and its
+matches are not quantised to the 8-px grid; the kept matches are the control points of the
+final TPS. (Measured: the per-pair offset of the TPS on the HOL grid matches and of these
+HOL-free matches is nearly the same on msrs_flow, e.g. 00095D (-3.4, -2.6) vs (-3.9, -3.5) px,
+so HOL does not bias the registration; the offset is in the data.)
 """
 
 from __future__ import annotations

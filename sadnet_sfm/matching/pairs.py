@@ -15,6 +15,7 @@ the plain mean descriptor keeps 83% (98.0%) in 596.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -152,7 +153,7 @@ PAIR_MODES = ("auto", "exhaustive", "retrieval", "sequential")
 
 def select_pairs(
     names: list[str],
-    global_descs: np.ndarray | None = None,
+    global_descs: np.ndarray | Callable[[], np.ndarray] | None = None,
     max_exhaustive: int = 60,
     num_neighbors: int = 20,
     mode: str = "auto",
@@ -162,6 +163,7 @@ def select_pairs(
     ``mode="auto"``: exhaustive up to ``max_exhaustive`` images, retrieval above;
     ``"exhaustive"``, ``"retrieval"`` (``num_neighbors`` per image by global descriptor)
     and ``"sequential"`` (each image with its next ``num_neighbors``, for videos) force one.
+    ``global_descs`` may be a callable that computes them: it is called only for retrieval.
 
     Raises:
         ValueError: unknown mode, or retrieval without ``global_descs``.
@@ -182,6 +184,8 @@ def select_pairs(
             f"retrieval pairs for {len(names)} images need global_descs (N, D); pass them, "
             "or use exhaustive pairs"
         )
+    if callable(global_descs):
+        global_descs = global_descs()
     pairs = pairs_retrieval(global_descs, names, num_neighbors)
     logger.info(
         "pairs: retrieval (k=%d), %d images -> %d pairs", num_neighbors, len(names), len(pairs)

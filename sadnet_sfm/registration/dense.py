@@ -1,9 +1,8 @@
 """Coarse-to-fine control points for the TPS (eq. 21): dense re-matching around the grid fit.
 
-The grid matches (HDM, 8 px cells) give control points quantised to the grid and, through
-the HOL term, pulled towards the sROI shapes (the infrared and visible sROIs differ in size).
-:func:`dense_control_points` fits a first transform on the grid inliers (TPS with the UBRE
-choice of eq. 21's regularisation and the grid quantisation noise, or a homography), then
+The grid matches (HDM, 8 px cells) give control points quantised to the grid.
+:func:`dense_control_points` fits a first TPS on the grid inliers (UBRE choice of eq. 21's
+regularisation with the grid quantisation noise), then
 re-matches visible points on a finer grid inside the visible sROI in a small window around
 the predicted infrared position by orientation correlation only (no HOL, no descriptor
 prior: :func:`sadnet_sfm.matching.guided.dense_rematch`), with a backward and a local
@@ -14,7 +13,6 @@ from __future__ import annotations
 
 import logging
 
-import cv2
 import numpy as np
 
 from sadnet_sfm.matching.guided import DenseConfig, dense_rematch
@@ -30,7 +28,7 @@ MIN_DENSE = 10
 
 def dense_control_points(
     ir: np.ndarray, vis: np.ndarray, vis_mask: np.ndarray, vis_pts: np.ndarray,
-    ir_pts: np.ndarray, conf: DenseConfig, grid_noise_std: float, init: str = "tps",
+    ir_pts: np.ndarray, conf: DenseConfig, grid_noise_std: float,
 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """Dense control points (visible -> infrared) from the grid inliers.
 
@@ -39,7 +37,6 @@ def dense_control_points(
         vis_pts, ir_pts: float (N, 2) grid inlier matches (working px), visible / infrared.
         conf: dense stage options (``conf.stride == 0``: off).
         grid_noise_std: per-axis noise of the grid ends (px), for the first TPS (UBRE).
-        init: first transform, ``"tps"`` or ``"homography"``.
 
     Returns:
         (vis float32 (K, 2), ir float32 (K, 2), used): the dense matches and True, or the
@@ -51,16 +48,7 @@ def dense_control_points(
     if conf.stride <= 0 or len(vis_pts) < 5:
         return keep
     try:
-        if init == "homography":
-            hom, _ = cv2.findHomography(vis_pts, ir_pts, 0)
-            if hom is None:
-                return keep
-
-            def predict(x, hom=hom):
-                return cv2.perspectiveTransform(
-                    np.asarray(x, np.float64).reshape(-1, 1, 2), hom).reshape(-1, 2)
-        else:
-            predict = fit_tps(vis_pts, ir_pts, reg="ubre", noise_std=grid_noise_std)
+        predict = fit_tps(vis_pts, ir_pts, reg="ubre", noise_std=grid_noise_std)
         out = keep
         for _ in range(conf.iterations):
             a, b, _s = dense_rematch(ir, vis, vis_mask, predict, conf)

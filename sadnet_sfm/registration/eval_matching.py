@@ -218,17 +218,17 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     if dense.stride > 0:
         noise = dense.noise_std_px if used else QUANT_STD
         sets.append(("_dense", d_vis.astype(np.float64), d_ir.astype(np.float64), noise))
-    for suffix, vis, irp, noise in sets:
+    for suffix, vis_pts, irp, noise in sets:
         for key, reg in (("epe_tps", TPS_REG), ("epe_tps_fixed", TPS_REG_FIXED)):
             if key + suffix not in out:
                 continue
             try:
-                bmap, _ = tps_backward_map(vis, irp, vi_mask.shape, reg=reg,
+                bmap, _ = tps_backward_map(vis_pts, irp, vi_mask.shape, reg=reg,
                                            noise_std=noise)
                 out[key + suffix] = float(epe(bmap, inv_gt, vi_mask)["median"])
             except ValueError as exc:
                 logger.info("TPS fit failed (%s); scored as unregistered", exc)
-        hom, _ = cv2.findHomography(vis, irp, 0)
+        hom, _ = cv2.findHomography(vis_pts, irp, 0)
         if hom is not None:
             out["epe_hom" + suffix] = float(
                 epe(homography_backward_map(hom, vi_mask.shape), inv_gt, vi_mask)["median"])

@@ -20,6 +20,15 @@ import pycolmap
 logger = logging.getLogger("sadnet_sfm")
 
 
+#: final-BA losses by name
+_LOSSES = {
+    "trivial": pycolmap.LossFunctionType.TRIVIAL,
+    "soft_l1": pycolmap.LossFunctionType.SOFT_L1,
+    "cauchy": pycolmap.LossFunctionType.CAUCHY,
+    "huber": pycolmap.LossFunctionType.HUBER,
+}
+
+
 @dataclass(frozen=True)
 class MappingConfig:
     """Options of the mapper (mapped onto pycolmap's option objects).
@@ -68,8 +77,8 @@ class MappingConfig:
     calibrate_view_graph: bool = True
 
     def __post_init__(self) -> None:
-        if self.final_ba_loss not in ("trivial", "soft_l1", "cauchy", "huber"):
-            raise ValueError("final_ba_loss must be 'trivial', 'soft_l1', 'cauchy' or 'huber', "
+        if self.final_ba_loss not in _LOSSES:
+            raise ValueError(f"final_ba_loss must be one of {sorted(_LOSSES)}, "
                              f"got {self.final_ba_loss!r}")
         if not self.final_ba_loss_scale > 0:
             raise ValueError(f"final_ba_loss_scale must be > 0 px, got {self.final_ba_loss_scale}")
@@ -100,14 +109,6 @@ def incremental_options(
     o.mapper.random_seed = conf.random_seed
     o.triangulation.random_seed = conf.random_seed
     return o
-
-
-_LOSSES = {
-    "trivial": pycolmap.LossFunctionType.TRIVIAL,
-    "soft_l1": pycolmap.LossFunctionType.SOFT_L1,
-    "cauchy": pycolmap.LossFunctionType.CAUCHY,
-    "huber": pycolmap.LossFunctionType.HUBER,
-}
 
 
 def write_models(recs: list[pycolmap.Reconstruction], output_dir: str | Path) -> None:

@@ -370,7 +370,7 @@ def reconstruct(
     logger.info("features: mean %.0f keypoints per image", np.mean(list(num_kps.values())))
 
     t = time.perf_counter()
-    pairs = select_pairs(names, vlad_descriptors(local_descs), conf.max_exhaustive,
+    pairs = select_pairs(names, lambda: vlad_descriptors(local_descs), conf.max_exhaustive,
                          conf.num_neighbors, mode=conf.pairs)
     local_descs.clear()
     pairs_txt = write_pairs_txt(pairs, out_dir / "pairs.txt")

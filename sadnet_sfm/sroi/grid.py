@@ -79,11 +79,13 @@ def dog_response(image: np.ndarray, stride: int = 8) -> np.ndarray:
     Returns:
         float32 (H, W) >= 0.
     """
-    img = np.asarray(image, np.float32)
-    s1 = stride / 4.0
-    s2 = 1.6 * s1
-    g1 = cv2.GaussianBlur(img, (0, 0), s1, borderType=cv2.BORDER_REFLECT)
-    g2 = cv2.GaussianBlur(img, (0, 0), s2, borderType=cv2.BORDER_REFLECT)
+    return _abs_dog(np.asarray(image, np.float32), stride / 4.0)
+
+
+def _abs_dog(img: np.ndarray, sigma: float) -> np.ndarray:
+    """|G(sigma) - G(1.6 sigma)| * img, float32 (H, W)."""
+    g1 = cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+    g2 = cv2.GaussianBlur(img, (0, 0), 1.6 * sigma, borderType=cv2.BORDER_REFLECT)
     return np.abs(g1 - g2)
 
 
@@ -173,15 +175,9 @@ def sroi_grid_keypoints(
         peak = rblk[np.arange(n), best]
         px = cols * stride + ox[best]
         py = rows * stride + oy[best]
-        h, w = resp.shape
-        rp = np.pad(resp, 1, mode="edge")
-
         # 2-D quadratic (Newton) step on the 3 x 3 neighbourhood, as in SIFT: H d = -g
         # (separable 1-D fits where the 2-D fit is degenerate or leaves the pixel).
-        dx, dy = _quadratic_offsets(rp, px, py)
-        # Peaks on the image border have a replicated neighbour: keep them integer.
-        dx[(px == 0) | (px == w - 1)] = 0.0
-        dy[(py == 0) | (py == h - 1)] = 0.0
+        dx, dy = _quadratic_offsets(resp, px, py)
         kps = np.stack([px + dx, py + dy], axis=1).astype(np.float32)
         flat = peak < contrast_threshold
         kps[flat] = centre[flat]
@@ -194,10 +190,14 @@ def sroi_grid_keypoints(
     )
 
 
-def _quadratic_offsets(rp: np.ndarray, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Sub-pixel (dx, dy) in [-0.49, 0.49] of maxima at integer (px, py) of the response
-    ``rp`` padded by one pixel (edge mode): a 2-D Newton step on the 3 x 3 neighbourhood,
-    separable 1-D fits where it is degenerate or leaves the pixel."""
+def _quadratic_offsets(
+    resp: np.ndarray, px: np.ndarray, py: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel (dx, dy) in [-0.49, 0.49] of maxima at integer (px, py) of ``resp`` (H, W):
+    a 2-D Newton step on the 3 x 3 neighbourhood, separable 1-D fits where it is degenerate
+    or leaves the pixel; 0 on the image border (the neighbour would be replicated)."""
+    h, w = resp.shape
+    rp = np.pad(resp, 1, mode="edge")
     c = rp[py + 1, px + 1].astype(np.float64)
     xm, xp = rp[py + 1, px], rp[py + 1, px + 2]
     ym, yp = rp[py, px + 1], rp[py + 2, px + 1]
@@ -214,6 +214,8 @@ def _quadratic_offsets(rp: np.ndarray, px: np.ndarray, py: np.ndarray) -> tuple[
     dy1 = np.divide(-gy, hyy, out=np.zeros_like(c), where=hyy < -1e-12)
     dx = np.clip(np.where(far, dx1, dx), -0.49, 0.49)
     dy = np.clip(np.where(far, dy1, dy), -0.49, 0.49)
+    dx[(px == 0) | (px == w - 1)] = 0.0
+    dy[(py == 0) | (py == h - 1)] = 0.0
     return dx, dy
 
 
@@ -242,9 +244,7 @@ def refine_keypoints(
     kps = np.asarray(keypoints, np.float64).reshape(-1, 2)
     if len(kps) == 0:
         return kps.astype(np.float32)
-    g1 = cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
-    g2 = cv2.GaussianBlur(img, (0, 0), 1.6 * sigma, borderType=cv2.BORDER_REFLECT)
-    resp = np.abs(g1 - g2)
+    resp = _abs_dog(img, sigma)
     h, w = resp.shape
     x0 = np.clip(np.floor(kps[:, 0] + 0.5).astype(int), 0, w - 1)
     y0 = np.clip(np.floor(kps[:, 1] + 0.5).astype(int), 0, h - 1)
@@ -256,8 +256,5 @@ def refine_keypoints(
             v = resp[ys, xs]
             better = v > best_v
             best_v[better], bx[better], by[better] = v[better], xs[better], ys[better]
-    rp = np.pad(resp, 1, mode="edge")
-    ddx, ddy = _quadratic_offsets(rp, bx, by)
-    ddx[(bx == 0) | (bx == w - 1)] = 0.0
-    ddy[(by == 0) | (by == h - 1)] = 0.0
+    ddx, ddy = _quadratic_offsets(resp, bx, by)
     return np.stack([bx + ddx, by + ddy], axis=1).astype(np.float32)
