@@ -29,11 +29,9 @@ def _database(tmp_path, n_images: int = 6):
 
 
 def test_incremental_options_global_ba_tolerance():
-    assert incremental_options(CONF, "img").ba_global_function_tolerance == pytest.approx(
-        CONF.ba_global_function_tolerance
-    )
-    zero = MappingConfig(ba_global_function_tolerance=0.0)
-    assert incremental_options(zero, "img").ba_global_function_tolerance == 0.0
+    assert incremental_options(CONF, "img").ba_global_function_tolerance == 0.0
+    loose = MappingConfig(ba_global_function_tolerance=1e-4)
+    assert incremental_options(loose, "img").ba_global_function_tolerance == pytest.approx(1e-4)
 
 
 def test_mapping_from_input_model_registers_the_rest(tmp_path):

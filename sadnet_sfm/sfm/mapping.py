@@ -40,6 +40,9 @@ class MappingConfig:
     0 gave 0.28-0.34 / 1.5-2.4, the max varying between multi-threaded runs); 1e-3 saved
     little more (17.5 s, 0.35 / 1.3). Raising ``ba_global_frames_ratio`` /
     ``points_ratio`` to 1.3 saved another ~2 s but raised the median to 0.33-0.38.
+    NOT the default (0, pycolmap's): with 1e-4 the multi-threaded mapper on a loaded machine
+    registered only 2 of the 6 views of the small synthetic scene of
+    ``tests/test_pipeline.py`` in 7 of 10 runs (tolerance 0: 6 of 6 in 12 of 12).
     ``final_ba`` then runs one more global BA to convergence (tolerance 0) on every
     incremental model: 0.2-0.5 s for 50 images; lego (silhouette check, cold rounds)
     0.306 / 1.18 -> 0.297 / 1.00 deg, fox 0.305 / 1.00 -> 0.293 / 0.91.
@@ -61,7 +64,7 @@ class MappingConfig:
     init_min_tri_angle: float = 16.0  # incremental: degrees
     abs_pose_min_num_inliers: int = 30  # incremental: registration of a new image
     filter_max_reproj_error: float = 4.0  # incremental: px
-    ba_global_function_tolerance: float = 1e-4  # incremental: relative cost change (above)
+    ba_global_function_tolerance: float = 0.0  # incremental: relative cost change (above)
     final_ba: bool = True  # incremental: a last global BA to convergence (above)
     # loss of that final BA: "cauchy" (robust, scale in px), "soft_l1", "huber" or "trivial"
     final_ba_loss: str = "cauchy"
