@@ -204,3 +204,124 @@ def test_warm_start_model_only_for_few_misplaced() -> None:
     assert _start_model(rec, set(names[:2]), "global", conf) is None
     never = ModelCheckConfig(warm_start_max_fraction=-1.0)
     assert _start_model(rec, set(), "incremental", never) is None
+
+
+def _synthetic_model(num_frames: int = 12):
+    """A pycolmap synthetic model (pinhole camera, 100 points in a unit cube seen by every
+    image) and masks = the convex hull of each image's projected points: exact silhouettes
+    of the points' hull."""
+    import pycolmap
+
+    opts = pycolmap.SyntheticDatasetOptions()
+    opts.num_rigs, opts.num_frames_per_rig = 1, num_frames
+    opts.camera_model_id = pycolmap.CameraModelId.SIMPLE_PINHOLE
+    opts.camera_params = [1280.0, 512.0, 384.0]
+    opts.num_points2D_without_point3D = 0
+    rec = pycolmap.synthesize_dataset(opts)
+    cam = next(iter(rec.cameras.values()))
+    masks, keypoints = {}, {}
+    for im in rec.images.values():
+        xy = np.array([p.xy for p in im.points2D], dtype=np.float64)
+        keypoints[im.name] = xy.astype(np.float32)
+        mask = np.zeros((cam.height, cam.width), np.uint8)
+        hull = cv2.convexHull((xy - 0.5).astype(np.float32))
+        cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 1)
+        masks[im.name] = mask.astype(bool)
+    return rec, masks, keypoints
+
+
+def _shared_matches(a, b, num: int | None = None, seed: int = 0) -> np.ndarray:
+    """(K, 2) indices of the points2D of images a and b that observe the same 3D point."""
+    ia = {p.point3D_id: i for i, p in enumerate(a.points2D) if p.has_point3D()}
+    pairs = [(ia[p.point3D_id], j) for j, p in enumerate(b.points2D)
+             if p.has_point3D() and p.point3D_id in ia]
+    m = np.array(pairs, dtype=np.int64)
+    if num is not None:
+        m = m[np.random.default_rng(seed).choice(len(m), num, replace=False)]
+    return m
+
+
+def _tvg(matches: np.ndarray):
+    import pycolmap
+
+    tvg = pycolmap.TwoViewGeometry()
+    tvg.inlier_matches = matches
+    return tvg
+
+
+def test_resection_rejects_a_ghost_pose_and_sorts_the_pairs() -> None:
+    # An image left out of the model, with 2 true pairs (20 matches each) and 3 ghost pairs
+    # (60 matches each) whose correspondences put it on the far side of the object, where
+    # its silhouette does not fit the other cameras. The first RANSAC hypothesis is the
+    # ghost pose; resection must reject it by the silhouettes, accept the true one and
+    # sort the pairs by it.
+    import pycolmap
+
+    from sadnet_sfm.sfm.silhouette import (
+        ModelCheckConfig,
+        mask_outline,
+        pose_agreement,
+        resect_image,
+    )
+
+    rec, masks, keypoints = _synthetic_model()
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    u, others = images[0], images[1:]
+    cam = rec.cameras[u.camera_id]
+    M = np.asarray(u.cam_from_world().matrix())
+    true_pose = (M[:, :3], M[:, 3])
+    # ghost: the camera turned by 180 deg about the vertical axis through the points' centre
+    X_all = np.array([p.xyz for p in rec.points3D.values()])
+    c = X_all.mean(axis=0)
+    Rz = np.diag([-1.0, -1.0, 1.0])
+    R_g = true_pose[0] @ Rz
+    t_g = true_pose[0] @ (c - Rz @ c) + true_pose[1]  # world point c maps as in the true pose
+    ghost_pose = (R_g, t_g)
+
+    model = pycolmap.Reconstruction(rec)
+    model.deregister_frame(u.frame_id)
+    group = {im.name for im in others}
+    outlines = {n: mask_outline(m) for n, m in masks.items()}
+    conf = ModelCheckConfig()
+    assert pose_agreement(true_pose, cam, outlines[u.name], others, model, outlines, conf) > 0.9
+    assert pose_agreement(ghost_pose, cam, outlines[u.name], others, model, outlines, conf) < 0.5
+
+    kps = {im.name: keypoints[im.name] for im in others}
+    ghost_xy = []
+    candidates = {}
+    for k, r in enumerate(others[:2]):
+        candidates[(u.name, r.name)] = _tvg(_shared_matches(u, r, 20, seed=k))
+    n_true = len(keypoints[u.name])
+    for r in others[2:5]:
+        rows = []
+        for j, p in enumerate(r.points2D[:60]):
+            X = rec.points3D[p.point3D_id].xyz
+            x = cam.img_from_cam((ghost_pose[0] @ X + ghost_pose[1])[None])
+            rows.append((n_true + len(ghost_xy), j))
+            ghost_xy.append(np.asarray(x, dtype=np.float64).reshape(2))
+        candidates[(u.name, r.name)] = _tvg(np.array(rows, dtype=np.int64))
+    kps[u.name] = np.concatenate([keypoints[u.name], np.array(ghost_xy, np.float32)])
+
+    res = resect_image(u.name, model, group, kps, candidates, cam, outlines, conf)
+    assert res.pose is not None and res.num_hypotheses == 2
+    R_err = res.pose[0] @ true_pose[0].T
+    assert np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1))) < 0.5
+    assert sorted(res.agree) == sorted((u.name, r.name) for r in others[:2])
+    assert sorted(res.contradict) == sorted((u.name, r.name) for r in others[2:5])
+
+
+def test_resection_without_enough_correspondences() -> None:
+    import pycolmap
+
+    from sadnet_sfm.sfm.silhouette import mask_outline, resect_image
+
+    rec, masks, keypoints = _synthetic_model(6)
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    u, r = images[0], images[1]
+    model = pycolmap.Reconstruction(rec)
+    model.deregister_frame(u.frame_id)
+    outlines = {n: mask_outline(m) for n, m in masks.items()}
+    candidates = {(r.name, u.name): _tvg(_shared_matches(r, u, 12))}
+    res = resect_image(u.name, model, {im.name for im in images[1:]}, keypoints, candidates,
+                       rec.cameras[u.camera_id], outlines)
+    assert res.pose is None and res.num_hypotheses == 0 and res.num_correspondences == 12

@@ -326,8 +326,20 @@ class ModelCheckConfig:
             big rounds (23 and 13 of 50 misplaced) cost 25-30 s less but left a camera on
             a symmetric view flipped by 180 deg (undetectable by the check) in one of two
             runs and rotation max 2.2 deg in the other, hence the default.
-        warm_start_restore: also warm-start the round that restores pairs of unregistered
-            images (:func:`_restore_unregistered`). Lego: 1.7 s instead of ~9 s, but
+        resection_max_error_px: registering the images left out of a checked model
+            (:func:`resect_image`): RANSAC threshold of the absolute pose and the
+            reprojection error under which a 2D-3D correspondence fits a pose (pixels).
+        resection_min_inliers: a pose hypothesis needs this many inliers (the mapper's
+            ``abs_pose_min_num_inliers``).
+        resection_max_hypotheses: pose hypotheses tried per image (each from the
+            correspondences the earlier ones left).
+        pair_min_correspondences: a pair is judged by an accepted pose only with this many
+            2D-3D correspondences.
+        pair_agree_fraction: a pair agrees with the accepted pose when at least this share
+            of its correspondences fit it, and contradicts it when under
+            ``support_fraction`` fit.
+        warm_start_restore: also warm-start the round that re-maps with the pairs chosen
+            for the images left out (:func:`_register_remaining`). Lego: 1.7 s instead of ~9 s, but
             rotation median / max 0.235 / 1.12 deg (2 identical runs) against 0.31 / 0.99 cold.
     """
 
@@ -342,6 +354,11 @@ class ModelCheckConfig:
     pair_max_error_px: float = 8.0
     warm_start_max_fraction: float = 0.1
     warm_start_restore: bool = False
+    resection_max_error_px: float = 8.0
+    resection_min_inliers: int = 30
+    resection_max_hypotheses: int = 3
+    pair_min_correspondences: int = 10
+    pair_agree_fraction: float = 0.5
 
 
 def _pose(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
@@ -352,7 +369,13 @@ def _pose(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
 
 def _essential(image0: pycolmap.Image, image1: pycolmap.Image) -> np.ndarray:
     """E (3, 3) of two registered images: x1^T E x0 = 0 in normalised coordinates."""
-    (R0, t0), (R1, t1) = _pose(image0), _pose(image1)
+    return _essential_from(_pose(image0), _pose(image1))
+
+
+def _essential_from(pose0: tuple[np.ndarray, np.ndarray],
+                    pose1: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """E (3, 3) of two cam_from_world poses (R, t)."""
+    (R0, t0), (R1, t1) = pose0, pose1
     R = R1 @ R0.T
     t = t1 - R @ t0
     tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
@@ -515,6 +538,9 @@ def map_with_silhouette_check(
     deleted pairs are written back, the previous models are restored and the loop stops.
     A round with few misplaced cameras starts from the previous model without them
     (``conf.warm_start_max_fraction``), which costs a fraction of mapping from scratch.
+    When pairs were deleted and images are left out of a consistent model, their pairs are
+    chosen by where their own correspondences place them (:func:`_register_remaining`,
+    :func:`resect_image`) and the images mapped once more.
 
     Returns:
         (models, largest first, as :func:`run_mapping_models`; info dict with
@@ -543,10 +569,7 @@ def map_with_silhouette_check(
             break
         saved = read_database(database_path).two_view_geometries
         saved = {p: saved[p] for p in pairs}
-        with pycolmap.Database.open(database_path) as db:
-            ids = {im.name: int(im.image_id) for im in db.read_all_images()}
-            for a, b in pairs:
-                db.delete_two_view_geometry(ids[a], ids[b])
+        _delete_pairs(database_path, pairs)
         logger.info("silhouette model check: %d misplaced cameras, deleted %d supporting "
                     "pairs, mapping again", len(check.misplaced), len(pairs))
         start = _start_model(recs[0], set(check.misplaced), mapper, conf)
@@ -569,14 +592,164 @@ def map_with_silhouette_check(
         logger.info("silhouette model check: %d consistent, %d misplaced cameras",
                     len(check.group), len(check.misplaced))
     if deleted and not check.misplaced:
-        recs, check = _restore_unregistered(recs, check, deleted, database_path, image_dir,
-                                            output_dir, masks, mapper, options, conf, info)
+        recs, check = _register_remaining(recs, check, deleted, database_path, image_dir,
+                                          output_dir, masks, mapper, options, conf, info)
     info["misplaced"] = list(check.misplaced)
     info["consistent"] = len(check.group)
     return recs, info
 
 
-def _restore_unregistered(
+def _track_ids(image: pycolmap.Image) -> np.ndarray:
+    """3D point id of each keypoint of a registered image, -1 where there is none."""
+    return np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D],
+                    dtype=np.int64)
+
+
+def pose_agreement(
+    pose: tuple[np.ndarray, np.ndarray],
+    camera: pycolmap.Camera,
+    outline: Outline,
+    images: list[pycolmap.Image],
+    rec: pycolmap.Reconstruction,
+    outlines: dict[str, Outline | None],
+    conf: ModelCheckConfig = ModelCheckConfig(),
+) -> float:
+    """Share of the registered ``images`` whose silhouettes are consistent (epipolar
+    tangency, thresholds as :func:`model_consistency`) with a camera at ``pose``
+    (cam_from_world (R, t)) seeing the silhouette ``outline`` (pixels); 1 without any."""
+    o_u = normalised_outline(outline, camera)
+    f_u = float(camera.mean_focal_length())
+    d_u = float(np.hypot(camera.width, camera.height))
+    ok = []
+    for im in images:
+        o = outlines.get(im.name)
+        if o is None:
+            continue
+        cam = rec.cameras[im.camera_id]
+        E = _essential_from(_pose(im), pose)
+        thr = max(conf.max_error_px,
+                  conf.max_error_rel * 0.5 * (d_u + float(np.hypot(cam.width, cam.height))))
+        res = tangency_errors(E, normalised_outline(o, cam), o_u, thr,
+                              0.5 * (f_u + float(cam.mean_focal_length())))
+        ok.append(res.consistent)
+    return float(np.mean(ok)) if ok else 1.0
+
+
+@dataclass(frozen=True)
+class Resection:
+    """What :func:`resect_image` found for an image left out of a model."""
+
+    pose: tuple[np.ndarray, np.ndarray] | None  # accepted cam_from_world (R, t)
+    agreement: float  # pose_agreement of the accepted pose (nan without one)
+    agree: list[Pair]  # pairs whose correspondences fit the accepted pose
+    contradict: list[Pair]  # pairs whose correspondences do not
+    num_correspondences: int
+    num_hypotheses: int
+
+
+def resect_image(
+    name: str,
+    rec: pycolmap.Reconstruction,
+    group: set[str],
+    keypoints: dict[str, np.ndarray],
+    candidates: dict[Pair, pycolmap.TwoViewGeometry],
+    camera: pycolmap.Camera,
+    outlines: dict[str, Outline | None],
+    conf: ModelCheckConfig = ModelCheckConfig(),
+    track_ids: dict[str, np.ndarray] | None = None,
+) -> Resection:
+    """Place an image left out of a checked model by its own 2D-3D correspondences and
+    sort its verified pairs by the placement.
+
+    The correspondences are the inlier matches of ``candidates`` (verified pairs, kept or
+    deleted) between ``name`` and the registered images of ``group``, whose keypoints have
+    3D points. Absolute pose by LO-RANSAC (``pycolmap.estimate_and_refine_absolute_pose``,
+    fixed intrinsics); a hypothesis is accepted when its silhouette is consistent with at
+    least ``conf.min_agreement`` of the group (:func:`pose_agreement`), else its inliers
+    are set aside and the next hypothesis is drawn from the rest: on a symmetric object
+    the ghost pairs of a view (matched to the views on the mirrored side) give a second,
+    mirrored pose. Under the accepted pose each pair agrees (share of fitting
+    correspondences >= ``conf.pair_agree_fraction``) or contradicts it
+    (< ``conf.support_fraction``); pairs with fewer than ``conf.pair_min_correspondences``
+    correspondences are in neither list.
+
+    Args:
+        keypoints: COLMAP coordinates (:func:`sadnet_sfm.sfm.database.read_database`).
+        camera: the camera of ``name`` (the model's when it refined a shared one).
+        track_ids: cache of :func:`_track_ids` per image name, filled as needed.
+    """
+    track_ids = track_ids if track_ids is not None else {}
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose and im.name in group}
+    xs, Xs, labels, pairs = [], [], [], []
+    for pair, tvg in candidates.items():
+        if name not in pair:
+            continue
+        other = pair[1] if pair[0] == name else pair[0]
+        if other not in by_name:
+            continue
+        inl = np.asarray(tvg.inlier_matches, dtype=np.int64).reshape(-1, 2)
+        if pair[0] != name:
+            inl = inl[:, ::-1]
+        if other not in track_ids:
+            track_ids[other] = _track_ids(by_name[other])
+        ids = track_ids[other][inl[:, 1]]
+        keep = ids >= 0
+        if not keep.any():
+            continue
+        xs.append(keypoints[name][inl[keep, 0]].astype(np.float64))
+        Xs.append(np.array([rec.points3D[int(i)].xyz for i in ids[keep]], dtype=np.float64))
+        labels.append(np.full(int(keep.sum()), len(pairs)))
+        pairs.append(pair)
+    n = int(sum(len(x) for x in xs))
+    none = Resection(None, float("nan"), [], [], n, 0)
+    outline = outlines.get(name)
+    if n < conf.resection_min_inliers or outline is None:
+        return none
+    x, X, label = np.concatenate(xs), np.concatenate(Xs), np.concatenate(labels)
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = conf.resection_max_error_px
+    group_images = sorted(by_name.values(), key=lambda im: im.name)
+    active = np.ones(n, dtype=bool)
+    for h in range(conf.resection_max_hypotheses):
+        idx = np.flatnonzero(active)
+        if len(idx) < conf.resection_min_inliers:
+            return Resection(None, float("nan"), [], [], n, h)
+        res = pycolmap.estimate_and_refine_absolute_pose(x[idx], X[idx], camera, est)
+        if res is None or int(res["num_inliers"]) < conf.resection_min_inliers:
+            return Resection(None, float("nan"), [], [], n, h)
+        M = np.asarray(res["cam_from_world"].matrix(), dtype=np.float64)
+        pose = (M[:, :3], M[:, 3])
+        agreement = pose_agreement(pose, camera, outline, group_images, rec, outlines, conf)
+        if agreement >= conf.min_agreement:
+            fits = _reprojection_errors(pose, camera, x, X) <= conf.resection_max_error_px
+            agree, contradict = [], []
+            for k, pair in enumerate(pairs):
+                sel = label == k
+                if sel.sum() < conf.pair_min_correspondences:
+                    continue
+                share = float(fits[sel].mean())
+                if share >= conf.pair_agree_fraction:
+                    agree.append(pair)
+                elif share < conf.support_fraction:
+                    contradict.append(pair)
+            return Resection(pose, agreement, agree, contradict, n, h + 1)
+        active[idx[np.asarray(res["inlier_mask"], dtype=bool)]] = False
+    return Resection(None, float("nan"), [], [], n, conf.resection_max_hypotheses)
+
+
+def _reprojection_errors(pose: tuple[np.ndarray, np.ndarray], camera: pycolmap.Camera,
+                         x: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Reprojection errors (pixels, at the mean focal length; inf behind the camera)."""
+    R, t = pose
+    Xc = X @ R.T + t
+    z = Xc[:, 2]
+    proj = Xc[:, :2] / np.where(z > 1e-12, z, 1.0)[:, None]
+    obs = np.asarray(camera.cam_from_img(x), dtype=np.float64)
+    err = np.linalg.norm(proj - obs, axis=1) * float(camera.mean_focal_length())
+    return np.where(z > 1e-12, err, np.inf)
+
+
+def _register_remaining(
     recs: list[pycolmap.Reconstruction],
     check: ModelCheck,
     deleted: dict[Pair, pycolmap.TwoViewGeometry],
@@ -589,30 +762,59 @@ def _restore_unregistered(
     conf: ModelCheckConfig,
     info: dict[str, Any],
 ) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
-    """Write back deleted pairs of images left out of the model whose own F passes the
-    pair-level tangency test, map again and keep the result when its consistent group is
-    larger and has no misplaced camera (a camera on a symmetric view can lose its true
-    pairs with the ghost pairs of its partners)."""
-    from sadnet_sfm.sfm.database import write_two_view_geometries
+    """Choose the verified pairs of the images left out of a consistent model by where
+    their own correspondences place them (:func:`resect_image`), map again, and keep the
+    result when its consistent group is larger and has no misplaced camera.
+
+    A camera on a symmetric view can lose its true pairs with the ghost pairs of its
+    partners, and keep ghost pairs of its own. For each image left out: deleted pairs
+    that agree with its accepted pose are written back, kept pairs that contradict it are
+    deleted. An image without any pose hypothesis (too few correspondences) gets back the
+    deleted pairs whose own F passes the pair-level tangency test; one whose hypotheses
+    all disagree with the silhouettes gets nothing.
+    """
+    from sadnet_sfm.sfm.database import read_database, write_two_view_geometries
     from sadnet_sfm.sfm.mapping import run_mapping_models
 
-    registered = {im.name for im in recs[0].images.values() if im.has_pose}
-    back = {}
-    for (a, b), tvg in deleted.items():
-        if a in registered and b in registered:
-            continue
-        o0, o1 = mask_outline(masks[a], conf.border_px), mask_outline(masks[b], conf.border_px)
-        if o0 is None or o1 is None:
-            continue
-        F = np.asarray(tvg.F, dtype=np.float64)
-        if tangency_errors(F, o0, o1, conf.pair_max_error_px).consistent:
-            back[(a, b)] = tvg
-    if not back:
+    contents = read_database(database_path)
+    rec = recs[0]
+    group = set(check.group)
+    remaining = sorted(n for n in contents.image_ids if n not in group)
+    if not remaining:
+        return recs, check
+    outlines = {n: mask_outline(m, conf.border_px) for n, m in masks.items()}
+    candidates = dict(contents.two_view_geometries)
+    candidates.update(deleted)
+    back: dict[Pair, pycolmap.TwoViewGeometry] = {}
+    remove: dict[Pair, pycolmap.TwoViewGeometry] = {}
+    cache: dict[str, np.ndarray] = {}
+    resected = []
+    for name in remaining:
+        cam = contents.cameras[name]
+        camera = rec.cameras[cam.camera_id] if cam.camera_id in rec.cameras else cam
+        r = resect_image(name, rec, group, contents.keypoints, candidates, camera, outlines,
+                         conf, cache)
+        if r.pose is not None:
+            resected.append(name)
+            back.update({p: deleted[p] for p in r.agree if p in deleted})
+            remove.update({p: candidates[p] for p in r.contradict if p not in deleted})
+        elif r.num_hypotheses == 0:
+            for (a, b), tvg in deleted.items():
+                if name not in (a, b) or (a not in group and b not in group):
+                    continue
+                o0, o1 = outlines.get(a), outlines.get(b)
+                if o0 is not None and o1 is not None and tangency_errors(
+                    np.asarray(tvg.F, dtype=np.float64), o0, o1, conf.pair_max_error_px
+                ).consistent:
+                    back[(a, b)] = tvg
+    if not back and not remove:
         return recs, check
     write_two_view_geometries(database_path, back)
-    logger.info("silhouette model check: restored %d pairs of unregistered images, mapping "
-                "again", len(back))
-    start = _start_model(recs[0], set(), mapper, conf) if conf.warm_start_restore else None
+    _delete_pairs(database_path, remove)
+    logger.info("silhouette model check: %d of %d images left out placed by resection; "
+                "restored %d pairs, deleted %d contradicting pairs, mapping again",
+                len(resected), len(remaining), len(back), len(remove))
+    start = _start_model(rec, set(), mapper, conf) if conf.warm_start_restore else None
     try:
         new = run_mapping_models(database_path, image_dir, output_dir, mapper, options, start)
     except RuntimeError:
@@ -623,14 +825,22 @@ def _restore_unregistered(
         check.group
     ):
         info["restored_pairs"] = len(back)
+        info["deleted_pairs"] += len(remove)
         return new, new_check
     logger.info("silhouette model check: no improvement; restoring the previous model")
-    with pycolmap.Database.open(database_path) as db:
-        ids = {im.name: int(im.image_id) for im in db.read_all_images()}
-        for a, b in back:
-            db.delete_two_view_geometry(ids[a], ids[b])
+    _delete_pairs(database_path, back)
+    write_two_view_geometries(database_path, remove)
     write_models(recs, output_dir)
     return recs, check
+
+
+def _delete_pairs(database_path: Path, pairs: Any) -> None:
+    if not pairs:
+        return
+    with pycolmap.Database.open(database_path) as db:
+        ids = {im.name: int(im.image_id) for im in db.read_all_images()}
+        for a, b in pairs:
+            db.delete_two_view_geometry(ids[a], ids[b])
 
 
 def _start_model(
