@@ -80,9 +80,74 @@ def test_robust_final_ba_resists_a_gross_observation(tmp_path):
         r = pycolmap.Reconstruction(rec)
         final_bundle_adjustment(r, MappingConfig(ba_refine_focal_length=False,
                                                  ba_refine_extra_params=False,
-                                                 final_ba_loss=loss))
+                                                 final_ba_loss=loss, final_filter_rel=0.0))
         errors[loss] = _sim3_centre_error(r, names, centres)
     assert errors["trivial"] > 1e-3  # the corrupted observations do pull a squared loss
     assert errors["cauchy"] < 0.5 * errors["trivial"], errors
     with pytest.raises(ValueError, match="final_ba_loss"):
         MappingConfig(final_ba_loss="l2")
+
+
+def _corrupted_model(tmp_path, every: int = 5, offset: float = 30.0):
+    """A mapped synthetic model with one observation of every ``every``-th point moved."""
+    db_path, names, centres = _database(tmp_path)
+    rec = run_mapping_models(db_path, tmp_path / "images", tmp_path / "a", options=CONF)[0]
+    ids = sorted(rec.point3D_ids())[::every]
+    moved = []
+    for pid in ids:
+        el = rec.points3D[pid].track.elements[0]
+        p2 = rec.images[el.image_id].points2D[el.point2D_idx]
+        p2.xy = p2.xy + offset
+        moved.append((el.image_id, el.point2D_idx))
+    return rec, moved, names, centres
+
+
+def test_filter_observations_removes_the_gross_ones(tmp_path):
+    from sadnet_sfm.sfm.mapping import filter_observations, reprojection_errors
+
+    rec, moved, _, _ = _corrupted_model(tmp_path)
+    n_obs = rec.compute_num_observations()
+    removed = filter_observations(rec, 10.0, min_obs_per_image=0)
+    # each moved observation goes; a track of two then loses its point (two observations)
+    assert all(not rec.images[i].points2D[k].has_point3D() for i, k in moved)
+    assert len(moved) <= removed <= 2 * len(moved)
+    assert rec.compute_num_observations() <= n_obs - removed
+    worst = max(float(e.max()) for e, _ in reprojection_errors(rec).values())
+    assert worst <= 10.0
+
+
+def test_filter_observations_keeps_a_minimum_per_image(tmp_path):
+    from sadnet_sfm.sfm.mapping import filter_observations, reprojection_errors
+
+    rec, _, _, _ = _corrupted_model(tmp_path, every=2)
+    counts = {i: len(e) for i, (e, _) in reprojection_errors(rec).items()}
+    bad = {i: int((e > 10.0).sum()) for i, (e, _) in reprojection_errors(rec).items()}
+    n_obs = rec.compute_num_observations()
+    # floor = every image's count: nothing may go
+    assert filter_observations(pycolmap.Reconstruction(rec), 10.0, max(counts.values())) == 0
+    # floor one below an image's count: that image loses only its single worst observation
+    i = max(bad, key=bad.get)
+    assert bad[i] >= 2
+    r = pycolmap.Reconstruction(rec)
+    floor = counts[i] - 1
+    filter_observations(r, 10.0, floor)
+    err, _ = reprojection_errors(r)[i]
+    assert int((err > 10.0).sum()) == bad[i] - 1 or len(err) < floor  # partners may go too
+    assert r.compute_num_observations() < n_obs
+    with pytest.raises(ValueError, match="final_filter_rel"):
+        MappingConfig(final_filter_rel=-1.0)
+
+
+def test_final_filter_frees_a_squared_loss_from_gross_observations(tmp_path):
+    from sadnet_sfm.sfm.mapping import final_bundle_adjustment
+
+    rec, _, names, centres = _corrupted_model(tmp_path)
+    errors = {}
+    for rel in (0.0, 2.0):
+        r = pycolmap.Reconstruction(rec)
+        final_bundle_adjustment(r, MappingConfig(ba_refine_focal_length=False,
+                                                 ba_refine_extra_params=False,
+                                                 final_ba_loss="trivial", final_filter_rel=rel))
+        errors[rel] = _sim3_centre_error(r, names, centres)
+    assert errors[0.0] > 1e-3
+    assert errors[2.0] < 0.2 * errors[0.0], errors

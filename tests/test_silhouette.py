@@ -325,3 +325,11 @@ def test_resection_without_enough_correspondences() -> None:
     res = resect_image(u.name, model, {im.name for im in images[1:]}, keypoints, candidates,
                        rec.cameras[u.camera_id], outlines)
     assert res.pose is None and res.num_hypotheses == 0 and res.num_correspondences == 12
+
+
+def test_consistent_group_seed_must_agree() -> None:
+    # camera 0 agrees with 2 of the 5 others: it must not seed a group that contains it
+    ok = np.ones((6, 6), bool)
+    ok[0, 3:] = ok[3:, 0] = False
+    group = consistent_group(ok)
+    assert group.tolist() == [False, True, True, True, True, True]

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import pycolmap
 
 logger = logging.getLogger("sadnet_sfm")
@@ -54,6 +55,20 @@ class MappingConfig:
     0.310 / 0.98 -> 0.268 / 1.11; fox with refined SIMPLE_RADIAL intrinsics
     0.654 / 1.39 -> 0.678 / 2.29 (worse: the principal-point error dominates there).
     Scale 1.0 px: lego better still (max 0.51-0.55) but fox max up to 2.8.
+    ``final_filter_rel``: after that BA, observations whose reprojection error exceeds this
+    multiple of the model's median error are removed (:func:`filter_observations`; an
+    image keeps at least ``final_filter_min_obs`` observations) and the BA is run again,
+    ``final_filter_rounds`` times. The Cauchy loss only down-weights the ghost matches
+    left in the tracks; removing them changes the minimum. Three lego models of one
+    verified database (rotation median / max, deg; median error 0.61 px):
+    0.167 / 0.58 -> 0.156 / 0.48, 0.184 / 0.48 -> 0.140 / 0.38, 0.347 / 0.67 -> 0.215 / 0.38
+    (26% of the observations removed); fox with the true intrinsics (median error 0.93 px)
+    0.269 / 0.97 -> 0.265 / 1.07 and 0.298 / 8.28 -> 0.289 / 8.59, 12.2k -> 11.7k points.
+    0 = off. An absolute 1-px threshold helped lego as much but removed half of fox's.
+    With the silhouette model check it runs once, on the model the check returns
+    (:func:`filter_and_adjust`): its re-mapping rounds and the resection of the images
+    left out need the full tracks (filtered in every round, lego ended at 47/50 in 2 of 2
+    runs).
     """
 
     min_num_matches: int = 15  # min verified inliers for a pair to be used
@@ -69,6 +84,9 @@ class MappingConfig:
     # loss of that final BA: "cauchy" (robust, scale in px), "soft_l1", "huber" or "trivial"
     final_ba_loss: str = "cauchy"
     final_ba_loss_scale: float = 1.5
+    final_filter_rel: float = 2.0  # x the median reprojection error; 0 = off (above)
+    final_filter_rounds: int = 2
+    final_filter_min_obs: int = 30
     ba_refine_focal_length: bool = True
     ba_refine_principal_point: bool = False
     ba_refine_extra_params: bool = True
@@ -85,6 +103,12 @@ class MappingConfig:
                              f"got {self.final_ba_loss!r}")
         if not self.final_ba_loss_scale > 0:
             raise ValueError(f"final_ba_loss_scale must be > 0 px, got {self.final_ba_loss_scale}")
+        if not self.final_filter_rel >= 0:
+            raise ValueError(f"final_filter_rel must be >= 0 (0 = off), got "
+                             f"{self.final_filter_rel}")
+        if self.final_filter_rounds < 0 or self.final_filter_min_obs < 0:
+            raise ValueError("final_filter_rounds and final_filter_min_obs must be >= 0, got "
+                             f"{self.final_filter_rounds}, {self.final_filter_min_obs}")
 
 
 def incremental_options(
@@ -137,7 +161,92 @@ def final_bundle_adjustment(
     ba.ceres.loss_function_type = _LOSSES[conf.final_ba_loss]
     ba.ceres.loss_function_scale = float(conf.final_ba_loss_scale)
     pycolmap.bundle_adjustment(rec, ba)
+    filter_and_adjust(rec, conf, image_dir, ba)
     rec.update_point_3d_errors()
+
+
+def filter_and_adjust(
+    rec: pycolmap.Reconstruction, conf: MappingConfig, image_dir: Path | str = ".",
+    ba: pycolmap.BundleAdjustmentOptions | None = None,
+) -> int:
+    """The ``final_filter_*`` step of :class:`MappingConfig` on a bundle-adjusted model, in
+    place: remove the observations over ``final_filter_rel`` times the median reprojection
+    error (:func:`filter_observations`) and adjust again (the final BA's options unless
+    ``ba``), ``final_filter_rounds`` times. Returns the observations removed."""
+    if not (conf.final_filter_rel > 0 and conf.final_filter_rounds > 0):
+        return 0
+    errors = reprojection_errors(rec)
+    if not errors:
+        return 0
+    if ba is None:
+        o = incremental_options(dataclasses.replace(conf, ba_global_function_tolerance=0.0),
+                                Path(image_dir))
+        ba = o.get_global_bundle_adjustment()
+        ba.ceres.loss_function_type = _LOSSES[conf.final_ba_loss]
+        ba.ceres.loss_function_scale = float(conf.final_ba_loss_scale)
+    threshold = conf.final_filter_rel * float(np.median(np.concatenate(
+        [e for e, _ in errors.values()])))
+    total = 0
+    for _ in range(conf.final_filter_rounds):
+        removed = filter_observations(rec, threshold, conf.final_filter_min_obs)
+        if not removed:
+            break
+        total += removed
+        pycolmap.bundle_adjustment(rec, ba)
+        logger.info("final BA: removed %d observations over %.2f px, adjusted again",
+                    removed, threshold)
+    rec.update_point_3d_errors()
+    return total
+
+
+def reprojection_errors(
+    rec: pycolmap.Reconstruction,
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per registered image id: (reprojection errors (K,) in pixels, indices (K,) of the
+    points2D with a 3D point); points behind the camera get inf."""
+    out = {}
+    for image_id, im in rec.images.items():
+        if not im.has_pose:
+            continue
+        idx = np.array([i for i, p in enumerate(im.points2D) if p.has_point3D()],
+                       dtype=np.int64)
+        if len(idx) == 0:
+            continue
+        X = np.array([rec.points3D[im.points2D[int(i)].point3D_id].xyz for i in idx])
+        xy = np.array([im.points2D[int(i)].xy for i in idx])
+        Xc = np.asarray(im.cam_from_world() * X, dtype=np.float64).reshape(-1, 3)
+        front = Xc[:, 2] > 1e-12
+        err = np.full(len(idx), np.inf)
+        if front.any():
+            proj = np.asarray(rec.cameras[im.camera_id].img_from_cam(Xc[front]),
+                              dtype=np.float64).reshape(-1, 2)
+            err[front] = np.linalg.norm(proj - xy[front], axis=1)
+        out[int(image_id)] = (err, idx)
+    return out
+
+
+def filter_observations(rec: pycolmap.Reconstruction, max_error_px: float,
+                        min_obs_per_image: int = 30) -> int:
+    """Remove the observations whose reprojection error exceeds ``max_error_px``, in place.
+
+    An image whose observations would drop below ``min_obs_per_image`` loses only its worst
+    ones down to that count (a weak camera keeps enough to stay constrained). pycolmap
+    deletes a 3D point when its track falls below two observations. Returns the number
+    of observations removed.
+    """
+    removed = 0
+    for image_id, (err, idx) in reprojection_errors(rec).items():
+        bad = np.flatnonzero(err > max_error_px)
+        allowed = max(len(err) - int(min_obs_per_image), 0)
+        if len(bad) > allowed:
+            bad = bad[np.argsort(-err[bad])[:allowed]]
+        im = rec.images[image_id]
+        for k in bad:
+            i = int(idx[k])
+            if im.points2D[i].has_point3D():  # a deleted short track clears its partner
+                rec.delete_observation(image_id, i)
+                removed += 1
+    return removed
 
 
 def global_options(conf: MappingConfig, image_dir: Path) -> pycolmap.GlobalPipelineOptions:

@@ -52,6 +52,7 @@ of :mod:`sadnet_sfm.sfm.database`; the hull is that of the mask's pixel *squares
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -425,7 +426,10 @@ def consistent_group(consistency: np.ndarray, min_agreement: float = 0.5) -> np.
     camera is in the group when it is consistent with at least ``min_agreement`` of the
     group's other members) until stable; the largest group over all seeds is returned.
     Seeding from each camera matters: a view whose silhouette is itself symmetric (e.g.
-    seen from straight above) is consistent with both interpretations.
+    seen from straight above) is consistent with both interpretations. The seed is kept
+    while the group grows, then must meet ``min_agreement`` like every other member (else
+    a camera consistent with under half of the others, e.g. fox's camera 0097 placed 8 deg
+    off, agreement 0.49, would seed a group of everyone).
     """
     ok = np.asarray(consistency, dtype=bool)
     m = len(ok)
@@ -433,12 +437,14 @@ def consistent_group(consistency: np.ndarray, min_agreement: float = 0.5) -> np.
     for seed in range(m):
         group = ok[seed].copy()
         group[seed] = True
-        for _ in range(50):
-            new = _agreement(ok, group) >= min_agreement
-            new[seed] = True
-            if np.array_equal(new, group):
-                break
-            group = new
+        for forced in (True, False):  # grow around the seed, then the seed must agree too
+            for _ in range(50):
+                new = _agreement(ok, group) >= min_agreement
+                if forced:
+                    new[seed] = True
+                if np.array_equal(new, group):
+                    break
+                group = new
         if group.sum() > best.sum():
             best = group
     return best
@@ -538,9 +544,9 @@ def map_with_silhouette_check(
     deleted pairs are written back, the previous models are restored and the loop stops.
     A round with few misplaced cameras starts from the previous model without them
     (``conf.warm_start_max_fraction``), which costs a fraction of mapping from scratch.
-    When pairs were deleted and images are left out of a consistent model, their pairs are
-    chosen by where their own correspondences place them (:func:`_register_remaining`,
-    :func:`resect_image`) and the images mapped once more.
+    When pairs were deleted or cameras are still misplaced, the pairs of the images
+    outside the consistent group are chosen by where their own correspondences place them
+    (:func:`_register_remaining`, :func:`resect_image`) and the images mapped once more.
 
     Returns:
         (models, largest first, as :func:`run_mapping_models`; info dict with
@@ -548,9 +554,13 @@ def map_with_silhouette_check(
         ``consistent`` (size of its consistent group)).
     """
     from sadnet_sfm.sfm.database import read_database, write_two_view_geometries
-    from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
+    from sadnet_sfm.sfm.mapping import MappingConfig, filter_and_adjust, run_mapping_models
 
     options = options if options is not None else MappingConfig()
+    final_options = options
+    if isinstance(options, MappingConfig):
+        # rounds without the observation filter: resection needs the tracks it removes
+        options = dataclasses.replace(options, final_filter_rel=0.0)
     database_path, output_dir = Path(database_path), Path(output_dir)
     recs = run_mapping_models(database_path, image_dir, output_dir, mapper, options)
     check = check_model(recs[0], masks, conf)
@@ -591,9 +601,13 @@ def map_with_silhouette_check(
         recs, check = new, new_check
         logger.info("silhouette model check: %d consistent, %d misplaced cameras",
                     len(check.group), len(check.misplaced))
-    if deleted and not check.misplaced:
+    if deleted or check.misplaced:
         recs, check = _register_remaining(recs, check, deleted, database_path, image_dir,
                                           output_dir, masks, mapper, options, conf, info)
+    if (mapper == "incremental" and isinstance(final_options, MappingConfig)
+            and final_options.final_ba and final_options.final_filter_rel > 0):
+        filter_and_adjust(recs[0], final_options, image_dir)
+        write_models(recs, output_dir)
     info["misplaced"] = list(check.misplaced)
     info["consistent"] = len(check.group)
     return recs, info
@@ -762,16 +776,21 @@ def _register_remaining(
     conf: ModelCheckConfig,
     info: dict[str, Any],
 ) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
-    """Choose the verified pairs of the images left out of a consistent model by where
-    their own correspondences place them (:func:`resect_image`), map again, and keep the
-    result when its consistent group is larger and has no misplaced camera.
+    """Choose the verified pairs of the images outside the consistent group (left out of
+    the model, or misplaced) by where their own correspondences place them against the
+    group (:func:`resect_image`), map again, and keep the result when its consistent group
+    is larger and has no misplaced camera.
 
     A camera on a symmetric view can lose its true pairs with the ghost pairs of its
-    partners, and keep ghost pairs of its own. For each image left out: deleted pairs
-    that agree with its accepted pose are written back, kept pairs that contradict it are
-    deleted. An image without any pose hypothesis (too few correspondences) gets back the
-    deleted pairs whose own F passes the pair-level tangency test; one whose hypotheses
-    all disagree with the silhouettes gets nothing.
+    partners, and keep ghost pairs of its own; a weakly matched camera can be registered
+    early on a few wrong tracks (fox's 0097: 47 observations, 8 deg off). For each such
+    image: deleted pairs that agree with its accepted pose are written back, kept pairs
+    that contradict it are deleted. An image without any pose hypothesis (too few
+    correspondences) gets back the deleted pairs whose own F passes the pair-level
+    tangency test; one whose hypotheses all disagree with the silhouettes gets nothing.
+    With misplaced cameras the mapping starts from the model without them when they are
+    few (:func:`_start_model`); images only left out are mapped from scratch unless
+    ``conf.warm_start_restore``.
     """
     from sadnet_sfm.sfm.database import read_database, write_two_view_geometries
     from sadnet_sfm.sfm.mapping import run_mapping_models
@@ -807,14 +826,16 @@ def _register_remaining(
                     np.asarray(tvg.F, dtype=np.float64), o0, o1, conf.pair_max_error_px
                 ).consistent:
                     back[(a, b)] = tvg
-    if not back and not remove:
+    if not back and not remove and not check.misplaced:
         return recs, check
     write_two_view_geometries(database_path, back)
     _delete_pairs(database_path, remove)
-    logger.info("silhouette model check: %d of %d images left out placed by resection; "
-                "restored %d pairs, deleted %d contradicting pairs, mapping again",
-                len(resected), len(remaining), len(back), len(remove))
-    start = _start_model(rec, set(), mapper, conf) if conf.warm_start_restore else None
+    logger.info("silhouette model check: %d of %d images outside the consistent group "
+                "placed by resection; restored %d pairs, deleted %d contradicting pairs, "
+                "mapping again", len(resected), len(remaining), len(back), len(remove))
+    misplaced = set(check.misplaced)
+    start = (_start_model(rec, misplaced, mapper, conf)
+             if misplaced or conf.warm_start_restore else None)
     try:
         new = run_mapping_models(database_path, image_dir, output_dir, mapper, options, start)
     except RuntimeError:
