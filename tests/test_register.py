@@ -87,6 +87,46 @@ def test_register_images_recovers_warp(synthetic_pair):
     assert np.mean(err[res.inliers] < 3.0) > 0.9
 
 
+def test_inlier_scale_ratio():
+    from sadnet_sfm.registration.pipeline import inlier_scale_ratio
+
+    rng = np.random.default_rng(3)
+    vis = rng.uniform(0, 200, size=(60, 2))
+    c, s = np.cos(0.1), np.sin(0.1)
+    ir = 1.3 * vis @ np.array([[c, -s], [s, c]]).T + np.array([5.0, -7.0])
+    ir[:10] = rng.uniform(0, 200, size=(10, 2))  # outliers do not move the median
+    assert inlier_scale_ratio(ir, vis) == pytest.approx(1.3, abs=0.02)
+    assert inlier_scale_ratio(ir[:2], vis[:2]) is None
+
+
+def test_register_rescale_pass_different_field_of_view(synthetic_pair):
+    """The infrared camera sees less of the scene (cropped rows): resize='height' leaves
+    the object 1.26x larger in the infrared working image; the rescale pass enlarges the
+    visible one and matches again."""
+    from dataclasses import replace
+
+    ir, vis, ir_mask, vis_mask, gt = synthetic_pair
+    top, bottom = 20, 172
+    ir_c, mask_c = ir[top:bottom], ir_mask[top:bottom]
+    gt_c = gt - np.array([0.0, top], np.float32)
+    from sadnet_sfm.matching.guided import DenseConfig
+
+    conf = RegisterConfig(working_height=240, dense=DenseConfig(stride=0))  # fast: grid TPS
+    res = register_images(ir_c, vis, mask_c, vis_mask, conf)
+    off = register_images(ir_c, vis, mask_c, vis_mask, replace(conf, rescale_tol=0.0))
+    assert off.rescale is None
+    assert res.rescale is not None and res.rescale["kept"]
+    assert res.rescale["ratio"] == pytest.approx(240 / 152 * IR_SCALE, abs=0.06)
+    assert res.rescale["ir_factor"] == 1.0 and res.rescale["vis_factor"] > 1.2
+    assert res.scales["vis"][0] > 1.2 and res.backward_map.shape == vis.shape[:2] + (2,)
+    inner = np.zeros_like(vis_mask)
+    inner[60:181, 125:196] = True
+    e_on = epe(res.backward_map, gt_c, inner)["median"]
+    e_off = epe(off.backward_map, gt_c, inner)["median"]
+    assert e_on < 0.75 and e_on < e_off, (e_on, e_off)  # measured 0.64 vs 0.79 px
+    assert res.inliers.sum() > 1.3 * off.inliers.sum()  # 345 vs 210
+
+
 def test_register_homography_ablation(synthetic_pair):
     ir, vis, ir_mask, vis_mask, gt = synthetic_pair
     res = register_images(ir, vis, ir_mask, vis_mask,

@@ -21,6 +21,10 @@ Input handling (different sizes, fields of view, grey or colour):
   ``working_height`` and the infrared is scaled so that its sROI has the same area as the
   visible sROI (compensates a different field of view / focal length when the object is
   the same); ``resize="none"``: original sizes;
+- rescale pass (``rescale_tol``): when the first pass's RANSAC inliers show the object at
+  a different scale in the two working images (:func:`inlier_scale_ratio`), the image
+  showing it smaller is enlarged by the ratio and the pair matched again (fields of view
+  differ);
 - matching happens in working coordinates; matches are converted back to each image's
   original pixels (per-axis scale, pixel centres at integers) and the transform is fitted
   there, so the output (``warped_ir.png``) has the visible image's original size.
@@ -65,7 +69,7 @@ from sadnet_sfm.registration.warp import (
 logger = logging.getLogger("sadnet_sfm")
 
 __all__ = ["RegisterConfig", "SroiSpec", "RegistrationResult", "register_images", "register",
-           "resolve_sroi", "cli_sroi_specs", "draw_matches"]
+           "resolve_sroi", "cli_sroi_specs", "draw_matches", "inlier_scale_ratio"]
 
 TRANSFORMS = ("tps", "homography")
 RESIZE_POLICIES = ("height", "roi", "none")
@@ -129,6 +133,16 @@ class RegisterConfig:
         ir_box_tighten, vis_box_tighten: how YOLO boxes given to :func:`register` become
             sROIs (``sroi.sources``: ``"none"``, ``"hot"`` / ``"cold"`` for infrared,
             ``"grabcut"`` for visible).
+        rescale_tol: rescale pass: when the RANSAC inliers say the object is larger or
+            smaller in the infrared working image than in the visible one by more than this
+            fraction (:func:`inlier_scale_ratio`; the two cameras have different fields of
+            view, so ``resize="height"`` leaves a scale difference), the image showing the
+            object smaller is enlarged by the ratio (at most 2x) and matched again; the second
+            pass is kept when it has >= max(``min_inliers``, half the first pass's) inliers
+            and a ratio closer to 1. The grid descriptor and the dense orientation
+            correlation are not scale invariant: on the unregistered pair 006393 (car boxes,
+            ratio 1.2) the dense control points went from 131 to 535. 0 = off.
+        rescale_min_inliers: the first pass needs this many inliers to trust its ratio.
     """
 
     transform: str = "tps"
@@ -154,6 +168,8 @@ class RegisterConfig:
     min_inliers: int = 4
     ir_box_tighten: str = "none"
     vis_box_tighten: str = "none"
+    rescale_tol: float = 0.1
+    rescale_min_inliers: int = 20
 
     def __post_init__(self) -> None:
         if self.transform not in TRANSFORMS:
@@ -168,6 +184,10 @@ class RegisterConfig:
                                  f"{self.tps_reg!r}")
         elif not self.tps_reg >= 0:
             raise ValueError(f"tps_reg must be >= 0, 'gcv' or 'ubre', got {self.tps_reg}")
+        if not self.rescale_tol >= 0:
+            raise ValueError(f"rescale_tol must be >= 0 (0 = off), got {self.rescale_tol}")
+        if self.rescale_min_inliers < 3:
+            raise ValueError(f"rescale_min_inliers must be >= 3, got {self.rescale_min_inliers}")
         if self.tps_max_points < 3:
             raise ValueError(f"tps_max_points must be >= 3, got {self.tps_max_points}")
         from sadnet_sfm.sroi.sources import TIGHTEN_MODES
@@ -200,7 +220,7 @@ class RegistrationResult:
         scales: working/original scales ``{"ir": (sx, sy), "vis": (sx, sy)}``.
         work_pts_ir, work_pts_vis: the matches in working px (for drawing; inliers after
             the fine level).
-        timings_s: seconds per stage.
+        timings_s: seconds per stage (both passes when the rescale pass ran).
         grid_pts_ir: float32 (K, 2) the infrared ends before the fine level (original px,
             on the sROI grid): with ``pts_vis`` the matches Table II counts.
         match_stats: counts of the guided matcher (``stage1``, ``consistent``, ``guided``).
@@ -208,6 +228,9 @@ class RegistrationResult:
         control_ir, control_vis: float32 (N, 2) the control points of the transform
             (original px): the dense matches when the dense stage ran, else the inliers.
         num_dense: number of dense matches used (0 = the dense stage was off or fell back).
+        rescale: None when the rescale pass did not run, else ``ratio`` (infrared/visible
+            working scale of the first pass), ``ir_factor`` / ``vis_factor`` (applied to
+            the working scales), ``ratio_after``, ``inliers_before``, ``inliers_after``, ``kept``.
     """
 
     backward_map: np.ndarray
@@ -229,6 +252,7 @@ class RegistrationResult:
     control_ir: np.ndarray | None = None
     control_vis: np.ndarray | None = None
     num_dense: int = 0
+    rescale: dict[str, Any] | None = None
 
 
 def _grey01(img: np.ndarray) -> np.ndarray:
@@ -254,12 +278,17 @@ def _resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
 
 
-def _working_sizes(ir_shape, vis_shape, ir_mask, vis_mask, conf: RegisterConfig):
+def _working_sizes(ir_shape, vis_shape, ir_mask, vis_mask, conf: RegisterConfig,
+                   ir_factor: float = 1.0, vis_factor: float = 1.0):
+    """Working sizes (w, h) of the infrared and visible images under ``conf.resize``, their
+    scales multiplied by ``ir_factor`` / ``vis_factor`` (the rescale pass)."""
     def by_scale(shape, s):
         return max(8, round(shape[1] * s)), max(8, round(shape[0] * s))
 
     if conf.resize == "none":
-        return (ir_shape[1], ir_shape[0]), (vis_shape[1], vis_shape[0])
+        if ir_factor == 1.0 and vis_factor == 1.0:
+            return (ir_shape[1], ir_shape[0]), (vis_shape[1], vis_shape[0])
+        return by_scale(ir_shape, ir_factor), by_scale(vis_shape, vis_factor)
     s_vis = conf.working_height / vis_shape[0]
     if conf.resize == "height":
         s_ir = conf.working_height / ir_shape[0]
@@ -268,7 +297,39 @@ def _working_sizes(ir_shape, vis_shape, ir_mask, vis_mask, conf: RegisterConfig)
         if a_ir <= 0 or a_vis <= 0:
             raise ValueError("resize='roi' needs non-empty sROIs on both images")
         s_ir = s_vis * np.sqrt(a_vis / a_ir)
-    return by_scale(ir_shape, s_ir), by_scale(vis_shape, s_vis)
+    return by_scale(ir_shape, s_ir * ir_factor), by_scale(vis_shape, s_vis * vis_factor)
+
+
+def inlier_scale_ratio(pts_ir: np.ndarray, pts_vis: np.ndarray, min_dist: float = 16.0,
+                       max_pairs: int = 20000) -> float | None:
+    """Scale of the infrared working image relative to the visible one, from matches.
+
+    The median over match pairs (i, j) of |ir_i - ir_j| / |vis_i - vis_j|, for pairs at
+    least ``min_dist`` px apart in the visible image (a robust similarity scale; rotation
+    and shift free). 1 = the object has the same size in both working images.
+
+    Args:
+        pts_ir, pts_vis: float (K, 2) matched (inlier) points, working px.
+        min_dist: ignore pairs closer than this (quantisation dominates).
+        max_pairs: use at most this many pairs (fixed-seed subset).
+
+    Returns:
+        The ratio, or None with fewer than 3 matches / no usable pair.
+    """
+    a = np.asarray(pts_ir, np.float64).reshape(-1, 2)
+    b = np.asarray(pts_vis, np.float64).reshape(-1, 2)
+    if len(a) < 3 or a.shape != b.shape:
+        return None
+    i, j = np.triu_indices(len(a), 1)
+    if i.size > max_pairs:
+        sel = np.random.default_rng(0).choice(i.size, max_pairs, replace=False)
+        i, j = i[sel], j[sel]
+    da = np.linalg.norm(a[i] - a[j], axis=1)
+    db = np.linalg.norm(b[i] - b[j], axis=1)
+    ok = db >= min_dist
+    if not ok.any():
+        return None
+    return float(np.median(da[ok] / db[ok]))
 
 
 def _clahe(grey: np.ndarray) -> np.ndarray:
@@ -322,37 +383,82 @@ def register_images(
         raise ValueError(f"an sROI is empty (infrared: {int(ir_mask.sum())} px, visible: "
                          f"{int(vis_mask.sum())} px); check the masks / boxes, or use the "
                          "'full' source")
-    size_ir, size_vis = _working_sizes(ir.shape, vis.shape, ir_mask, vis_mask, conf)
-    scales = {"ir": (size_ir[0] / ir.shape[1], size_ir[1] / ir.shape[0]),
-              "vis": (size_vis[0] / vis.shape[1], size_vis[1] / vis.shape[0])}
-    g_ir = _resize(_grey01(ir), size_ir)
-    g_vis = _resize(_grey01(vis), size_vis)
-    if conf.clahe:
-        g_ir, g_vis = _clahe(g_ir), _clahe(g_vis)
-    m_ir = _resize_mask(ir_mask, size_ir)
-    m_vis = _resize_mask(vis_mask, size_vis)
-    t["prepare"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
     opts = {} if conf.patch_size is None else {"patch_size": conf.patch_size}
     desc = get_descriptor(conf.descriptor, **opts)
-    f_ir = extract_features(g_ir, m_ir, desc, stride=conf.stride, refine=conf.grid_refine)
-    f_vis = extract_features(g_vis, m_vis, desc, stride=conf.stride, refine=conf.grid_refine)
-    t["features"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    match_stats: dict[str, int] = {}
-    if len(f_ir) == 0 or len(f_vis) == 0:
-        matches = np.zeros((0, 2), np.int64)
-    else:
-        matches, match_stats = guided_hdm_match(f_ir, f_vis, conf.guided)
-    w_ir = f_ir.keypoints[matches[:, 0]].astype(np.float32)
-    w_vis = f_vis.keypoints[matches[:, 1]].astype(np.float32)
-    grid_ir = w_ir.copy()
-    t["matching"] = time.perf_counter() - t0
+    t["prepare"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    inl = ransac_inliers(w_vis, w_ir, conf.ransac_model, conf.ransac_threshold)
-    t["ransac"] = time.perf_counter() - t0
+    def match_at(ir_factor: float, vis_factor: float) -> dict[str, Any]:
+        """Working images, grid features, guided HDM and the RANSAC gate with the working
+        scales multiplied by ``ir_factor`` / ``vis_factor``."""
+        tm: dict[str, float] = {}
+        t1 = time.perf_counter()
+        size_ir, size_vis = _working_sizes(ir.shape, vis.shape, ir_mask, vis_mask, conf,
+                                           ir_factor, vis_factor)
+        g_ir = _resize(_grey01(ir), size_ir)
+        g_vis = _resize(_grey01(vis), size_vis)
+        if conf.clahe:
+            g_ir, g_vis = _clahe(g_ir), _clahe(g_vis)
+        m_ir = _resize_mask(ir_mask, size_ir)
+        m_vis = _resize_mask(vis_mask, size_vis)
+        tm["prepare"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        f_ir = extract_features(g_ir, m_ir, desc, stride=conf.stride, refine=conf.grid_refine)
+        f_vis = extract_features(g_vis, m_vis, desc, stride=conf.stride,
+                                 refine=conf.grid_refine)
+        tm["features"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        stats: dict[str, int] = {}
+        if len(f_ir) == 0 or len(f_vis) == 0:
+            matches = np.zeros((0, 2), np.int64)
+        else:
+            matches, stats = guided_hdm_match(f_ir, f_vis, conf.guided)
+        w_ir = f_ir.keypoints[matches[:, 0]].astype(np.float32)
+        w_vis = f_vis.keypoints[matches[:, 1]].astype(np.float32)
+        tm["matching"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        inl = ransac_inliers(w_vis, w_ir, conf.ransac_model, conf.ransac_threshold)
+        tm["ransac"] = time.perf_counter() - t1
+        return {"g_ir": g_ir, "g_vis": g_vis, "m_vis": m_vis, "w_ir": w_ir, "w_vis": w_vis,
+                "inl": inl, "stats": stats, "t": tm,
+                "scales": {"ir": (size_ir[0] / ir.shape[1], size_ir[1] / ir.shape[0]),
+                           "vis": (size_vis[0] / vis.shape[1], size_vis[1] / vis.shape[0])}}
+
+    run = match_at(1.0, 1.0)
+    ratio = inlier_scale_ratio(run["w_ir"][run["inl"]], run["w_vis"][run["inl"]])
+    rescale = None
+    if (conf.rescale_tol > 0 and int(run["inl"].sum()) >= conf.rescale_min_inliers
+            and ratio is not None and abs(np.log(ratio)) > np.log1p(conf.rescale_tol)):
+        # the object's scale differs between the working images (different fields of
+        # view / focal lengths): match again with the image showing it smaller enlarged by
+        # the ratio (never shrink the other one: its detail is kept)
+        # (at most 2x: a larger ratio from a wrong first pass must not blow up the sizes)
+        f = float(np.clip(ratio if ratio > 1 else 1.0 / ratio, 1.0, 2.0))
+        ir_f, vis_f = (1.0, f) if ratio > 1 else (f, 1.0)
+        second = match_at(ir_f, vis_f)
+        n1, n2 = int(run["inl"].sum()), int(second["inl"].sum())
+        ratio2 = inlier_scale_ratio(second["w_ir"][second["inl"]],
+                                    second["w_vis"][second["inl"]])
+        kept = (n2 >= max(conf.min_inliers, n1 // 2) and ratio2 is not None
+                and abs(np.log(ratio2)) < abs(np.log(ratio)))
+        logger.info("working scale ratio infrared/visible %.3f (%d inliers): rematched with "
+                    "the working scales x (%.3f, %.3f) -> ratio %s, %d inliers; %s", ratio, n1,
+                    ir_f, vis_f, None if ratio2 is None else round(ratio2, 3), n2,
+                    "kept" if kept else "first pass kept")
+        rescale = {"ratio": ratio, "ir_factor": ir_f, "vis_factor": vis_f,
+                   "ratio_after": ratio2, "inliers_before": n1, "inliers_after": n2,
+                   "kept": bool(kept)}
+        for k, v in second["t"].items():
+            run["t"][k] += v
+        if kept:
+            second["t"] = run["t"]
+            run = second
+    for k, v in run["t"].items():
+        t[k] = t.get(k, 0.0) + v
+    g_ir, g_vis, m_vis = run["g_ir"], run["g_vis"], run["m_vis"]
+    w_ir, w_vis, inl, match_stats = run["w_ir"], run["w_vis"], run["inl"], run["stats"]
+    scales = run["scales"]
+    grid_ir = w_ir.copy()
+
     t0 = time.perf_counter()
     if conf.fine.radius > 0 and inl.any():
         w_ir[inl] = refine_matches(g_ir, g_vis, w_ir[inl], w_vis[inl], conf.fine, desc)
@@ -360,7 +466,7 @@ def register_images(
     n_in = int(inl.sum())
     if n_in < conf.min_inliers:
         raise ValueError(
-            f"registration failed: {len(matches)} matches, {n_in} inliers < min_inliers="
+            f"registration failed: {len(w_ir)} matches, {n_in} inliers < min_inliers="
             f"{conf.min_inliers}; check that both sROIs show the same object, try a larger "
             "sROI, or resize='roi' for different fields of view")
     p_ir = _to_original(w_ir, scales["ir"])
@@ -409,7 +515,7 @@ def register_images(
         inliers=inl, transform=transform, scales=scales, work_pts_ir=w_ir, work_pts_vis=w_vis,
         work_ir=g_ir, work_vis=g_vis, timings_s=t, grid_pts_ir=_to_original(grid_ir, scales["ir"]),
         match_stats=match_stats, tps_reg=tps_used, control_ir=c_ir, control_vis=c_vis,
-        num_dense=num_dense)
+        num_dense=num_dense, rescale=rescale)
 
 
 def draw_matches(ir: np.ndarray, vis: np.ndarray, pts_ir: np.ndarray, pts_vis: np.ndarray,
@@ -627,6 +733,7 @@ def register(
         "transform": res.transform,
         "tps_reg": res.tps_reg,
         "num_dense_matches": res.num_dense,
+        "rescale": res.rescale,
         "match_stats": res.match_stats,
         "metrics": metrics,
         "metrics_region": f"{conf.metrics_region} of the visible sROI (inside the warp domain)",
