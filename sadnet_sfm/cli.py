@@ -46,6 +46,11 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pairs", choices=["auto", "exhaustive", "retrieval", "sequential"],
                    default=None, help="image pair selection (auto: exhaustive for small sets)")
     p.add_argument("--num-neighbors", type=int, default=None, help="pairs per image (retrieval)")
+    p.add_argument("--screen", action=argparse.BooleanOptionalAction, default=None,
+                   help="screen the pairs by a coarse HDM match on 1/4 of the grid points and "
+                   "match in full only those with enough coarse inliers")
+    p.add_argument("--screen-min-inliers", type=int, default=None,
+                   help="coarse inliers a pair needs to pass the screen (default 10)")
     p.add_argument("--camera", choices=["auto", "single", "per-image"], default=None,
                    help="share one camera across images (auto: when all sizes agree)")
     p.add_argument("--camera-model", default=None,
@@ -103,6 +108,13 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--roi", choices=["masks", "boxes", "full", "hot"], default=None,
                    help="sROI source (default: inferred from the given files, else full; "
                    "hot: the infrared image's warmest objects)")
+    p.add_argument("--ir-tighten", choices=["none", "hot", "cold"], default="none",
+                   help="boxes -> infrared sROI: the box, or its hot / cold region")
+    p.add_argument("--vis-tighten", choices=["none", "grabcut"], default="none",
+                   help="boxes -> visible sROI: the box, or GrabCut inside it")
+    p.add_argument("--rescale-tol", type=float, default=None,
+                   help="re-match at a corrected scale when the inliers show the object "
+                   "more than this fraction larger in one image (default 0.1; 0 = off)")
     p.add_argument("--transform", choices=["tps", "homography"], default="tps")
     p.add_argument("--dense-stride", type=int, default=None,
                    help="px between the visible points of the dense coarse-to-fine stage "
@@ -163,6 +175,10 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     })
     if args.camera is not None:
         values["shared_camera"] = {"auto": None, "single": True, "per-image": False}[args.camera]
+    if args.screen is not None:
+        values["screen"] = args.screen
+    if args.screen_min_inliers is not None:
+        values["screening"] = {"min_inliers": args.screen_min_inliers}
     if args.remove_outliers:
         values["remove_outliers"] = True
     if args.refine_intrinsics is not None:
@@ -207,7 +223,10 @@ def cmd_register(args: argparse.Namespace) -> int:
     from .config import from_dict
     from .registration.pipeline import RegisterConfig, register
 
-    values: dict = {"transform": args.transform}
+    values: dict = {"transform": args.transform, "ir_box_tighten": args.ir_tighten,
+                    "vis_box_tighten": args.vis_tighten}
+    if args.rescale_tol is not None:
+        values["rescale_tol"] = args.rescale_tol
     if args.dense_stride is not None:
         if args.dense_stride < 0:
             raise ValueError(f"--dense-stride must be >= 0, got {args.dense_stride}")

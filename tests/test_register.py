@@ -265,3 +265,23 @@ def test_register_cli_style_boxes(synthetic_pair, tmp_path):
     with pytest.raises(ValueError, match="ambiguous|both a mask and boxes"):
         cli_sroi_specs(None, ir_mask=tmp_path / "m.png", ir_boxes=tmp_path / "ir.txt")
     assert cli_sroi_specs(None)[0].source == "full"
+
+
+def test_register_cli_tighten_and_rescale_flags(monkeypatch, tmp_path):
+    import sadnet_sfm.registration.pipeline as rp
+    from sadnet_sfm.cli import main
+
+    seen = {}
+
+    def fake_register(ir, vis, out, conf=None, **kw):
+        seen["conf"], seen["kw"] = conf, kw
+        return {}
+
+    monkeypatch.setattr(rp, "register", fake_register)
+    assert main(["register", "ir.png", "vis.png", "--out", str(tmp_path / "o"), "--ir-boxes",
+                 "a.txt", "--vis-boxes", "b.txt", "--ir-tighten", "hot", "--vis-tighten",
+                 "grabcut", "--rescale-tol", "0"]) == 0
+    conf = seen["conf"]
+    assert (conf.ir_box_tighten, conf.vis_box_tighten, conf.rescale_tol) == ("hot", "grabcut", 0.0)
+    with pytest.raises(SystemExit):
+        main(["register", "ir.png", "vis.png", "--out", "o", "--vis-tighten", "hot"])

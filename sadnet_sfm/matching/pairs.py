@@ -1,4 +1,5 @@
-"""Image pairs to match: exhaustive, sequential, or by global-descriptor retrieval.
+"""Image pairs to match: exhaustive, sequential, or by global-descriptor retrieval, and
+the coarse-HDM screen of candidate pairs (:func:`screen_pairs`).
 
 Pairs are (name0, name1) tuples with name0 before name1 in the input order, no
 duplicates and no self pairs.
@@ -14,11 +15,19 @@ the plain mean descriptor keeps 83% (98.0%) in 596.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pycolmap
+
+from sadnet_sfm.matching.hdm import HDMConfig, hdm_match
+from sadnet_sfm.sfm.database import VerificationConfig, estimate_two_view_geometry
+from sadnet_sfm.types import ImageFeatures
+from sadnet_sfm.utils import parallel_map
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -191,6 +200,134 @@ def select_pairs(
         "pairs: retrieval (k=%d), %d images -> %d pairs", num_neighbors, len(names), len(pairs)
     )
     return pairs
+
+
+@dataclass(frozen=True)
+class ScreenConfig:
+    """Pair screening by a coarse HDM pass (:func:`screen_pairs`).
+
+    Attributes:
+        step: keep the sROI grid points whose cell (col, row) has col % step == 0 and
+            row % step == 0 (step 2: ~1/4 of the points in each image, ~1/16 of the
+            descriptor matmul of the full match).
+        candidates: HDM shortlist size of the coarse pass (the full match's is 16); the
+            coarse pass only has to count, and on fox k = 4 halves its cost with the same
+            screen.
+        min_inliers: keep a pair when its coarse matches have at least this many inliers
+            in the coarse verification. The count on pairs that do not overlap is the fit
+            of an F to random matches: median 10 (fox) / 9 (lego), 95th percentile 11-13
+            (about 300-800 coarse matches per pair), and the pairs that verify with only
+            15-29 inliers get 9-19, inside that noise. On lego 12 maps 14 of 50 cameras
+            on the mirrored side and 11 registers 48 of 50; 10 (the default) is the largest
+            value that kept lego right, and it screens out only 14% of fox's pairs
+            (1058 of 1225 kept, every pair that verifies among them).
+        max_error_px: inlier threshold of the coarse verification (original-image pixels).
+            Wider than the full verification's 2 px: a coarse point's true correspondence
+            is often between two coarse grid points of the other image.
+        max_iters: RANSAC iterations of the coarse verification.
+    """
+
+    step: int = 2
+    candidates: int = 4
+    min_inliers: int = 10
+    max_error_px: float = 4.0
+    max_iters: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.step < 1:
+            raise ValueError(f"ScreenConfig.step must be >= 1, got {self.step}")
+        if self.candidates < 2:
+            raise ValueError(f"ScreenConfig.candidates must be >= 2, got {self.candidates}")
+        if self.min_inliers < 1:
+            raise ValueError(f"ScreenConfig.min_inliers must be >= 1, got {self.min_inliers}")
+        if not self.max_error_px > 0:
+            raise ValueError(f"ScreenConfig.max_error_px must be > 0, got {self.max_error_px}")
+        if self.max_iters < 1:
+            raise ValueError(f"ScreenConfig.max_iters must be >= 1, got {self.max_iters}")
+
+
+def grid_subsample(cells: np.ndarray, step: int) -> np.ndarray:
+    """bool (N,): the grid points whose cell (col, row) (int (N, 2)) has col and row
+    divisible by ``step`` (the sROI grid at ``step`` times the stride)."""
+    if step < 1:
+        raise ValueError(f"grid subsampling step must be >= 1, got {step}")
+    cells = np.asarray(cells).reshape(-1, 2)
+    return (cells[:, 0] % step == 0) & (cells[:, 1] % step == 0)
+
+
+def screen_pairs(
+    pairs: list[Pair],
+    features: dict[str, ImageFeatures],
+    keypoints: dict[str, np.ndarray],
+    cameras: dict[str, pycolmap.Camera],
+    hdm_conf: HDMConfig,
+    conf: ScreenConfig | None = None,
+    verify: VerificationConfig | None = None,
+    num_workers: int | None = None,
+) -> tuple[list[Pair], dict[Pair, int]]:
+    """The pairs worth a full match, by HDM on a subsample of each image's grid points.
+
+    Not a lossless screen, hence off by default (``ReconstructConfig.screen``): the pairs
+    that verify with few inliers cannot be told from pairs that do not overlap on a
+    subsample, and dropping them costs accuracy (see ``ScreenConfig.min_inliers``).
+
+    Every pair is matched (HDM, eqs. 13-16, ``hdm_conf`` with ``conf.candidates``) on the
+    points of :func:`grid_subsample` (``conf.step``) and its coarse matches are verified
+    like the full ones (:func:`sadnet_sfm.sfm.database.estimate_two_view_geometry`, with
+    ``conf.max_error_px`` and ``conf.max_iters``); pairs with ``>= conf.min_inliers``
+    coarse inliers are kept. The raw coarse match count is a poor screen: pairs that do
+    not overlap still get hundreds of mutual matches on a grid, and their number depends
+    on the set (fox: every pair that verifies with >= 30 inliers has >= 46 coarse
+    matches, lego: >= 21). Measured with ``min_inliers=12`` (exhaustive pairs, full
+    verification as the truth): fox keeps 530 of 1225 pairs, 100% of those with >= 50
+    inliers, 99.6% of those with >= 30 (243), 89% of those with >= 15 (419) and 99.2% of
+    all inliers; lego keeps 351, 100% / 99.6% (228) / 78% (411), 96.8% of the inliers.
+    End to end this halves fox's matching time but raised its median rotation error
+    (0.35-0.50 deg against 0.23-0.31 deg, two runs each) and put 14 of lego's 50 cameras
+    on the mirrored side. With 10, lego stays right (median 0.24 deg, 655 pairs kept).
+
+    Args:
+        pairs: candidate pairs (names in ``features``).
+        features: ImageFeatures per image (keypoints (N, 2), cells (N, 2),
+            descriptors (N, D), hol (N, 116)), the ones the full match will use.
+        keypoints: float32 (N, 2) per image, the same points in original-image pixels
+            (row i = ``features[name]`` point i), as written to the database.
+        cameras: the images' cameras (verification).
+        hdm_conf: the full match's HDM options (the coarse pass changes ``candidates``).
+        conf: screening options (None = defaults).
+        verify: the full verification's options (``confidence``, ``use_essential``;
+            None = defaults).
+        num_workers: pairs screened at once (None = one per CPU core).
+
+    Returns:
+        (kept pairs in input order, coarse inlier count of every pair).
+    """
+    conf = conf if conf is not None else ScreenConfig()
+    verify = verify if verify is not None else VerificationConfig()
+    coarse_hdm = dataclasses.replace(hdm_conf, candidates=conf.candidates)
+    coarse_verify = dataclasses.replace(verify, max_error_px=conf.max_error_px,
+                                        max_iters=conf.max_iters, min_num_inliers=1)
+    sub: dict[str, tuple[ImageFeatures, np.ndarray]] = {}
+    for name in {n for p in pairs for n in p}:
+        f = features[name]
+        keep = grid_subsample(f.cells, conf.step)
+        sub[name] = (f.subset(keep), np.flatnonzero(keep))
+
+    def count(pair: Pair) -> int:
+        (f0, i0), (f1, i1) = sub[pair[0]], sub[pair[1]]
+        m = hdm_match(f0, f1, coarse_hdm)[0]
+        if len(m) < 8:
+            return 0
+        m = np.stack([i0[m[:, 0]], i1[m[:, 1]]], axis=1)
+        tvg = estimate_two_view_geometry(keypoints[pair[0]], keypoints[pair[1]], m,
+                                         cameras[pair[0]], cameras[pair[1]], coarse_verify)
+        return int(len(tvg.inlier_matches))
+
+    counts = dict(zip(pairs, parallel_map(count, pairs, num_workers, "screen"), strict=True))
+    kept = [p for p in pairs if counts[p] >= conf.min_inliers]
+    logger.info("pairs: coarse screen (every %d cells, >= %d coarse inliers) kept %d of %d",
+                conf.step, conf.min_inliers, len(kept), len(pairs))
+    return kept, counts
 
 
 def write_pairs_txt(pairs: list[Pair], path: str | Path) -> Path:

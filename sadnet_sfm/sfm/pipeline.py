@@ -43,7 +43,13 @@ from sadnet_sfm.io.images import (
 )
 from sadnet_sfm.io.outputs import prepare_output_dir
 from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
-from sadnet_sfm.matching.pairs import select_pairs, vlad_descriptors, write_pairs_txt
+from sadnet_sfm.matching.pairs import (
+    ScreenConfig,
+    screen_pairs,
+    select_pairs,
+    vlad_descriptors,
+    write_pairs_txt,
+)
 from sadnet_sfm.sfm.database import (
     VerificationConfig,
     estimate_two_view_geometries,
@@ -103,6 +109,14 @@ class ReconstructConfig:
         pairs, max_exhaustive, num_neighbors: pair selection ("auto": exhaustive up to
             ``max_exhaustive`` images, else ``num_neighbors`` retrieval pairs per image;
             "exhaustive", "retrieval", "sequential"; see ``matching.pairs.select_pairs``).
+        screen: HDM matcher: match the selected pairs first on a subsample of every
+            image's grid points, verify those coarse matches, and match in full only the
+            pairs with enough coarse inliers (``matching.pairs.screen_pairs``; options in
+            ``screening``). Ignored by the SIFT matcher. ``pairs.txt`` lists the screened
+            pairs; ``timings["screen"]`` is also counted in ``timings["matching"]``. Off by
+            default: it drops pairs that verify with few inliers (on lego a threshold of 12
+            put 14 of 50 cameras on the mirrored side), and at the threshold that keeps
+            lego right (10) it saves little on fox.
         verification: "ours" (OpenCV MAGSAC++, E with a focal prior else F) or "colmap".
         verify: options of our verification; ``verify.max_error_px`` and
             ``verify.min_num_inliers`` are also used for COLMAP's.
@@ -141,6 +155,8 @@ class ReconstructConfig:
     pairs: str = "auto"
     max_exhaustive: int = 60
     num_neighbors: int = 20
+    screen: bool = False
+    screening: ScreenConfig = field(default_factory=ScreenConfig)
     verification: str = "ours"
     verify: VerificationConfig = field(default_factory=VerificationConfig)
     shared_camera: bool | None = None
@@ -166,9 +182,15 @@ class ReconstructConfig:
             raise ValueError(f"keypoint_fraction must be in (0, 1], got {self.keypoint_fraction}")
         if self.max_image_size is not None and self.max_image_size < 16:
             raise ValueError(f"max_image_size must be >= 16 or None, got {self.max_image_size}")
+        if not isinstance(self.screening, ScreenConfig):
+            raise ValueError(
+                f"screening must be a ScreenConfig (a dict only through "
+                f"reconstruct_config_from_dict), got {type(self.screening).__name__}"
+            )
 
 
-_NESTED = {"hdm": HDMConfig, "verify": VerificationConfig, "mapping": MappingConfig}
+_NESTED = {"hdm": HDMConfig, "verify": VerificationConfig, "mapping": MappingConfig,
+           "screening": ScreenConfig}
 
 
 def _strongest(scores: np.ndarray, candidates: np.ndarray, fraction: float) -> np.ndarray:
@@ -373,6 +395,11 @@ def reconstruct(
     pairs = select_pairs(names, lambda: vlad_descriptors(local_descs), conf.max_exhaustive,
                          conf.num_neighbors, mode=conf.pairs)
     local_descs.clear()
+    num_candidate_pairs = len(pairs)
+    if conf.screen and conf.matcher == "hdm" and pairs:
+        pairs, _ = screen_pairs(pairs, feats, keypoints, cameras, conf.hdm, conf.screening,
+                                conf.verify, conf.num_workers)
+        timings["screen"] = time.perf_counter() - t
     pairs_txt = write_pairs_txt(pairs, out_dir / "pairs.txt")
     def match_pair(pair: tuple[str, str]) -> np.ndarray:
         a, b = pair
@@ -410,6 +437,7 @@ def reconstruct(
         "matcher": conf.matcher,
         "verification": conf.verification,
         "num_pairs": len(pairs),
+        "num_candidate_pairs": num_candidate_pairs,
         "num_matched_pairs": len(matches),
         "num_verified_pairs": int(num_verified),
         "mean_num_keypoints": float(np.mean(list(num_kps.values()))),

@@ -546,7 +546,10 @@ def map_with_silhouette_check(
     (``conf.warm_start_max_fraction``), which costs a fraction of mapping from scratch.
     When pairs were deleted or cameras are still misplaced, the pairs of the images
     outside the consistent group are chosen by where their own correspondences place them
-    (:func:`_register_remaining`, :func:`resect_image`) and the images mapped once more.
+    (:func:`_register_remaining`, :func:`resect_image`) and the images mapped once more;
+    a round with few misplaced cameras (``conf.warm_start_max_fraction``) tries that first.
+    The returned model then gets the observation filter of ``options``
+    (:func:`sadnet_sfm.sfm.mapping.filter_and_adjust`).
 
     Returns:
         (models, largest first, as :func:`run_mapping_models`; info dict with
@@ -568,9 +571,20 @@ def map_with_silhouette_check(
     deleted: dict[Pair, pycolmap.TwoViewGeometry] = {}
     logger.info("silhouette model check: %d consistent, %d misplaced cameras",
                 len(check.group), len(check.misplaced))
+    resected: ModelCheck | None = None  # the state whose resection was tried and failed
     for _ in range(conf.max_rounds - 1):
         if not check.misplaced:
             break
+        if len(check.misplaced) <= conf.warm_start_max_fraction * recs[0].num_reg_images():
+            # few misplaced (fox: a weak camera 8 deg off): place them by resection first;
+            # deleting their supporting pairs left fox's camera 0097 unregistered
+            recs, new_check = _register_remaining(recs, check, deleted, database_path,
+                                                  image_dir, output_dir, masks, mapper,
+                                                  options, conf, info)
+            if new_check is not check:
+                check = new_check
+                break
+            resected = check
         pairs = supporting_pairs(recs[0], database_path, set(check.group),
                                  set(check.misplaced), conf, masks)
         if not pairs:
@@ -601,7 +615,7 @@ def map_with_silhouette_check(
         recs, check = new, new_check
         logger.info("silhouette model check: %d consistent, %d misplaced cameras",
                     len(check.group), len(check.misplaced))
-    if deleted or check.misplaced:
+    if (deleted or check.misplaced) and check is not resected:
         recs, check = _register_remaining(recs, check, deleted, database_path, image_dir,
                                           output_dir, masks, mapper, options, conf, info)
     if (mapper == "incremental" and isinstance(final_options, MappingConfig)
