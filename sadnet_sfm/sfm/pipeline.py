@@ -79,8 +79,12 @@ VERIFICATIONS = ("ours", "colmap")
 # 0.09 (delta = 0.01), and the mapper then fails (median rotation error 129 deg). A Lowe
 # ratio of 0.9 on the descriptor distance removes the ambiguous grid points (0.68 -> 0.86).
 # With HOL as a tie-breaker the shortlist search (16 S_deep candidates per point) gives the
-# exact search's matches (lego: 150 of 150, demo: 391 of 391) about 5x faster.
-SFM_HDM = HDMConfig(delta=1e-4, ratio=0.9, search="shortlist", candidates=16)
+# exact search's matches (lego: 150 of 150, demo: 391 of 391) about 5x faster. 8 candidates
+# instead of 16 (top-k and the k chi^2 HOL terms cost more than the descriptor product),
+# quiet machine: fox matching 60-64 s -> 41.5 s, rotation median / max 0.279 / 0.73 deg
+# (16: 0.23-0.35 over runs); lego 46-53 s -> 38.0 s, 50/50, 0.178 / 0.49; 4 candidates
+# saved only 3.5 s more on fox (0.307 / 1.88).
+SFM_HDM = HDMConfig(delta=1e-4, ratio=0.9, search="shortlist", candidates=8)
 
 
 @dataclass(frozen=True)
