@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pycolmap
 import pytest
 
@@ -151,3 +153,21 @@ def test_final_filter_frees_a_squared_loss_from_gross_observations(tmp_path):
         errors[rel] = _sim3_centre_error(r, names, centres)
     assert errors[0.0] > 1e-3
     assert errors[2.0] < 0.2 * errors[0.0], errors
+
+
+def test_retriangulate_rebuilds_tracks_from_the_database(tmp_path):
+    from sadnet_sfm.sfm.mapping import retriangulate
+
+    db_path, names, centres = _database(tmp_path)
+    conf = dataclasses.replace(CONF, final_retriangulate=False)
+    rec = run_mapping_models(db_path, tmp_path / "images", tmp_path / "a", options=conf)[0]
+    # drop half of the points: the triangulator must build them again from the matches
+    n = rec.num_points3D()
+    for pid in sorted(rec.point3D_ids())[::2]:
+        rec.delete_point3D(pid)
+    assert rec.num_points3D() < 0.6 * n
+    new = retriangulate(rec, db_path, dataclasses.replace(conf, final_filter_rel=0.0),
+                        tmp_path / "images")
+    assert new.num_points3D() > 0.9 * n
+    assert new.num_reg_images() == rec.num_reg_images()
+    assert _sim3_centre_error(new, names, centres) < 0.05

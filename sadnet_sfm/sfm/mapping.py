@@ -55,6 +55,13 @@ class MappingConfig:
     0.310 / 0.98 -> 0.268 / 1.11; fox with refined SIMPLE_RADIAL intrinsics
     0.654 / 1.39 -> 0.678 / 2.29 (worse: the principal-point error dominates there).
     Scale 1.0 px: lego better still (max 0.51-0.55) but fox max up to 2.8.
+    ``final_retriangulate``: the tracks of an incremental model are built while it grows,
+    from early poses; re-triangulating the finished model from every verified match of the
+    database with its final poses (``pycolmap.triangulate_points``, existing points kept)
+    and adjusting again (:func:`retriangulate`) links the views more stiffly. Lego models
+    of one verified database (rotation median / max, deg): 0.337 / 0.69 -> 0.164 / 0.34,
+    0.152 / 0.47 -> 0.133 / 0.39; fox (true intrinsics) 0.253 / 1.42 -> 0.238 / 0.65,
+    0.339 / 7.42 -> 0.316 / 7.45, 11.6k -> 12.7k points; 1.4-2.4 s plus one BA on fox.
     ``final_filter_rel``: after that BA, observations whose reprojection error exceeds this
     multiple of the model's median error are removed (:func:`filter_observations`; an
     image keeps at least ``final_filter_min_obs`` observations) and the BA is run again,
@@ -84,6 +91,9 @@ class MappingConfig:
     # loss of that final BA: "cauchy" (robust, scale in px), "soft_l1", "huber" or "trivial"
     final_ba_loss: str = "cauchy"
     final_ba_loss_scale: float = 1.5
+    # incremental: re-build the tracks of the finished model from all verified matches
+    # with its final poses (COLMAP's point triangulator) before the final BA (above)
+    final_retriangulate: bool = True
     final_filter_rel: float = 2.0  # x the median reprojection error; 0 = off (above)
     final_filter_rounds: int = 2
     final_filter_min_obs: int = 30
@@ -163,6 +173,32 @@ def final_bundle_adjustment(
     pycolmap.bundle_adjustment(rec, ba)
     filter_and_adjust(rec, conf, image_dir, ba)
     rec.update_point_3d_errors()
+
+
+def retriangulate(
+    rec: pycolmap.Reconstruction, database_path: Path | str, conf: MappingConfig,
+    image_dir: Path | str = ".",
+) -> pycolmap.Reconstruction:
+    """COLMAP's point triangulator on a finished model, then :func:`final_bundle_adjustment`.
+
+    Tracks are re-built from all verified matches of ``database_path`` with the model's
+    poses (its points are kept and extended; intrinsics as ``conf``). Run after the
+    observation filter: the triangulator then re-adds what fits the final poses and merges
+    tracks, which is where the gain measured in :class:`MappingConfig` comes from (on an
+    unfiltered mapper model it adds nothing). Returns the new model.
+    """
+    import tempfile
+
+    o = incremental_options(dataclasses.replace(conf, ba_global_function_tolerance=0.0),
+                            Path(image_dir))
+    n_before = rec.num_points3D()
+    with tempfile.TemporaryDirectory() as tmp:
+        new = pycolmap.triangulate_points(rec, Path(database_path), Path(image_dir), tmp,
+                                          clear_points=False, options=o,
+                                          refine_intrinsics=False)
+    logger.info("re-triangulated the model: %d -> %d points", n_before, new.num_points3D())
+    final_bundle_adjustment(new, conf, image_dir)
+    return new
 
 
 def filter_and_adjust(
@@ -365,8 +401,10 @@ def run_mapping_models(
     recs = sorted(models.values(), key=_model_key, reverse=True)
     recs = [r for r in recs if r.num_reg_images() > 0]
     if mapper == "incremental" and options.final_ba:
-        for rec in recs:
+        for k, rec in enumerate(recs):
             final_bundle_adjustment(rec, options, image_dir)
+            if options.final_retriangulate:
+                recs[k] = retriangulate(rec, database_path, options, image_dir)
     if not recs:
         with pycolmap.Database.open(database_path) as db:
             n_img, n_ver = db.num_images(), db.num_verified_image_pairs()

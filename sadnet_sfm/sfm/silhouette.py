@@ -339,6 +339,8 @@ class ModelCheckConfig:
         pair_agree_fraction: a pair agrees with the accepted pose when at least this share
             of its correspondences fit it, and contradicts it when under
             ``support_fraction`` fit.
+        retries: a pair-deletion round whose model is no better is mapped again this many
+            times (another random seed) before its pairs are written back.
         warm_start_restore: also warm-start the round that re-maps with the pairs chosen
             for the images left out (:func:`_register_remaining`). Lego: 1.7 s instead of ~9 s, but
             rotation median / max 0.235 / 1.12 deg (2 identical runs) against 0.31 / 0.99 cold.
@@ -348,7 +350,7 @@ class ModelCheckConfig:
     max_error_rel: float = 0.01
     border_px: float = 2.0
     min_agreement: float = 0.5
-    max_rounds: int = 4
+    max_rounds: int = 5
     support_px: float = 4.0
     support_fraction: float = 0.2
     protect_consistent: bool = False
@@ -360,6 +362,7 @@ class ModelCheckConfig:
     resection_max_hypotheses: int = 3
     pair_min_correspondences: int = 10
     pair_agree_fraction: float = 0.5
+    retries: int = 1
 
 
 def _pose(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
@@ -540,7 +543,8 @@ def map_with_silhouette_check(
     Each round: map (:func:`sadnet_sfm.sfm.mapping.run_mapping_models`), split the largest
     model's cameras (:func:`check_model`); if some are misplaced, delete the verified pairs
     that support their placement (:func:`supporting_pairs`) from the database and map
-    again. A new model is kept only when its consistent group is larger; otherwise the
+    again. A new model is kept only when its consistent group is larger; otherwise it is
+    mapped again with another seed (``conf.retries``) and then, if still no better, the
     deleted pairs are written back, the previous models are restored and the loop stops.
     A round with few misplaced cameras starts from the previous model without them
     (``conf.warm_start_max_fraction``), which costs a fraction of mapping from scratch.
@@ -557,13 +561,19 @@ def map_with_silhouette_check(
         ``consistent`` (size of its consistent group)).
     """
     from sadnet_sfm.sfm.database import read_database, write_two_view_geometries
-    from sadnet_sfm.sfm.mapping import MappingConfig, filter_and_adjust, run_mapping_models
+    from sadnet_sfm.sfm.mapping import (
+        MappingConfig,
+        filter_and_adjust,
+        retriangulate,
+        run_mapping_models,
+    )
 
     options = options if options is not None else MappingConfig()
     final_options = options
     if isinstance(options, MappingConfig):
-        # rounds without the observation filter: resection needs the tracks it removes
-        options = dataclasses.replace(options, final_filter_rel=0.0)
+        # rounds without the observation filter (resection needs the tracks it removes)
+        # and without re-triangulation; both run once on the returned model
+        options = dataclasses.replace(options, final_filter_rel=0.0, final_retriangulate=False)
     database_path, output_dir = Path(database_path), Path(output_dir)
     recs = run_mapping_models(database_path, image_dir, output_dir, mapper, options)
     check = check_model(recs[0], masks, conf)
@@ -597,14 +607,23 @@ def map_with_silhouette_check(
         logger.info("silhouette model check: %d misplaced cameras, deleted %d supporting "
                     "pairs, mapping again", len(check.misplaced), len(pairs))
         start = _start_model(recs[0], set(check.misplaced), mapper, conf)
-        try:
-            new = run_mapping_models(database_path, image_dir, output_dir, mapper, options,
-                                     start)
-        except RuntimeError as exc:
-            logger.warning("silhouette model check: re-mapping failed (%s)", exc)
-            new = []
-        new_check = check_model(new[0], masks, conf) if new else None
-        info["rounds"] += 1
+        for attempt in range(1 + conf.retries):
+            # a retry maps again with another seed: under load the multi-threaded mapper
+            # can end a round in a worse model from the same pairs (lego: 36 consistent
+            # where other runs reach 47-50)
+            try:
+                new = run_mapping_models(database_path, image_dir, output_dir, mapper,
+                                         _reseeded(options, attempt), start)
+            except RuntimeError as exc:
+                logger.warning("silhouette model check: re-mapping failed (%s)", exc)
+                new = []
+            new_check = check_model(new[0], masks, conf) if new else None
+            info["rounds"] += 1
+            if new_check is not None and len(new_check.group) > len(check.group):
+                break
+            if attempt < conf.retries:
+                logger.info("silhouette model check: no improvement; mapping again with "
+                            "another seed")
         if new_check is None or len(new_check.group) <= len(check.group):
             logger.info("silhouette model check: no improvement; restoring the previous model")
             write_two_view_geometries(database_path, saved)
@@ -619,8 +638,10 @@ def map_with_silhouette_check(
         recs, check = _register_remaining(recs, check, deleted, database_path, image_dir,
                                           output_dir, masks, mapper, options, conf, info)
     if (mapper == "incremental" and isinstance(final_options, MappingConfig)
-            and final_options.final_ba and final_options.final_filter_rel > 0):
+            and final_options.final_ba):
         filter_and_adjust(recs[0], final_options, image_dir)
+        if final_options.final_retriangulate:
+            recs[0] = retriangulate(recs[0], database_path, final_options, image_dir)
         write_models(recs, output_dir)
     info["misplaced"] = list(check.misplaced)
     info["consistent"] = len(check.group)
@@ -850,23 +871,37 @@ def _register_remaining(
     misplaced = set(check.misplaced)
     start = (_start_model(rec, misplaced, mapper, conf)
              if misplaced or conf.warm_start_restore else None)
-    try:
-        new = run_mapping_models(database_path, image_dir, output_dir, mapper, options, start)
-    except RuntimeError:
-        new = []
-    new_check = check_model(new[0], masks, conf) if new else None
-    info["rounds"] += 1
-    if new_check is not None and not new_check.misplaced and len(new_check.group) > len(
-        check.group
-    ):
-        info["restored_pairs"] = len(back)
-        info["deleted_pairs"] += len(remove)
-        return new, new_check
+    for attempt in range(1 + conf.retries):
+        try:
+            new = run_mapping_models(database_path, image_dir, output_dir, mapper,
+                                     _reseeded(options, attempt), start)
+        except RuntimeError:
+            new = []
+        new_check = check_model(new[0], masks, conf) if new else None
+        info["rounds"] += 1
+        if new_check is not None and not new_check.misplaced and len(new_check.group) > len(
+            check.group
+        ):
+            info["restored_pairs"] = len(back)
+            info["deleted_pairs"] += len(remove)
+            return new, new_check
+        if attempt < conf.retries:
+            logger.info("silhouette model check: no improvement; mapping again with another "
+                        "seed")
     logger.info("silhouette model check: no improvement; restoring the previous model")
     _delete_pairs(database_path, back)
     write_two_view_geometries(database_path, remove)
     write_models(recs, output_dir)
     return recs, check
+
+
+def _reseeded(options: Any, attempt: int) -> Any:
+    """``options`` with its random seed moved by ``attempt`` (a retry of a mapping round)."""
+    from sadnet_sfm.sfm.mapping import MappingConfig
+
+    if attempt and isinstance(options, MappingConfig) and options.random_seed >= 0:
+        return dataclasses.replace(options, random_seed=options.random_seed + attempt)
+    return options
 
 
 def _delete_pairs(database_path: Path, pairs: Any) -> None:
