@@ -11,9 +11,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pycolmap
@@ -165,14 +166,20 @@ def final_bundle_adjustment(
 ) -> None:
     """Global BA of ``rec`` in place with the incremental mapper's global-BA options from
     ``conf`` (intrinsics refinement, loss) but run to convergence (function tolerance 0)."""
+    ba = _final_ba_options(conf, image_dir)
+    pycolmap.bundle_adjustment(rec, ba)
+    filter_and_adjust(rec, conf, image_dir, ba)
+    rec.update_point_3d_errors()
+
+
+def _final_ba_options(conf: MappingConfig, image_dir: Path | str) -> Any:
+    """The final BA's options: the mapper's global BA with ``conf``'s loss, to convergence."""
     o = incremental_options(dataclasses.replace(conf, ba_global_function_tolerance=0.0),
                             Path(image_dir))
     ba = o.get_global_bundle_adjustment()
     ba.ceres.loss_function_type = _LOSSES[conf.final_ba_loss]
     ba.ceres.loss_function_scale = float(conf.final_ba_loss_scale)
-    pycolmap.bundle_adjustment(rec, ba)
-    filter_and_adjust(rec, conf, image_dir, ba)
-    rec.update_point_3d_errors()
+    return ba
 
 
 def retriangulate(
@@ -187,8 +194,6 @@ def retriangulate(
     tracks, which is where the gain measured in :class:`MappingConfig` comes from (on an
     unfiltered mapper model it adds nothing). Returns the new model.
     """
-    import tempfile
-
     o = incremental_options(dataclasses.replace(conf, ba_global_function_tolerance=0.0),
                             Path(image_dir))
     n_before = rec.num_points3D()
@@ -215,11 +220,7 @@ def filter_and_adjust(
     if not errors:
         return 0
     if ba is None:
-        o = incremental_options(dataclasses.replace(conf, ba_global_function_tolerance=0.0),
-                                Path(image_dir))
-        ba = o.get_global_bundle_adjustment()
-        ba.ceres.loss_function_type = _LOSSES[conf.final_ba_loss]
-        ba.ceres.loss_function_scale = float(conf.final_ba_loss_scale)
+        ba = _final_ba_options(conf, image_dir)
     threshold = conf.final_filter_rel * float(np.median(np.concatenate(
         [e for e, _ in errors.values()])))
     total = 0
