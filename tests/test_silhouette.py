@@ -333,3 +333,95 @@ def test_consistent_group_seed_must_agree() -> None:
     ok[0, 3:] = ok[3:, 0] = False
     group = consistent_group(ok)
     assert group.tolist() == [False, True, True, True, True, True]
+
+
+def test_cluster_placement_rejects_the_ghost_similarity() -> None:
+    # Four images mapped alone (a sub-model in its own frame: scaled, turned, shifted),
+    # with 2 true pairs to the rest of the model and 3 ghost pairs: the model's texture is
+    # made symmetric (half of the points are the other half turned by 180 deg about the
+    # vertical axis) while the silhouettes are not, as on lego. The ghost pairs' 3D-3D
+    # correspondences outnumber the true ones; the placement must reject the similarity
+    # they give by the silhouettes and find the true one.
+    import pycolmap
+
+    from sadnet_sfm.sfm.silhouette import (
+        ModelCheckConfig,
+        check_model,
+        insert_poses,
+        mask_outline,
+        place_cluster,
+        pose_agreement,
+    )
+
+    num_frames = 12
+    rec, masks, keypoints = _synthetic_model(num_frames)  # masks from the asymmetric points
+    ids = sorted(rec.points3D)
+    half = len(ids) // 2
+    c = np.mean([rec.points3D[i].xyz for i in ids], axis=0)
+    Rz = np.diag([-1.0, -1.0, 1.0])
+    partner = {}
+    for a, b in zip(ids[:half], ids[half:2 * half], strict=True):
+        rec.points3D[b].xyz = Rz @ (rec.points3D[a].xyz - c) + c
+        partner[a] = b
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    cluster = images[2:6]  # their ghost poses agree with <= 3 of the 8 others (none is tied)
+    group = [im for im in images if im not in cluster]
+    sub = pycolmap.Reconstruction(rec)
+    for im in group:
+        sub.deregister_frame(im.frame_id)
+    sub.transform(pycolmap.Sim3d(0.4, pycolmap.Rotation3d(np.array([0.3, -0.2, 0.5])),
+                                 np.array([2.0, -1.0, 0.5])))
+
+    def ghost_matches(a, b, num):
+        kb = {p.point3D_id: j for j, p in enumerate(b.points2D) if p.has_point3D()}
+        rows = [(i, kb[partner[p.point3D_id]]) for i, p in enumerate(a.points2D)
+                if p.has_point3D() and partner.get(p.point3D_id) in kb]
+        return np.array(rows[:num], dtype=np.int64)
+
+    candidates = {
+        (cluster[0].name, group[0].name): _tvg(_shared_matches(cluster[0], group[0], 12)),
+        (cluster[1].name, group[1].name): _tvg(_shared_matches(cluster[1], group[1], 12)),
+    }
+    for k in range(3):
+        candidates[(cluster[k + 1].name, group[k + 3].name)] = _tvg(
+            ghost_matches(cluster[k + 1], group[k + 3], 40))
+    assert sum(len(t.inlier_matches) for t in candidates.values()) > 100
+    model = pycolmap.Reconstruction(rec)
+    for im in cluster:
+        model.deregister_frame(im.frame_id)
+    outlines = {n: mask_outline(m) for n, m in masks.items()}
+    conf = ModelCheckConfig(cluster_min_inliers=15)
+    placed = place_cluster(sub, model, {im.name for im in group}, candidates, outlines, conf)
+    assert placed.num_hypotheses == 2 and 20 <= placed.num_inliers <= 24  # of the 24 true
+    assert placed.agreement > 0.9
+    # a camera whose silhouette also fits the ghost similarity (the true pose turned about
+    # the vertical axis through c) would be left out as ambiguous: none here
+    ghost_fits = set()
+    for im in cluster:
+        M = np.asarray(im.cam_from_world().matrix())
+        ghost = (M[:, :3] @ Rz, M[:, :3] @ (c - Rz @ c) + M[:, 3])
+        if pose_agreement(ghost, rec.cameras[im.camera_id], outlines[im.name], group, model,
+                          outlines, conf) >= conf.min_agreement:
+            ghost_fits.add(im.name)
+    assert not ghost_fits
+    assert sorted(placed.poses) == sorted(im.name for im in cluster)
+    for im in (im for im in cluster if im.name in placed.poses):
+        M = np.asarray(im.cam_from_world().matrix())
+        R, t = placed.poses[im.name]
+        cos = (np.trace(R @ M[:, :3].T) - 1) / 2
+        assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 0.01
+        assert np.allclose(-R.T @ t, -M[:, :3].T @ M[:, 3], atol=1e-6)
+    # only the ghost similarity: no placement
+    ghosts = {p: t for p, t in candidates.items() if p[1] not in (group[0].name, group[1].name)}
+    none = place_cluster(sub, model, {im.name for im in group}, ghosts, outlines, conf)
+    assert not none.poses and none.num_hypotheses == 1
+
+    # inserting the poses registers the four images again (tracks come from triangulation)
+    cams = {im.name: rec.cameras[im.camera_id] for im in images}
+    ids_by_name = {im.name: im.image_id for im in images}
+    true_poses = {im.name: (np.asarray(im.cam_from_world().matrix())[:, :3],
+                            np.asarray(im.cam_from_world().matrix())[:, 3]) for im in cluster}
+    new = insert_poses(model, true_poses, cams, ids_by_name, keypoints, drop={group[0].name})
+    assert new.num_reg_images() == num_frames - 1 and model.num_reg_images() == num_frames - 4
+    assert not new.find_image_with_name(group[0].name).has_pose
+    assert len(check_model(new, masks, conf).misplaced) == 0

@@ -341,6 +341,28 @@ def run_mapping(
     return run_mapping_models(database_path, image_dir, output_dir, mapper, options)[0]
 
 
+def map_subset(
+    database_path: str | Path,
+    image_dir: str | Path,
+    names: list[str],
+    options: MappingConfig = MappingConfig(),
+) -> list[pycolmap.Reconstruction]:
+    """Incremental mapping of the images ``names`` of a database alone (pycolmap's
+    ``image_names``: only their pairs are used), in a temporary folder, without colours or
+    the final BA. Returns the models, largest first; none when the images do not connect."""
+    o = incremental_options(dataclasses.replace(options, extract_colors=False),
+                            Path(image_dir))
+    o.image_names = list(names)
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            models = pycolmap.incremental_mapping(Path(database_path), Path(image_dir), tmp, o)
+        except RuntimeError as exc:
+            logger.info("mapping %d images alone failed: %s", len(names), exc)
+            return []
+    recs = [r for r in models.values() if r.num_reg_images() > 0]
+    return sorted(recs, key=_model_key, reverse=True)
+
+
 def run_mapping_models(
     database_path: str | Path,
     image_dir: str | Path,

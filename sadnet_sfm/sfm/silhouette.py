@@ -344,6 +344,26 @@ class ModelCheckConfig:
         warm_start_restore: also warm-start the round that re-maps with the pairs chosen
             for the images left out (:func:`_register_remaining`). Lego: 1.7 s instead of ~9 s, but
             rotation median / max 0.235 / 1.12 deg (2 identical runs) against 0.31 / 0.99 cold.
+        insert_resected: images placed by resection are first inserted at those poses
+            and the model re-triangulated (:func:`_insert_and_check`); the mapper runs
+            only when that does not help. Re-mapping let the mapper register them again
+            through the ghost tracks (lego: 2 cameras left mirrored after both retries).
+        place_clusters: a round with more misplaced cameras than
+            ``warm_start_max_fraction`` first maps the images outside the consistent group
+            alone and places each such sub-model into the model as a whole
+            (:func:`place_cluster`, :func:`_place_clusters`) before deleting pairs. On lego
+            the misplaced cameras form clusters (views of one side) whose pairs among
+            themselves are right and whose pairs to the group are nearly all ghost pairs:
+            14 such cameras had 8 right pairs to the group (15-32 inliers) against 87 ghost
+            pairs (up to 148 inliers), so the mapper put them on the mirrored side again
+            with any seed, even after their supporting pairs were deleted.
+        cluster_max_error_rel: :func:`place_cluster`: RANSAC threshold of the 3D similarity
+            between a sub-model's points and the model's, times the median distance of the
+            group's camera centres from their centroid.
+        cluster_min_inliers: a similarity hypothesis needs this many 3D-3D inliers (the
+            right ones of lego's clusters had 23-38, the ghost ones before them 90-415).
+        cluster_max_hypotheses: similarity hypotheses tried per sub-model (each from the
+            correspondences the earlier ones left).
     """
 
     max_error_px: float = 10.0
@@ -363,6 +383,11 @@ class ModelCheckConfig:
     pair_min_correspondences: int = 10
     pair_agree_fraction: float = 0.5
     retries: int = 1
+    insert_resected: bool = True
+    place_clusters: bool = True
+    cluster_max_error_rel: float = 0.02
+    cluster_min_inliers: int = 15
+    cluster_max_hypotheses: int = 6
 
 
 def _pose(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
@@ -486,17 +511,8 @@ def supporting_pairs(
     for (a, b), tvg in contents.two_view_geometries.items():
         if not ((a in group and b in misplaced) or (a in misplaced and b in group)):
             continue
-        inl = np.asarray(tvg.inlier_matches, dtype=np.int64).reshape(-1, 2)
-        if len(inl) == 0:
-            continue
-        ia, ib = by_name[a], by_name[b]
-        ca, cb = rec.cameras[ia.camera_id], rec.cameras[ib.camera_id]
-        xa = np.asarray(ca.cam_from_img(contents.keypoints[a][inl[:, 0]].astype(np.float64)))
-        xb = np.asarray(cb.cam_from_img(contents.keypoints[b][inl[:, 1]].astype(np.float64)))
-        E = _essential(ia, ib)
-        d1 = _line_distance(_homog(xa) @ E.T, xb) * float(cb.mean_focal_length())
-        d0 = _line_distance(_homog(xb) @ E, xa) * float(ca.mean_focal_length())
-        if np.mean(np.maximum(d0, d1) <= conf.support_px) < conf.support_fraction:
+        if _epipolar_share(rec, by_name[a], by_name[b], contents.keypoints, tvg,
+                           conf.support_px) < conf.support_fraction:
             continue
         if masks is not None and conf.protect_consistent:
             o0, o1 = mask_outline(masks[a], conf.border_px), mask_outline(masks[b], conf.border_px)
@@ -506,6 +522,24 @@ def supporting_pairs(
                 continue
         out.append((a, b))
     return out
+
+
+def _epipolar_share(rec: pycolmap.Reconstruction, ia: pycolmap.Image, ib: pycolmap.Image,
+                    keypoints: dict[str, np.ndarray], tvg: pycolmap.TwoViewGeometry,
+                    max_px: float) -> float:
+    """Share of a verified pair's inlier matches within ``max_px`` of the epipolar lines of
+    the two registered images' poses in ``rec`` (symmetric distance, pixels); 0 without
+    inliers."""
+    inl = np.asarray(tvg.inlier_matches, dtype=np.int64).reshape(-1, 2)
+    if len(inl) == 0:
+        return 0.0
+    ca, cb = rec.cameras[ia.camera_id], rec.cameras[ib.camera_id]
+    xa = np.asarray(ca.cam_from_img(keypoints[ia.name][inl[:, 0]].astype(np.float64)))
+    xb = np.asarray(cb.cam_from_img(keypoints[ib.name][inl[:, 1]].astype(np.float64)))
+    E = _essential(ia, ib)
+    d1 = _line_distance(_homog(xa) @ E.T, xb) * float(cb.mean_focal_length())
+    d0 = _line_distance(_homog(xb) @ E, xa) * float(ca.mean_focal_length())
+    return float(np.mean(np.maximum(d0, d1) <= max_px))
 
 
 @dataclass(frozen=True)
@@ -547,7 +581,10 @@ def map_with_silhouette_check(
     mapped again with another seed (``conf.retries``) and then, if still no better, the
     deleted pairs are written back, the previous models are restored and the loop stops.
     A round with few misplaced cameras starts from the previous model without them
-    (``conf.warm_start_max_fraction``), which costs a fraction of mapping from scratch.
+    (``conf.warm_start_max_fraction``), which costs a fraction of mapping from scratch; one
+    with more first maps the images outside the consistent group alone and places each
+    sub-model as a whole (``conf.place_clusters``, :func:`_place_clusters`), and deletes
+    pairs only when that does not help.
     When pairs were deleted or cameras are still misplaced, the pairs of the images
     outside the consistent group are chosen by where their own correspondences place them
     (:func:`_register_remaining`, :func:`resect_image`) and the images mapped once more;
@@ -595,6 +632,15 @@ def map_with_silhouette_check(
                 check = new_check
                 break
             resected = check
+        elif conf.place_clusters and isinstance(options, MappingConfig):
+            # many misplaced (lego: views of one side): place them as whole sub-models
+            recs, new_check = _place_clusters(recs, check, deleted, database_path, image_dir,
+                                              output_dir, masks, options, conf, info)
+            if new_check is not check:
+                check = new_check
+                logger.info("silhouette model check: %d consistent, %d misplaced cameras",
+                            len(check.group), len(check.misplaced))
+                continue
         pairs = supporting_pairs(recs[0], database_path, set(check.group),
                                  set(check.misplaced), conf, masks)
         if not pairs:
@@ -828,7 +874,7 @@ def _register_remaining(
     ``conf.warm_start_restore``.
     """
     from sadnet_sfm.sfm.database import read_database, write_two_view_geometries
-    from sadnet_sfm.sfm.mapping import run_mapping_models
+    from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
 
     contents = read_database(database_path)
     rec = recs[0]
@@ -842,14 +888,14 @@ def _register_remaining(
     back: dict[Pair, pycolmap.TwoViewGeometry] = {}
     remove: dict[Pair, pycolmap.TwoViewGeometry] = {}
     cache: dict[str, np.ndarray] = {}
-    resected = []
+    resected: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for name in remaining:
         cam = contents.cameras[name]
         camera = rec.cameras[cam.camera_id] if cam.camera_id in rec.cameras else cam
         r = resect_image(name, rec, group, contents.keypoints, candidates, camera, outlines,
                          conf, cache)
         if r.pose is not None:
-            resected.append(name)
+            resected[name] = r.pose
             back.update({p: deleted[p] for p in r.agree if p in deleted})
             remove.update({p: candidates[p] for p in r.contradict if p not in deleted})
         elif r.num_hypotheses == 0:
@@ -863,6 +909,12 @@ def _register_remaining(
                     back[(a, b)] = tvg
     if not back and not remove and not check.misplaced:
         return recs, check
+    if resected and conf.insert_resected and isinstance(options, MappingConfig):
+        new_recs, new_check = _grow_by_resection(recs, check, deleted, database_path,
+                                                 image_dir, output_dir, masks, options, conf,
+                                                 info)
+        if new_check is not check:
+            return new_recs, new_check
     write_two_view_geometries(database_path, back)
     _delete_pairs(database_path, remove)
     logger.info("silhouette model check: %d of %d images outside the consistent group "
@@ -893,6 +945,302 @@ def _register_remaining(
     write_two_view_geometries(database_path, remove)
     write_models(recs, output_dir)
     return recs, check
+
+
+@dataclass(frozen=True)
+class ClusterPlacement:
+    """What :func:`place_cluster` found for a sub-model of images outside a model."""
+
+    poses: dict[str, tuple[np.ndarray, np.ndarray]]  # accepted cam_from_world; {}: none
+    agreement: float  # mean pose_agreement of the accepted poses (nan without)
+    num_correspondences: int  # 3D-3D correspondences between the sub-model and the group
+    num_inliers: int  # of the accepted similarity
+    num_hypotheses: int
+
+
+def place_cluster(
+    sub: pycolmap.Reconstruction,
+    rec: pycolmap.Reconstruction,
+    group: set[str],
+    two_view_geometries: dict[Pair, pycolmap.TwoViewGeometry],
+    outlines: dict[str, Outline | None],
+    conf: ModelCheckConfig = ModelCheckConfig(),
+) -> ClusterPlacement:
+    """Place a sub-model (images mapped alone, :func:`sadnet_sfm.sfm.mapping.map_subset`)
+    into a checked model as a whole, by a 3D similarity chosen with the silhouettes.
+
+    Correspondences: for every inlier match of ``two_view_geometries`` between an image of
+    ``sub`` and a registered image of ``group`` in ``rec`` whose keypoints both have 3D
+    points, the two points. Similarity by LO-RANSAC (``pycolmap.estimate_sim3d_robust``,
+    threshold ``conf.cluster_max_error_rel``); a hypothesis is accepted when the sub-model's
+    cameras moved by it agree with the group's silhouettes (mean :func:`pose_agreement` >=
+    ``conf.min_agreement``), else its inliers are set aside and the next is drawn from the
+    rest: the ghost pairs of a symmetric object place the whole cluster on the mirrored
+    side, with more correspondences than the few right pairs. Of an accepted placement
+    only the cameras that agree themselves, and did not under a rejected similarity, are
+    returned (lego: a top view mirrored inside its sub-model fitted both).
+    """
+    sub_images = {im.name: im for im in sub.images.values() if im.has_pose}
+    group_images = {im.name: im for im in rec.images.values()
+                    if im.has_pose and im.name in group}
+    Xs, Xg = [], []
+    for (a, b), tvg in two_view_geometries.items():
+        inl = np.asarray(tvg.inlier_matches, dtype=np.int64).reshape(-1, 2)
+        if a in sub_images and b in group_images:
+            ims, img = sub_images[a], group_images[b]
+        elif b in sub_images and a in group_images:
+            ims, img, inl = sub_images[b], group_images[a], inl[:, ::-1]
+        else:
+            continue
+        ids_s, ids_g = _track_ids(ims)[inl[:, 0]], _track_ids(img)[inl[:, 1]]
+        keep = (ids_s >= 0) & (ids_g >= 0)
+        Xs += [sub.points3D[int(i)].xyz for i in ids_s[keep]]
+        Xg += [rec.points3D[int(i)].xyz for i in ids_g[keep]]
+    n = len(Xs)
+    none = ClusterPlacement({}, float("nan"), n, 0, 0)
+    if n < conf.cluster_min_inliers or len(group_images) < 2:
+        return none
+    Xs_a, Xg_a = np.asarray(Xs, dtype=np.float64), np.asarray(Xg, dtype=np.float64)
+    centres = np.array([im.projection_center() for im in group_images.values()])
+    scale = float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1)))
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = conf.cluster_max_error_rel * scale
+    ransac.random_seed = 0  # repeatable
+    others = sorted(group_images.values(), key=lambda im: im.name)
+    active = np.ones(n, dtype=bool)
+    ambiguous: set[str] = set()  # cameras that agree under a rejected similarity too
+    for h in range(conf.cluster_max_hypotheses):
+        idx = np.flatnonzero(active)
+        if len(idx) < conf.cluster_min_inliers:
+            return dataclasses.replace(none, num_hypotheses=h)
+        est = pycolmap.estimate_sim3d_robust(Xs_a[idx], Xg_a[idx], ransac)
+        if est is None or int(est["num_inliers"]) < conf.cluster_min_inliers:
+            return dataclasses.replace(none, num_hypotheses=h)
+        M = np.asarray(est["tgt_from_src"].matrix(), dtype=np.float64)  # [s R | t]
+        s = float(np.cbrt(np.linalg.det(M[:, :3])))
+        R, t = M[:, :3] / s, M[:, 3]
+        poses = {}
+        for name, im in sub_images.items():
+            P = np.asarray(im.cam_from_world().matrix(), dtype=np.float64)
+            poses[name] = (P[:, :3] @ R.T, s * P[:, 3] - P[:, :3] @ R.T @ t)
+        agree = {name: pose_agreement(poses[name], sub.cameras[im.camera_id],
+                                      outlines[name], others, rec, outlines, conf)
+                 for name, im in sub_images.items() if outlines.get(name) is not None}
+        agreement = float(np.mean(list(agree.values()) or [0.0]))
+        inliers = idx[np.asarray(est["inlier_mask"], dtype=bool)]
+        logger.debug("cluster of %d: similarity %d with %d of %d inliers, agreement %.2f",
+                     len(sub_images), h, len(inliers), len(idx), agreement)
+        if agreement >= conf.min_agreement:
+            # a sub-model can hold a camera on the mirrored side itself, and a view whose
+            # silhouette is symmetric fits either side: leave both out
+            poses = {k: p for k, p in poses.items()
+                     if agree.get(k, 0.0) >= conf.min_agreement and k not in ambiguous}
+            return ClusterPlacement(poses, agreement, n, len(inliers), h + 1)
+        ambiguous |= {k for k, a in agree.items() if a >= conf.min_agreement}
+        active[inliers] = False
+    return dataclasses.replace(none, num_hypotheses=conf.cluster_max_hypotheses)
+
+
+def insert_poses(
+    rec: pycolmap.Reconstruction,
+    poses: dict[str, tuple[np.ndarray, np.ndarray]],
+    cameras: dict[str, pycolmap.Camera],
+    image_ids: dict[str, int],
+    keypoints: dict[str, np.ndarray],
+    drop: set[str] = frozenset(),
+) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` with the images ``poses`` registered at those cam_from_world poses
+    (R, t) and the images ``drop`` de-registered: their old observations are removed, images
+    missing from ``rec`` are added from the database's ``cameras``, ``image_ids`` and
+    ``keypoints`` (COLMAP coordinates). Triangulate afterwards
+    (:func:`sadnet_sfm.sfm.mapping.retriangulate`)."""
+    new = pycolmap.Reconstruction(rec)
+    for im in rec.images.values():
+        if (im.name in poses or im.name in drop) and im.has_pose:
+            new.deregister_frame(im.frame_id)
+    for name, (R, t) in poses.items():
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(R, dtype=np.float64)),
+                                np.asarray(t, dtype=np.float64))
+        im = new.find_image_with_name(name)
+        if im is not None:
+            new.frame(im.frame_id).rig_from_world = pose
+            new.register_frame(im.frame_id)
+            continue
+        cam = cameras[name]
+        if not new.exists_camera(cam.camera_id):
+            new.add_camera_with_trivial_rig(cam)
+        new.add_image_with_trivial_frame(
+            pycolmap.Image(name=name, keypoints=np.asarray(keypoints[name], dtype=np.float64),
+                           camera_id=cam.camera_id, image_id=image_ids[name]), pose)
+    return new
+
+
+def _place_clusters(
+    recs: list[pycolmap.Reconstruction],
+    check: ModelCheck,
+    deleted: dict[Pair, pycolmap.TwoViewGeometry],
+    database_path: Path,
+    image_dir: str | Path,
+    output_dir: Path,
+    masks: dict[str, np.ndarray],
+    options: Any,
+    conf: ModelCheckConfig,
+    info: dict[str, Any],
+) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
+    """Map the images outside the consistent group alone, place each sub-model into the
+    model (:func:`place_cluster`) and insert the placed cameras (:func:`_insert_and_check`)."""
+    from sadnet_sfm.sfm.database import read_database
+    from sadnet_sfm.sfm.mapping import map_subset
+
+    contents = read_database(database_path)
+    rec, group = recs[0], set(check.group)
+    rest = sorted(n for n in contents.image_ids if n not in group)
+    if len(rest) < 2:
+        return recs, check
+    outlines = {n: mask_outline(m, conf.border_px) for n, m in masks.items()}
+    candidates = dict(contents.two_view_geometries)
+    candidates.update(deleted)
+    poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for sub in map_subset(database_path, image_dir, rest, options):
+        if sub.num_reg_images() < 2:
+            continue
+        placed = place_cluster(sub, rec, group, candidates, outlines, conf)
+        logger.info("silhouette model check: sub-model of %d images outside the group: %s",
+                    sub.num_reg_images(),
+                    f"placed (agreement {placed.agreement:.2f}, {placed.num_inliers} of "
+                    f"{placed.num_correspondences} 3D-3D inliers, similarity "
+                    f"{placed.num_hypotheses})" if placed.poses else
+                    f"not placed ({placed.num_correspondences} 3D-3D correspondences, "
+                    f"{placed.num_hypotheses} similarities rejected)")
+        poses.update(placed.poses)
+    if not poses:
+        return recs, check
+    # the misplaced cameras that were not placed leave the model (resection may place them)
+    return _insert_and_check(recs, check, poses, contents, candidates, deleted, database_path,
+                             image_dir, output_dir, masks, options, conf, info,
+                             drop=set(check.misplaced) - set(poses))
+
+
+def _insert_and_check(
+    recs: list[pycolmap.Reconstruction],
+    check: ModelCheck,
+    poses: dict[str, tuple[np.ndarray, np.ndarray]],
+    contents: Any,
+    candidates: dict[Pair, pycolmap.TwoViewGeometry],
+    deleted: dict[Pair, pycolmap.TwoViewGeometry],
+    database_path: Path,
+    image_dir: str | Path,
+    output_dir: Path,
+    masks: dict[str, np.ndarray],
+    options: Any,
+    conf: ModelCheckConfig,
+    info: dict[str, Any],
+    drop: set[str] = frozenset(),
+) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
+    """Register images at ``poses`` in the largest model (:func:`insert_poses`; the images
+    ``drop`` leave it), sort the
+    verified pairs between them and the other registered images by the new poses (a pair
+    with under ``conf.support_fraction`` of its inliers on the epipolar lines is deleted, a
+    deleted one with ``conf.pair_agree_fraction`` written back), triangulate and adjust
+    (:func:`sadnet_sfm.sfm.mapping.retriangulate`). Kept when the consistent group grows
+    and no more cameras are misplaced; else the database is restored. No mapper is run:
+    it would register the images again by its own resection, through the ghost tracks."""
+    from sadnet_sfm.sfm.database import write_two_view_geometries
+    from sadnet_sfm.sfm.mapping import retriangulate
+
+    rec, group = recs[0], set(check.group)
+    new = insert_poses(rec, poses, contents.cameras, contents.image_ids, contents.keypoints,
+                       drop)
+    registered = {im.name: im for im in new.images.values() if im.has_pose}
+    back: dict[Pair, pycolmap.TwoViewGeometry] = {}
+    remove: dict[Pair, pycolmap.TwoViewGeometry] = {}
+    for (a, b), tvg in candidates.items():
+        if (a in poses) == (b in poses) or a not in registered or b not in registered:
+            continue
+        share = _epipolar_share(new, registered[a], registered[b], contents.keypoints, tvg,
+                                conf.support_px)
+        if (a, b) in deleted:
+            if share >= conf.pair_agree_fraction:
+                back[(a, b)] = tvg
+        elif share < conf.support_fraction:
+            remove[(a, b)] = tvg
+    write_two_view_geometries(database_path, back)
+    _delete_pairs(database_path, remove)
+    info["rounds"] += 1
+    try:
+        new = retriangulate(new, database_path, options, image_dir)
+        new_check = check_model(new, masks, conf)
+    except RuntimeError as exc:
+        logger.warning("silhouette model check: triangulating the placed cameras failed (%s)",
+                       exc)
+        new_check = None
+    if (new_check is not None and len(new_check.group) > len(group)
+            and len(new_check.misplaced) <= len(check.misplaced)):
+        logger.info("silhouette model check: inserted %d cameras at their placed poses; "
+                    "deleted %d contradicting pairs, restored %d", len(poses), len(remove),
+                    len(back))
+        for p in back:
+            deleted.pop(p, None)
+        deleted.update(remove)
+        info["deleted_pairs"] += len(remove)
+        info["restored_pairs"] += len(back)
+        info["inserted"] = info.get("inserted", 0) + len(poses)
+        recs = [new, *recs[1:]]
+        write_models(recs, output_dir)
+        return recs, new_check
+    logger.info("silhouette model check: inserting %d placed cameras did not help",
+                len(poses))
+    _delete_pairs(database_path, back)
+    write_two_view_geometries(database_path, remove)
+    return recs, check
+
+
+def _grow_by_resection(
+    recs: list[pycolmap.Reconstruction],
+    check: ModelCheck,
+    deleted: dict[Pair, pycolmap.TwoViewGeometry],
+    database_path: Path,
+    image_dir: str | Path,
+    output_dir: Path,
+    masks: dict[str, np.ndarray],
+    options: Any,
+    conf: ModelCheckConfig,
+    info: dict[str, Any],
+) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
+    """Insert the images outside the consistent group one at a time, each time the one
+    whose resection (:func:`resect_image`) fits the silhouettes best (then the one with the
+    most correspondences), resecting the others again against the grown model
+    (:func:`_insert_and_check`). A view whose silhouette is symmetric fits its mirrored
+    pose as well; resected before its neighbours it takes the pose of its ghost pairs
+    (lego r_88: agreement 0.72 at 180 deg), after them its true pairs dominate."""
+    from sadnet_sfm.sfm.database import read_database
+
+    outlines = {n: mask_outline(m, conf.border_px) for n, m in masks.items()}
+    failed: set[str] = set()
+    while True:
+        contents = read_database(database_path)
+        candidates = dict(contents.two_view_geometries)
+        candidates.update(deleted)
+        rec, group = recs[0], set(check.group)
+        best: tuple[tuple[float, int], str, Resection] | None = None
+        cache: dict[str, np.ndarray] = {}
+        for name in sorted(n for n in contents.image_ids if n not in group and n not in failed):
+            cam = contents.cameras[name]
+            camera = rec.cameras[cam.camera_id] if cam.camera_id in rec.cameras else cam
+            r = resect_image(name, rec, group, contents.keypoints, candidates, camera,
+                             outlines, conf, cache)
+            score = (round(r.agreement, 2), r.num_correspondences)
+            if r.pose is not None and (best is None or score > best[0]):
+                best = (score, name, r)
+        if best is None:
+            return recs, check
+        _, name, r = best
+        new_recs, new_check = _insert_and_check(recs, check, {name: r.pose}, contents,
+                                                candidates, deleted, database_path, image_dir,
+                                                output_dir, masks, options, conf, info)
+        if new_check is check:
+            failed.add(name)
+        recs, check = new_recs, new_check
 
 
 def _reseeded(options: Any, attempt: int) -> Any:
