@@ -11,6 +11,7 @@ import pytest
 from sadnet_sfm.config import from_dict
 from sadnet_sfm.matching.hdm import (
     HDMConfig,
+    bf16_matmul_is_faster,
     decay_lambda,
     hdm_match,
     hdm_scores,
@@ -215,3 +216,25 @@ def test_shortlist_search_against_exact(delta, ratio, min_agree):
     np.testing.assert_allclose(s_s, full[m_s[:, 0], m_s[:, 1]], atol=1e-2)
     with pytest.raises(ValueError, match="search"):
         hdm_match(f0, f1, dataclasses.replace(exact, search="fast"))
+
+
+def test_shortlist_in_bfloat16_keeps_the_float32_scores():
+    """shortlist_precision="bfloat16" picks the candidates from a bfloat16 S_deep but scores
+    them in float32: the matches are (nearly) the float32 ones and every score is exact."""
+    f0, f1 = _noisy_pair(7)
+    conf = HDMConfig(delta=1e-4, ratio=0.9, search="shortlist", candidates=8)
+    m32, s32 = hdm_match(f0, f1, conf)
+    m16, s16 = hdm_match(f0, f1, dataclasses.replace(conf, shortlist_precision="bfloat16"))
+    assert len(m32) > 50
+    common = set(map(tuple, m32)) & set(map(tuple, m16))
+    assert len(common) >= 0.98 * max(len(m32), len(m16))
+    full = hdm_scores(f0, f1, HDMConfig(delta=1e-4, ratio=0.9, theta=None))
+    np.testing.assert_allclose(s16, full[m16[:, 0], m16[:, 1]], atol=1e-4)
+    # a search window is applied before the shortlist in both precisions
+    win = dataclasses.replace(conf, window_px=12.0, shortlist_precision="bfloat16")
+    m_w, _ = hdm_match(f0, f1, win)
+    d = np.linalg.norm(f0.keypoints[m_w[:, 0]] - f1.keypoints[m_w[:, 1]], axis=1)
+    assert len(m_w) and (d <= 12.0).all()
+    assert isinstance(bf16_matmul_is_faster(), bool)
+    with pytest.raises(ValueError, match="shortlist_precision"):
+        hdm_match(f0, f1, dataclasses.replace(conf, shortlist_precision="half"))

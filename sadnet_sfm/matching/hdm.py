@@ -12,7 +12,9 @@ eq. 14. Matches are the mutual nearest neighbours of S among the sROI points wit
 
 from __future__ import annotations
 
+import functools
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +33,7 @@ __all__ = [
     "hdm_scores",
     "hdm_match",
     "extract_features",
+    "bf16_matmul_is_faster",
 ]
 
 
@@ -70,6 +73,12 @@ class HDMConfig:
             (exact whenever HOL does not move a row's best outside its k best S_deep, which
             holds when delta * C_HOL is small against the S_deep gaps, as in the SfM preset)
             whose cost is one descriptor matmul + top-k + k exact chi^2 per row.
+        shortlist_precision: "shortlist" search: dtype of the descriptor matmul that picks
+            the candidates, "float32", "bfloat16" or "auto" (bfloat16 where this CPU
+            multiplies it at least 1.5x faster than float32, e.g. with AMX;
+            :func:`bf16_matmul_is_faster`). The candidates' S_deep is then computed again
+            in float32, so only the choice of the k candidates can differ (bfloat16 keeps
+            8 bits of mantissa: a cosine is off by ~0.004 at most).
     """
 
     delta: float = 0.01
@@ -84,6 +93,7 @@ class HDMConfig:
     exact_chi2: bool = False
     candidates: int = 8
     search: str = "exact"
+    shortlist_precision: str = "float32"
 
 
 def sroi_sigma(n0: int, n1: int, omega: float) -> float:
@@ -242,16 +252,55 @@ def _select(best: torch.Tensor, arg: torch.Tensor, second: torch.Tensor, keep: t
     return matches, best[idx0].numpy().astype(np.float32)
 
 
+@functools.lru_cache(maxsize=1)
+def bf16_matmul_is_faster() -> bool:
+    """Whether a (1024 x 128) x (128 x 2048) matmul in bfloat16 takes at most 2/3 of the
+    float32 time on this CPU with the current torch threads (best of 3 each; measured once
+    per process). On the 2-core Xeon with AMX used here: 2.9 vs 22-32 ms."""
+    a, b = torch.randn(1024, 128), torch.randn(2048, 128)
+    a16, b16 = a.bfloat16(), b.bfloat16()
+
+    def best(x: torch.Tensor, y: torch.Tensor) -> float:
+        x @ y.T  # warm-up
+        times = []
+        for _ in range(3):
+            t = time.perf_counter()
+            x @ y.T
+            times.append(time.perf_counter() - t)
+        return min(times)
+
+    return best(a16, b16) * 1.5 <= best(a, b)
+
+
+def _low_precision(conf: HDMConfig) -> bool:
+    if conf.shortlist_precision == "auto":
+        return bf16_matmul_is_faster()
+    return conf.shortlist_precision == "bfloat16"
+
+
 def _shortlist_match(pair: _Pair, conf: HDMConfig) -> tuple[np.ndarray, np.ndarray]:
     """``HDMConfig.search == "shortlist"``: eq. 13 on each row's k best S_deep columns."""
     m, n = pair.m, pair.n
     k = min(n, max(conf.candidates, 2))
     need_second = conf.ratio is not None and n > 1
+    low = _low_precision(conf)
+    if low:
+        d0_low, d1_low = pair.d0.bfloat16(), pair.d1.bfloat16()
     rows_all, cols_all, vals_all = [], [], []
     for i in range(0, m, conf.chunk):
         j = min(m, i + conf.chunk)
-        sd = pair.deep_rows(i, j)
-        vals, idx = torch.topk(sd, k, dim=1)
+        if low:
+            # candidates from a bfloat16 S_deep, their S_deep again in float32
+            sd_low = d0_low[i:j] @ d1_low.T
+            if pair.k0 is not None:
+                dist2 = torch.cdist(pair.k0[i:j], pair.k1).square_()
+                sd_low.masked_fill_(dist2 > conf.window_px**2, -torch.inf)
+            vals_low, idx = torch.topk(sd_low, k, dim=1)
+            vals = torch.einsum("rd,rkd->rk", pair.d0[i:j], pair.d1[idx])
+            vals.masked_fill_(torch.isneginf(vals_low), -torch.inf)
+        else:
+            sd = pair.deep_rows(i, j)
+            vals, idx = torch.topk(sd, k, dim=1)
         rows = torch.arange(i, j)[:, None].expand(-1, k)
         sc = pair.candidate_scores(i, j, vals, idx) if pair.has_hol else vals
         rows_all.append(rows.reshape(-1))
@@ -317,6 +366,9 @@ def _check_conf(conf: HDMConfig) -> None:
         raise ValueError(f"HDMConfig.window_px must be > 0 or None, got {conf.window_px}")
     if conf.search not in ("exact", "shortlist"):
         raise ValueError(f"HDMConfig.search must be 'exact' or 'shortlist', got {conf.search!r}")
+    if conf.shortlist_precision not in ("float32", "bfloat16", "auto"):
+        raise ValueError("HDMConfig.shortlist_precision must be 'float32', 'bfloat16' or "
+                         f"'auto', got {conf.shortlist_precision!r}")
     if conf.search == "shortlist" and conf.candidates < 2:
         raise ValueError("HDMConfig.search='shortlist' needs candidates >= 2, "
                          f"got {conf.candidates}")

@@ -77,6 +77,10 @@ class MappingConfig:
     (:func:`filter_and_adjust`): its re-mapping rounds and the resection of the images
     left out need the full tracks (filtered in every round, lego ended at 47/50 in 2 of 2
     runs).
+    One filter round instead of two (mapping-only, one verified database each, loaded
+    machine): fox 0.327 / 0.859 -> 0.332 / 0.854 and 0.336 / 0.974 deg with 6-8 s less
+    after the mapper (16.2 -> 8.2-9.8 s: two global BAs fewer); lego 0.143 / 0.302 and
+    0.135 / 0.316 -> 0.135 / 0.262 and 0.133 / 0.290. Hence 1.
     """
 
     min_num_matches: int = 15  # min verified inliers for a pair to be used
@@ -96,7 +100,7 @@ class MappingConfig:
     # with its final poses (COLMAP's point triangulator) before the final BA (above)
     final_retriangulate: bool = True
     final_filter_rel: float = 2.0  # x the median reprojection error; 0 = off (above)
-    final_filter_rounds: int = 2
+    final_filter_rounds: int = 1
     final_filter_min_obs: int = 30
     ba_refine_focal_length: bool = True
     ba_refine_principal_point: bool = False

@@ -83,8 +83,12 @@ VERIFICATIONS = ("ours", "colmap")
 # instead of 16 (top-k and the k chi^2 HOL terms cost more than the descriptor product),
 # quiet machine: fox matching 60-64 s -> 41.5 s, rotation median / max 0.279 / 0.73 deg
 # (16: 0.23-0.35 over runs); lego 46-53 s -> 38.0 s, 50/50, 0.178 / 0.49; 4 candidates
-# saved only 3.5 s more on fox (0.307 / 1.88).
-SFM_HDM = HDMConfig(delta=1e-4, ratio=0.9, search="shortlist", candidates=8)
+# saved only 3.5 s more on fox (0.307 / 1.88). The candidates come from a bfloat16 S_deep
+# where this CPU multiplies bfloat16 faster (AMX here: 2 vs 12-15 ms per 2048 x 2625 x 128
+# product), scored again in float32: 8 fox views, 28 pairs, 43 -> 38 ms per pair (the top-k
+# then costs the most), 27,416 of 27,418 matches unchanged.
+SFM_HDM = HDMConfig(delta=1e-4, ratio=0.9, search="shortlist", candidates=8,
+                    shortlist_precision="auto")
 
 
 @dataclass(frozen=True)
