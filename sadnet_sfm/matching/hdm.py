@@ -272,6 +272,15 @@ def bf16_matmul_is_faster() -> bool:
     return best(a16, b16) * 1.5 <= best(a, b)
 
 
+_BF16_BUCKET = 256
+
+
+def _padded_rows(x: torch.Tensor, multiple: int) -> torch.Tensor:
+    """``x`` with zero rows appended up to a multiple of ``multiple`` rows."""
+    pad = -(-x.shape[0] // multiple) * multiple - x.shape[0]
+    return torch.cat([x, x.new_zeros(pad, x.shape[1])]) if pad else x
+
+
 def _low_precision(conf: HDMConfig) -> bool:
     if conf.shortlist_precision == "auto":
         return bf16_matmul_is_faster()
@@ -285,18 +294,26 @@ def _shortlist_match(pair: _Pair, conf: HDMConfig) -> tuple[np.ndarray, np.ndarr
     need_second = conf.ratio is not None and n > 1
     low = _low_precision(conf)
     if low:
-        d0_low, d1_low = pair.d0.bfloat16(), pair.d1.bfloat16()
+        # oneDNN keeps a kernel per matmul shape (bfloat16 on AMX): zero-padded to multiples
+        # of _BF16_BUCKET rows / columns, a run over 1,225 fox pairs of ~2,600 points each
+        # stays at a few dozen shapes instead of holding ~1 GB of cached kernels
+        d0_low = _padded_rows(pair.d0.bfloat16(), _BF16_BUCKET)
+        d1_low = _padded_rows(pair.d1.bfloat16(), _BF16_BUCKET)
     rows_all, cols_all, vals_all = [], [], []
     for i in range(0, m, conf.chunk):
         j = min(m, i + conf.chunk)
         if low:
             # candidates from a bfloat16 S_deep, their S_deep again in float32
-            sd_low = d0_low[i:j] @ d1_low.T
+            r = -(-(j - i) // _BF16_BUCKET) * _BF16_BUCKET
+            sd_low = (d0_low[i:i + r] @ d1_low.T)[: j - i]
+            sd_low[:, n:] = -torch.inf
             if pair.k0 is not None:
                 dist2 = torch.cdist(pair.k0[i:j], pair.k1).square_()
-                sd_low.masked_fill_(dist2 > conf.window_px**2, -torch.inf)
+                sd_low[:, :n].masked_fill_(dist2 > conf.window_px**2, -torch.inf)
             vals_low, idx = torch.topk(sd_low, k, dim=1)
-            vals = torch.einsum("rd,rkd->rk", pair.d0[i:j], pair.d1[idx])
+            idx.clamp_(max=n - 1)  # a padding column only where the row has < k finite
+            cand = pair.d1.index_select(0, idx.reshape(-1)).view(j - i, k, -1)
+            vals = torch.bmm(cand, pair.d0[i:j, :, None])[:, :, 0]
             vals.masked_fill_(torch.isneginf(vals_low), -torch.inf)
         else:
             sd = pair.deep_rows(i, j)
