@@ -425,3 +425,29 @@ def test_cluster_placement_rejects_the_ghost_similarity() -> None:
     assert new.num_reg_images() == num_frames - 1 and model.num_reg_images() == num_frames - 4
     assert not new.find_image_with_name(group[0].name).has_pose
     assert len(check_model(new, masks, conf).misplaced) == 0
+
+
+def test_insert_poses_adds_an_image_the_model_lacks() -> None:
+    import pycolmap
+
+    from sadnet_sfm.sfm.silhouette import insert_poses
+
+    rec, _, keypoints = _synthetic_model(6)
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    cam = rec.cameras[images[0].camera_id]
+    partial = pycolmap.Reconstruction()
+    partial.add_camera_with_trivial_rig(cam)
+    for im in images[1:]:
+        partial.add_image_with_trivial_frame(
+            pycolmap.Image(name=im.name, keypoints=keypoints[im.name].astype(np.float64),
+                           camera_id=cam.camera_id, image_id=im.image_id),
+            im.cam_from_world())
+    u = images[0]
+    M = np.asarray(u.cam_from_world().matrix())
+    new = insert_poses(partial, {u.name: (M[:, :3], M[:, 3])}, {u.name: cam},
+                       {u.name: u.image_id}, keypoints)
+    assert partial.find_image_with_name(u.name) is None
+    placed = new.find_image_with_name(u.name)
+    assert new.num_reg_images() == 6 and placed.has_pose
+    assert np.allclose(np.asarray(placed.cam_from_world().matrix()), M, atol=1e-9)
+    assert len(placed.points2D) == len(keypoints[u.name])
