@@ -615,7 +615,8 @@ def map_with_silhouette_check(
     recs = run_mapping_models(database_path, image_dir, output_dir, mapper, options)
     check = check_model(recs[0], masks, conf)
     info: dict[str, Any] = {"rounds": 1, "deleted_pairs": 0, "restored_pairs": 0}
-    deleted: dict[Pair, pycolmap.TwoViewGeometry] = {}
+    st = _Rounds(database_path, image_dir, output_dir, masks, mapper, options, conf, info)
+    deleted = st.deleted
     logger.info("silhouette model check: %d consistent, %d misplaced cameras",
                 len(check.group), len(check.misplaced))
     resected: ModelCheck | None = None  # the state whose resection was tried and failed
@@ -625,17 +626,14 @@ def map_with_silhouette_check(
         if len(check.misplaced) <= conf.warm_start_max_fraction * recs[0].num_reg_images():
             # few misplaced (fox: a weak camera 8 deg off): place them by resection first;
             # deleting their supporting pairs left fox's camera 0097 unregistered
-            recs, new_check = _register_remaining(recs, check, deleted, database_path,
-                                                  image_dir, output_dir, masks, mapper,
-                                                  options, conf, info)
+            recs, new_check = _register_remaining(recs, check, st)
             if new_check is not check:
                 check = new_check
                 break
             resected = check
         elif conf.place_clusters and isinstance(options, MappingConfig):
             # many misplaced (lego: views of one side): place them as whole sub-models
-            recs, new_check = _place_clusters(recs, check, deleted, database_path, image_dir,
-                                              output_dir, masks, options, conf, info)
+            recs, new_check = _place_clusters(recs, check, st)
             if new_check is not check:
                 check = new_check
                 logger.info("silhouette model check: %d consistent, %d misplaced cameras",
@@ -681,8 +679,7 @@ def map_with_silhouette_check(
         logger.info("silhouette model check: %d consistent, %d misplaced cameras",
                     len(check.group), len(check.misplaced))
     if (deleted or check.misplaced) and check is not resected:
-        recs, check = _register_remaining(recs, check, deleted, database_path, image_dir,
-                                          output_dir, masks, mapper, options, conf, info)
+        recs, check = _register_remaining(recs, check, st)
     if (mapper == "incremental" and isinstance(final_options, MappingConfig)
             and final_options.final_ba):
         filter_and_adjust(recs[0], final_options, image_dir)
@@ -692,6 +689,23 @@ def map_with_silhouette_check(
     info["misplaced"] = list(check.misplaced)
     info["consistent"] = len(check.group)
     return recs, info
+
+
+@dataclass
+class _Rounds:
+    """What the rounds of :func:`map_with_silhouette_check` share: where they map, the
+    masks, the mapper and its round options, the check's options, the result's info dict
+    and the pairs deleted so far (with their geometries, to write back)."""
+
+    database_path: Path
+    image_dir: str | Path
+    output_dir: Path
+    masks: dict[str, np.ndarray]
+    mapper: str
+    options: Any
+    conf: ModelCheckConfig
+    info: dict[str, Any]
+    deleted: dict[Pair, pycolmap.TwoViewGeometry] = dataclasses.field(default_factory=dict)
 
 
 def _track_ids(image: pycolmap.Image) -> np.ndarray:
@@ -845,17 +859,7 @@ def _reprojection_errors(pose: tuple[np.ndarray, np.ndarray], camera: pycolmap.C
 
 
 def _register_remaining(
-    recs: list[pycolmap.Reconstruction],
-    check: ModelCheck,
-    deleted: dict[Pair, pycolmap.TwoViewGeometry],
-    database_path: Path,
-    image_dir: str | Path,
-    output_dir: Path,
-    masks: dict[str, np.ndarray],
-    mapper: str,
-    options: Any,
-    conf: ModelCheckConfig,
-    info: dict[str, Any],
+    recs: list[pycolmap.Reconstruction], check: ModelCheck, st: _Rounds
 ) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
     """Choose the verified pairs of the images outside the consistent group (left out of
     the model, or misplaced) by where their own correspondences place them against the
@@ -875,6 +879,10 @@ def _register_remaining(
     """
     from sadnet_sfm.sfm.database import read_database, write_two_view_geometries
     from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
+
+    database_path, image_dir, output_dir = st.database_path, st.image_dir, st.output_dir
+    masks, mapper, options, conf = st.masks, st.mapper, st.options, st.conf
+    info, deleted = st.info, st.deleted
 
     contents = read_database(database_path)
     rec = recs[0]
@@ -910,9 +918,7 @@ def _register_remaining(
     if not back and not remove and not check.misplaced:
         return recs, check
     if resected and conf.insert_resected and isinstance(options, MappingConfig):
-        new_recs, new_check = _grow_by_resection(recs, check, deleted, database_path,
-                                                 image_dir, output_dir, masks, options, conf,
-                                                 info)
+        new_recs, new_check = _grow_by_resection(recs, check, st)
         if new_check is not check:
             return new_recs, new_check
     write_two_view_geometries(database_path, back)
@@ -1076,21 +1082,15 @@ def insert_poses(
 
 
 def _place_clusters(
-    recs: list[pycolmap.Reconstruction],
-    check: ModelCheck,
-    deleted: dict[Pair, pycolmap.TwoViewGeometry],
-    database_path: Path,
-    image_dir: str | Path,
-    output_dir: Path,
-    masks: dict[str, np.ndarray],
-    options: Any,
-    conf: ModelCheckConfig,
-    info: dict[str, Any],
+    recs: list[pycolmap.Reconstruction], check: ModelCheck, st: _Rounds
 ) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
     """Map the images outside the consistent group alone, place each sub-model into the
     model (:func:`place_cluster`) and insert the placed cameras (:func:`_insert_and_check`)."""
     from sadnet_sfm.sfm.database import read_database
     from sadnet_sfm.sfm.mapping import map_subset
+
+    database_path, image_dir, masks = st.database_path, st.image_dir, st.masks
+    options, conf, deleted = st.options, st.conf, st.deleted
 
     contents = read_database(database_path)
     rec, group = recs[0], set(check.group)
@@ -1116,8 +1116,7 @@ def _place_clusters(
     if not poses:
         return recs, check
     # the misplaced cameras that were not placed leave the model (resection may place them)
-    return _insert_and_check(recs, check, poses, contents, candidates, deleted, database_path,
-                             image_dir, output_dir, masks, options, conf, info,
+    return _insert_and_check(recs, check, poses, contents, candidates, st,
                              drop=set(check.misplaced) - set(poses))
 
 
@@ -1127,14 +1126,7 @@ def _insert_and_check(
     poses: dict[str, tuple[np.ndarray, np.ndarray]],
     contents: Any,
     candidates: dict[Pair, pycolmap.TwoViewGeometry],
-    deleted: dict[Pair, pycolmap.TwoViewGeometry],
-    database_path: Path,
-    image_dir: str | Path,
-    output_dir: Path,
-    masks: dict[str, np.ndarray],
-    options: Any,
-    conf: ModelCheckConfig,
-    info: dict[str, Any],
+    st: _Rounds,
     drop: set[str] = frozenset(),
 ) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
     """Register images at ``poses`` in the largest model (:func:`insert_poses`; the images
@@ -1147,6 +1139,9 @@ def _insert_and_check(
     it would register the images again by its own resection, through the ghost tracks."""
     from sadnet_sfm.sfm.database import write_two_view_geometries
     from sadnet_sfm.sfm.mapping import retriangulate
+
+    database_path, image_dir, output_dir = st.database_path, st.image_dir, st.output_dir
+    masks, options, conf, info, deleted = st.masks, st.options, st.conf, st.info, st.deleted
 
     rec, group = recs[0], set(check.group)
     new = insert_poses(rec, poses, contents.cameras, contents.image_ids, contents.keypoints,
@@ -1196,16 +1191,7 @@ def _insert_and_check(
 
 
 def _grow_by_resection(
-    recs: list[pycolmap.Reconstruction],
-    check: ModelCheck,
-    deleted: dict[Pair, pycolmap.TwoViewGeometry],
-    database_path: Path,
-    image_dir: str | Path,
-    output_dir: Path,
-    masks: dict[str, np.ndarray],
-    options: Any,
-    conf: ModelCheckConfig,
-    info: dict[str, Any],
+    recs: list[pycolmap.Reconstruction], check: ModelCheck, st: _Rounds
 ) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
     """Insert the images outside the consistent group one at a time, each time the one
     whose resection (:func:`resect_image`) fits the silhouettes best (then the one with the
@@ -1214,6 +1200,8 @@ def _grow_by_resection(
     pose as well; resected before its neighbours it takes the pose of its ghost pairs
     (lego r_88: agreement 0.72 at 180 deg), after them its true pairs dominate."""
     from sadnet_sfm.sfm.database import read_database
+
+    database_path, masks, conf, deleted = st.database_path, st.masks, st.conf, st.deleted
 
     outlines = {n: mask_outline(m, conf.border_px) for n, m in masks.items()}
     failed: set[str] = set()
@@ -1236,8 +1224,7 @@ def _grow_by_resection(
             return recs, check
         _, name, r = best
         new_recs, new_check = _insert_and_check(recs, check, {name: r.pose}, contents,
-                                                candidates, deleted, database_path, image_dir,
-                                                output_dir, masks, options, conf, info)
+                                                candidates, st)
         if new_check is check:
             failed.add(name)
         recs, check = new_recs, new_check
