@@ -78,7 +78,7 @@ class HDMConfig:
             multiplies it at least 1.5x faster than float32, e.g. with AMX;
             :func:`bf16_matmul_is_faster`). The candidates' S_deep is then computed again
             in float32, so only the choice of the k candidates can differ (bfloat16 keeps
-            8 bits of mantissa: a cosine is off by ~0.004 at most).
+            8 bits of mantissa: a cosine is off by about 0.004).
     """
 
     delta: float = 0.01
