@@ -229,7 +229,8 @@ def filter_and_adjust(
         [e for e, _ in errors.values()])))
     total = 0
     for _ in range(conf.final_filter_rounds):
-        removed = filter_observations(rec, threshold, conf.final_filter_min_obs)
+        removed = filter_observations(rec, threshold, conf.final_filter_min_obs, errors)
+        errors = None  # the BA below moves everything
         if not removed:
             break
         total += removed
@@ -266,17 +267,21 @@ def reprojection_errors(
     return out
 
 
-def filter_observations(rec: pycolmap.Reconstruction, max_error_px: float,
-                        min_obs_per_image: int = 30) -> int:
+def filter_observations(
+    rec: pycolmap.Reconstruction, max_error_px: float, min_obs_per_image: int = 30,
+    errors: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> int:
     """Remove the observations whose reprojection error exceeds ``max_error_px``, in place.
 
     An image whose observations would drop below ``min_obs_per_image`` loses only its worst
     ones down to that count (a weak camera keeps enough to stay constrained). pycolmap
-    deletes a 3D point when its track falls below two observations. Returns the number
-    of observations removed.
+    deletes a 3D point when its track falls below two observations. ``errors``: the
+    model's :func:`reprojection_errors` when already computed. Returns the number of
+    observations removed.
     """
     removed = 0
-    for image_id, (err, idx) in reprojection_errors(rec).items():
+    errors = reprojection_errors(rec) if errors is None else errors
+    for image_id, (err, idx) in errors.items():
         bad = np.flatnonzero(err > max_error_px)
         allowed = max(len(err) - int(min_obs_per_image), 0)
         if len(bad) > allowed:

@@ -53,6 +53,7 @@ of :mod:`sadnet_sfm.sfm.database`; the hull is that of the mask's pixel *squares
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -707,6 +708,17 @@ class _Rounds:
     info: dict[str, Any]
     deleted: dict[Pair, pycolmap.TwoViewGeometry] = dataclasses.field(default_factory=dict)
 
+    @functools.cached_property
+    def outlines(self) -> dict[str, Outline | None]:
+        """Mask outline of every image (:func:`mask_outline`), computed once."""
+        return {n: mask_outline(m, self.conf.border_px) for n, m in self.masks.items()}
+
+    def candidates(self, contents: Any) -> dict[Pair, pycolmap.TwoViewGeometry]:
+        """Every verified pair, kept in the database (``contents``) or deleted so far.
+        Deleting a pair moves it to ``deleted`` and restoring one moves it back, so this
+        union does not change over the rounds."""
+        return {**contents.two_view_geometries, **self.deleted}
+
 
 def _track_ids(image: pycolmap.Image) -> np.ndarray:
     """3D point id of each keypoint of a registered image, -1 where there is none."""
@@ -890,9 +902,8 @@ def _register_remaining(
     remaining = sorted(n for n in contents.image_ids if n not in group)
     if not remaining:
         return recs, check
-    outlines = {n: mask_outline(m, conf.border_px) for n, m in masks.items()}
-    candidates = dict(contents.two_view_geometries)
-    candidates.update(deleted)
+    outlines = st.outlines
+    candidates = st.candidates(contents)
     back: dict[Pair, pycolmap.TwoViewGeometry] = {}
     remove: dict[Pair, pycolmap.TwoViewGeometry] = {}
     cache: dict[str, np.ndarray] = {}
@@ -1089,17 +1100,15 @@ def _place_clusters(
     from sadnet_sfm.sfm.database import read_database
     from sadnet_sfm.sfm.mapping import map_subset
 
-    database_path, image_dir, masks = st.database_path, st.image_dir, st.masks
-    options, conf, deleted = st.options, st.conf, st.deleted
+    database_path, image_dir, options, conf = st.database_path, st.image_dir, st.options, st.conf
 
     contents = read_database(database_path)
     rec, group = recs[0], set(check.group)
     rest = sorted(n for n in contents.image_ids if n not in group)
     if len(rest) < 2:
         return recs, check
-    outlines = {n: mask_outline(m, conf.border_px) for n, m in masks.items()}
-    candidates = dict(contents.two_view_geometries)
-    candidates.update(deleted)
+    outlines = st.outlines
+    candidates = st.candidates(contents)
     poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for sub in map_subset(database_path, image_dir, rest, options):
         if sub.num_reg_images() < 2:
@@ -1130,10 +1139,10 @@ def _insert_and_check(
     drop: set[str] = frozenset(),
 ) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
     """Register images at ``poses`` in the largest model (:func:`insert_poses`; the images
-    ``drop`` leave it), sort the
-    verified pairs between them and the other registered images by the new poses (a pair
-    with under ``conf.support_fraction`` of its inliers on the epipolar lines is deleted, a
-    deleted one with ``conf.pair_agree_fraction`` written back), triangulate and adjust
+    ``drop`` leave it), sort the verified pairs between them and the other registered
+    images by the new poses (a pair with under ``conf.support_fraction`` of its inliers on
+    the epipolar lines is deleted, a deleted one with ``conf.pair_agree_fraction`` written
+    back), triangulate and adjust
     (:func:`sadnet_sfm.sfm.mapping.retriangulate`). Kept when the consistent group grows
     and no more cameras are misplaced; else the database is restored. No mapper is run:
     it would register the images again by its own resection, through the ghost tracks."""
@@ -1201,14 +1210,10 @@ def _grow_by_resection(
     (lego r_88: agreement 0.72 at 180 deg), after them its true pairs dominate."""
     from sadnet_sfm.sfm.database import read_database
 
-    database_path, masks, conf, deleted = st.database_path, st.masks, st.conf, st.deleted
-
-    outlines = {n: mask_outline(m, conf.border_px) for n, m in masks.items()}
+    contents = read_database(st.database_path)  # its keypoints and cameras do not change
+    candidates = st.candidates(contents)  # nor does this union (see _Rounds.candidates)
     failed: set[str] = set()
     while True:
-        contents = read_database(database_path)
-        candidates = dict(contents.two_view_geometries)
-        candidates.update(deleted)
         rec, group = recs[0], set(check.group)
         best: tuple[tuple[float, int], str, Resection] | None = None
         cache: dict[str, np.ndarray] = {}
@@ -1216,7 +1221,7 @@ def _grow_by_resection(
             cam = contents.cameras[name]
             camera = rec.cameras[cam.camera_id] if cam.camera_id in rec.cameras else cam
             r = resect_image(name, rec, group, contents.keypoints, candidates, camera,
-                             outlines, conf, cache)
+                             st.outlines, st.conf, cache)
             score = (round(r.agreement, 2), r.num_correspondences)
             if r.pose is not None and (best is None or score > best[0]):
                 best = (score, name, r)
