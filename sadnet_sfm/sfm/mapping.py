@@ -45,6 +45,17 @@ class MappingConfig:
     NOT the default (0, pycolmap's): with 1e-4 the multi-threaded mapper on a loaded machine
     registered only 2 of the 6 views of the small synthetic scene of
     ``tests/test_pipeline.py`` in 7 of 10 runs (tolerance 0: 6 of 6 in 12 of 12).
+    ``ba_global_max_refinements`` (incremental; pycolmap's default 5): each of the mapper's
+    global BAs repeats BA + observation filter up to this many times while the model still
+    changes. The intermediate global BAs of a growing model need not be polished: every
+    model gets the final BA, re-triangulation and filter below. 1 instead of 5, mapping
+    stage only (silhouette check included), quiet machine: fox (one verified database,
+    true intrinsics, two runs each) 28.6-29.7 s, 0.332 / 0.854 deg -> 20.0-21.4 s,
+    0.318 / 1.037; 2 gave 25.6-26.1 s, 0.356-0.370 / 0.97-1.01. Lego, four verified
+    databases, one run each: 50/50 and every camera right in all four, rotation median
+    0.137-0.165, max 0.32-0.35 deg, 20.7-30.7 s (5: 12 of 12 right, 0.133-0.195 /
+    0.26-0.48, 30-55 s). The synthetic scene of ``tests/test_pipeline.py``: 6/6 in 10 of
+    10 runs of its four configurations, two runs at once.
     ``final_ba`` then runs one more global BA to convergence (tolerance 0) on every
     incremental model: 0.2-0.5 s for 50 images; lego (silhouette check, cold rounds)
     0.306 / 1.18 -> 0.297 / 1.00 deg, fox 0.305 / 1.00 -> 0.293 / 0.91.
@@ -92,6 +103,7 @@ class MappingConfig:
     abs_pose_min_num_inliers: int = 30  # incremental: registration of a new image
     filter_max_reproj_error: float = 4.0  # incremental: px
     ba_global_function_tolerance: float = 0.0  # incremental: relative cost change (above)
+    ba_global_max_refinements: int = 1  # incremental: BA + filter passes per global BA (above)
     final_ba: bool = True  # incremental: a last global BA to convergence (above)
     # loss of that final BA: "cauchy" (robust, scale in px), "soft_l1", "huber" or "trivial"
     final_ba_loss: str = "cauchy"
@@ -147,6 +159,7 @@ def incremental_options(
     o.mapper.abs_pose_min_num_inliers = conf.abs_pose_min_num_inliers
     o.mapper.filter_max_reproj_error = conf.filter_max_reproj_error
     o.ba_global_function_tolerance = conf.ba_global_function_tolerance
+    o.ba_global_max_refinements = conf.ba_global_max_refinements
     o.mapper.num_threads = conf.num_threads
     o.mapper.random_seed = conf.random_seed
     o.triangulation.random_seed = conf.random_seed
