@@ -370,8 +370,13 @@ def map_subset(
     options: MappingConfig = MappingConfig(),
 ) -> list[pycolmap.Reconstruction]:
     """Incremental mapping of the images ``names`` of a database alone (pycolmap's
-    ``image_names``: only their pairs are used), in a temporary folder, without colours or
-    the final BA. Returns the models, largest first; none when the images do not connect."""
+    ``image_names``: only their pairs are used), in a temporary folder, without colours.
+    Each model gets one global BA to convergence (the final BA's options, no filter): the
+    mapper's global BAs run ``ba_global_max_refinements`` passes only, and the 3D-3D
+    placement of such a model (:func:`sadnet_sfm.sfm.silhouette.place_cluster`) needs its
+    points where they belong (lego, one state, 10 RANSAC seeds: 9 of 10 placed without
+    it, 10 of 10 with it). Returns the models, largest first; none when the images do not
+    connect."""
     o = incremental_options(dataclasses.replace(options, extract_colors=False),
                             Path(image_dir))
     o.image_names = list(names)
@@ -382,6 +387,11 @@ def map_subset(
             logger.info("mapping %d images alone failed: %s", len(names), exc)
             return []
     recs = [r for r in models.values() if r.num_reg_images() > 0]
+    if recs and options.final_ba:
+        ba = _final_ba_options(options, image_dir)
+        for rec in recs:
+            if rec.num_reg_images() >= 2:
+                pycolmap.bundle_adjustment(rec, ba)
     return sorted(recs, key=_model_key, reverse=True)
 
 

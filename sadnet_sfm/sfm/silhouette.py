@@ -364,7 +364,10 @@ class ModelCheckConfig:
         cluster_min_inliers: a similarity hypothesis needs this many 3D-3D inliers (the
             right ones of lego's clusters had 23-38, the ghost ones before them 90-415).
         cluster_max_hypotheses: similarity hypotheses tried per sub-model (each from the
-            correspondences the earlier ones left).
+            correspondences the earlier ones left). On lego the right one came 4th to 6th
+            over 10 RANSAC seeds of one state (after three ghost similarities and noise
+            ones of 16-20 inliers, whose silhouette agreement was at most 0.33), so 10
+            leave room; the silhouette agreement, not the count, decides.
     """
 
     max_error_px: float = 10.0
@@ -388,7 +391,7 @@ class ModelCheckConfig:
     place_clusters: bool = True
     cluster_max_error_rel: float = 0.02
     cluster_min_inliers: int = 15
-    cluster_max_hypotheses: int = 6
+    cluster_max_hypotheses: int = 10
 
 
 def _pose(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
