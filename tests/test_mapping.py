@@ -171,3 +171,37 @@ def test_retriangulate_rebuilds_tracks_from_the_database(tmp_path):
     assert new.num_points3D() > 0.9 * n
     assert new.num_reg_images() == rec.num_reg_images()
     assert _sim3_centre_error(new, names, centres) < 0.05
+
+
+def test_global_mapping_keeps_the_verified_geometries_and_retriangulates(tmp_path):
+    from sadnet_sfm.sfm.database import read_database
+
+    names, centres, kps, matches = synthetic_scene(n_images=6)
+    cams = {n: _camera() for n in names}
+    db_path = tmp_path / "database.db"
+    write_database(db_path, [(n, cams[n]) for n in names], kps, matches, shared_camera=True)
+    write_two_view_geometries(db_path, estimate_two_view_geometries(cams, kps, matches,
+                                                                    VerificationConfig()))
+    with pycolmap.Database.open(db_path) as db:  # no focal prior: the view graph is calibrated
+        for cam in db.read_all_cameras():
+            cam.has_prior_focal_length = False
+            db.update_camera(cam)
+    (tmp_path / "images").mkdir()
+
+    def geometries():
+        return {p: (int(g.config), len(g.inlier_matches))
+                for p, g in read_database(db_path).two_view_geometries.items()}
+
+    before = geometries()
+    conf = MappingConfig()  # no focal prior: the focal length is refined
+    plain = run_mapping_models(db_path, tmp_path / "images", tmp_path / "a", "global",
+                               dataclasses.replace(conf, global_retriangulate=False))[0]
+    assert geometries() == before  # GLOMAP read a calibrated copy
+    recs = run_mapping_models(db_path, tmp_path / "images", tmp_path / "b", "global", conf)
+    assert geometries() == before
+    rec = recs[0]
+    assert rec.num_reg_images() == len(names)
+    assert _sim3_centre_error(rec, names, centres) < 0.05
+    # the re-triangulation from the verified matches keeps or adds points, never loses
+    assert rec.num_points3D() >= plain.num_points3D()
+    assert not (tmp_path / "b" / ".mapping_tmp").exists()

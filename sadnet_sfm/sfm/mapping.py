@@ -88,6 +88,16 @@ class MappingConfig:
     (:func:`filter_and_adjust`): its re-mapping rounds and the resection of the images
     left out need the full tracks (filtered in every round, lego ended at 47/50 in 2 of 2
     runs).
+    Global mapping (GLOMAP): ``calibrate_view_graph`` rewrites the two-view geometries it
+    calibrates (lego: 52,249 -> 41,078 inliers, configurations made CALIBRATED), so it runs
+    on a copy that only GLOMAP reads; the database keeps the geometries as verified.
+    GLOMAP's models are sparse (lego: 4,438 points for 50 images, the incremental mapper
+    ~7,500), too sparse for the silhouette check to place a mirrored cluster by its 3D-3D
+    correspondences (158 for lego's 14; 619 once the database kept its geometries, still
+    not placed). ``global_retriangulate`` re-builds the tracks of each GLOMAP model from
+    the database's verified matches with its poses and adjusts it (4,438 -> 7,722 points,
+    +1.4 s on lego); the check then placed lego's clusters of 14 and 5 and every camera
+    was right (50/50, 0.156 / 0.479 deg; before: 15 cameras mirrored).
     One filter round instead of two (mapping-only, one verified database each, loaded
     machine): fox 0.327 / 0.859 -> 0.332 / 0.854 and 0.336 / 0.974 deg with 6-8 s less
     after the mapper (16.2 -> 8.2-9.8 s: two global BAs fewer); lego 0.143 / 0.302 and
@@ -121,8 +131,12 @@ class MappingConfig:
     random_seed: int = 0  # >= 0 makes runs repeatable (-1 = random)
     extract_colors: bool = True
     # global: when < half the cameras have a focal prior, first run COLMAP's view-graph
-    # calibration (focal lengths from the fundamental matrices; updates the database)
+    # calibration (focal lengths from the fundamental matrices) on a copy of the database
+    # that only GLOMAP reads (above)
     calibrate_view_graph: bool = True
+    # global: re-triangulate each GLOMAP model from the database's verified matches and
+    # adjust it (:func:`retriangulate`), in every round of the silhouette check (above)
+    global_retriangulate: bool = True
 
     def __post_init__(self) -> None:
         if self.final_ba_loss not in _LOSSES:
@@ -330,6 +344,13 @@ def global_options(conf: MappingConfig, image_dir: Path) -> pycolmap.GlobalPipel
     return o
 
 
+def needs_view_graph_calibration(database_path: Path) -> bool:
+    """True when < 50 % of the database's cameras have a focal prior."""
+    with pycolmap.Database.open(database_path) as db:
+        cams = db.read_all_cameras()
+    return bool(cams) and sum(c.has_prior_focal_length for c in cams) < 0.5 * len(cams)
+
+
 def maybe_calibrate_view_graph(database_path: Path, random_seed: int = 0) -> bool:
     """Run ``pycolmap.calibrate_view_graph`` when < 50 % of the cameras have a focal prior.
 
@@ -337,10 +358,10 @@ def maybe_calibrate_view_graph(database_path: Path, random_seed: int = 0) -> boo
     fundamental matrices and upgrades the two-view geometries to CALIBRATED in place.
     Returns True when it ran and succeeded.
     """
+    if not needs_view_graph_calibration(database_path):
+        return False
     with pycolmap.Database.open(database_path) as db:
         cams = db.read_all_cameras()
-    if not cams or sum(c.has_prior_focal_length for c in cams) >= 0.5 * len(cams):
-        return False
     opts = pycolmap.ViewGraphCalibrationOptions()
     opts.random_seed = random_seed
     ok = bool(pycolmap.calibrate_view_graph(database_path, opts))
@@ -447,14 +468,22 @@ def run_mapping_models(
             input_path=input_path,
         )
     else:
-        if options.calibrate_view_graph:
-            maybe_calibrate_view_graph(database_path, options.random_seed)
+        mapper_db = database_path
+        if options.calibrate_view_graph and needs_view_graph_calibration(database_path):
+            # on a copy: the calibration rewrites the geometries, and the database's own
+            # (as verified) are what the re-triangulation and the silhouette check use
+            mapper_db = tmp / "calibrated.db"
+            shutil.copy(database_path, mapper_db)
+            maybe_calibrate_view_graph(mapper_db, options.random_seed)
         models = pycolmap.global_mapping(
-            database_path, image_dir, tmp, global_options(options, image_dir)
+            mapper_db, image_dir, tmp, global_options(options, image_dir)
         )
     shutil.rmtree(tmp, ignore_errors=True)
     recs = sorted(models.values(), key=_model_key, reverse=True)
     recs = [r for r in recs if r.num_reg_images() > 0]
+    if mapper == "global" and options.global_retriangulate:
+        for k, rec in enumerate(recs):
+            recs[k] = retriangulate(rec, database_path, options, image_dir)
     if mapper == "incremental" and options.final_ba:
         for k, rec in enumerate(recs):
             final_bundle_adjustment(rec, options, image_dir)
