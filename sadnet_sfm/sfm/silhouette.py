@@ -1048,8 +1048,9 @@ def place_cluster(
                  for name, im in sub_images.items() if outlines.get(name) is not None}
         agreement = float(np.mean(list(agree.values()) or [0.0]))
         inliers = idx[np.asarray(est["inlier_mask"], dtype=bool)]
-        logger.debug("cluster of %d: similarity %d with %d of %d inliers, agreement %.2f",
-                     len(sub_images), h, len(inliers), len(idx), agreement)
+        logger.debug("cluster of %d: similarity %d with %d of %d inliers, agreement %.2f "
+                     "(%s)", len(sub_images), h, len(inliers), len(idx), agreement,
+                     ", ".join(f"{k} {a:.2f}" for k, a in sorted(agree.items())))
         if agreement >= conf.min_agreement:
             # a sub-model can hold a camera on the mirrored side itself, and a view whose
             # silhouette is symmetric fits either side: leave both out
