@@ -217,6 +217,9 @@ def _synthetic_model(num_frames: int = 12):
     opts.camera_model_id = pycolmap.CameraModelId.SIMPLE_PINHOLE
     opts.camera_params = [1280.0, 512.0, 384.0]
     opts.num_points2D_without_point3D = 0
+    # pycolmap draws the scene from its global generator: seed it, or the scene depends on
+    # what ran before in the process (GLOMAP in tests/test_mapping.py changes the state)
+    pycolmap.set_random_seed(0)
     rec = pycolmap.synthesize_dataset(opts)
     cam = next(iter(rec.cameras.values()))
     masks, keypoints = {}, {}
