@@ -344,11 +344,18 @@ def global_options(conf: MappingConfig, image_dir: Path) -> pycolmap.GlobalPipel
     return o
 
 
+def _cameras(database_path: Path) -> list[pycolmap.Camera]:
+    with pycolmap.Database.open(database_path) as db:
+        return db.read_all_cameras()
+
+
+def _lack_focal_priors(cams: list[pycolmap.Camera]) -> bool:
+    return bool(cams) and sum(c.has_prior_focal_length for c in cams) < 0.5 * len(cams)
+
+
 def needs_view_graph_calibration(database_path: Path) -> bool:
     """True when < 50 % of the database's cameras have a focal prior."""
-    with pycolmap.Database.open(database_path) as db:
-        cams = db.read_all_cameras()
-    return bool(cams) and sum(c.has_prior_focal_length for c in cams) < 0.5 * len(cams)
+    return _lack_focal_priors(_cameras(database_path))
 
 
 def maybe_calibrate_view_graph(database_path: Path, random_seed: int = 0) -> bool:
@@ -358,10 +365,9 @@ def maybe_calibrate_view_graph(database_path: Path, random_seed: int = 0) -> boo
     fundamental matrices and upgrades the two-view geometries to CALIBRATED in place.
     Returns True when it ran and succeeded.
     """
-    if not needs_view_graph_calibration(database_path):
+    cams = _cameras(database_path)
+    if not _lack_focal_priors(cams):
         return False
-    with pycolmap.Database.open(database_path) as db:
-        cams = db.read_all_cameras()
     opts = pycolmap.ViewGraphCalibrationOptions()
     opts.random_seed = random_seed
     ok = bool(pycolmap.calibrate_view_graph(database_path, opts))
@@ -408,11 +414,11 @@ def map_subset(
             logger.info("mapping %d images alone failed: %s", len(names), exc)
             return []
     recs = [r for r in models.values() if r.num_reg_images() > 0]
-    if recs and options.final_ba:
-        ba = _final_ba_options(options, image_dir)
+    if options.final_ba:
+        no_filter = dataclasses.replace(options, final_filter_rel=0.0)
         for rec in recs:
             if rec.num_reg_images() >= 2:
-                pycolmap.bundle_adjustment(rec, ba)
+                final_bundle_adjustment(rec, no_filter, image_dir)
     return sorted(recs, key=_model_key, reverse=True)
 
 

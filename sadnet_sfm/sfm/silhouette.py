@@ -914,14 +914,14 @@ def _register_remaining(
     back: dict[Pair, pycolmap.TwoViewGeometry] = {}
     remove: dict[Pair, pycolmap.TwoViewGeometry] = {}
     cache: dict[str, np.ndarray] = {}
-    resected: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    resected: list[str] = []
     for name in remaining:
         cam = contents.cameras[name]
         camera = rec.cameras[cam.camera_id] if cam.camera_id in rec.cameras else cam
         r = resect_image(name, rec, group, contents.keypoints, candidates, camera, outlines,
                          conf, cache)
         if r.pose is not None:
-            resected[name] = r.pose
+            resected.append(name)
             back.update({p: deleted[p] for p in r.agree if p in deleted})
             remove.update({p: candidates[p] for p in r.contradict if p not in deleted})
         elif r.num_hypotheses == 0:
