@@ -91,9 +91,11 @@ def test_fox_object_only_beats_masked_colmap(fox: dict) -> None:
     assert ours["pose_error"]["num_compared"] == 50
 
 
-@pytest.mark.xfail(strict=True, reason="issue 2: fox median rotation error 0.27 deg "
-                   "against transforms.json with the true intrinsics; object-only COLMAP "
-                   "(masked SIFT) gets 0.276 deg, full-scene SIFT 0.022 deg (the reference "
-                   "is a full-scene COLMAP model)")
+@pytest.mark.xfail(strict=True, reason="issue 2: fox median rotation error 0.27-0.32 deg "
+                   "against transforms.json with the true intrinsics. The reference is a "
+                   "full-scene COLMAP model (0.022 deg); COLMAP's own object points, "
+                   "adjusted from those poses, go 0.31-0.54 deg away, and our "
+                   "observations fit our poses better than the reference's under five "
+                   "losses (pipelines/diagnose_pose_bias.py, BENCHMARKS.md)")
 def test_fox_rotation_target(fox: dict) -> None:
     assert fox["ours"]["pose_error"]["rotation_deg_median"] <= 0.2

@@ -454,3 +454,35 @@ def test_insert_poses_adds_an_image_the_model_lacks() -> None:
     assert new.num_reg_images() == 6 and placed.has_pose
     assert np.allclose(np.asarray(placed.cam_from_world().matrix()), M, atol=1e-9)
     assert len(placed.points2D) == len(keypoints[u.name])
+
+
+def test_pair_support_flags_a_camera_its_pairs_do_not_fit() -> None:
+    # Every pair of a synthetic model shares 40 points; camera 0's pose is turned by 20 deg
+    # (points unchanged): its pairs no longer fit it, while every other camera keeps all of
+    # its pairs but the one with camera 0 (whose keypoints still see the same points).
+    import pycolmap
+
+    from sadnet_sfm.sfm.silhouette import ModelCheckConfig, pair_support, weakly_supported
+
+    rec, _, keypoints = _synthetic_model(8)
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    candidates = {(a.name, b.name): _tvg(_shared_matches(a, b, 40, seed=i))
+                  for i, a in enumerate(images) for b in images[i + 1:]}
+    conf = ModelCheckConfig()
+    support = pair_support(rec, keypoints, candidates, conf)
+    assert all(s == (len(images) - 1, len(images) - 1) for s in support.values())
+    assert weakly_supported(support, conf) == []
+
+    u = images[0]
+    R = u.cam_from_world().rotation.matrix()
+    a = np.radians(20.0)
+    turn = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    rec.frames[u.frame_id].rig_from_world = pycolmap.Rigid3d(
+        pycolmap.Rotation3d(turn @ R), np.asarray(u.cam_from_world().translation))
+    support = pair_support(rec, keypoints, candidates, conf)
+    assert support[u.name] == (len(images) - 1, 0)
+    assert all(s == (len(images) - 1, len(images) - 1) for n, s in support.items() if n != u.name)
+    assert weakly_supported(support, conf) == [u.name]
+    # too few pairs judged: not flagged
+    few = ModelCheckConfig(support_min_pairs=len(images))
+    assert weakly_supported(support, few) == []

@@ -368,6 +368,22 @@ class ModelCheckConfig:
             over 10 RANSAC seeds of one state (after three ghost similarities and noise
             ones of 16-20 inliers, whose silhouette agreement was at most 0.33), so 10
             leave room; the silhouette agreement, not the count, decides.
+        recheck_support: global mapper only: after the rounds, a camera of the returned
+            model most of whose verified pairs (kept or deleted, with at least
+            ``pair_min_correspondences`` 2D-3D correspondences to the other cameras'
+            points) do not fit its pose (:func:`pair_support`: fewer than
+            ``min_pair_support`` of them agree, share >= ``pair_agree_fraction``, out of
+            at least ``support_min_pairs``) is taken out with the others like it, its
+            deleted pairs are written back and the incremental mapper registers it into
+            the rest (:func:`_recheck_support`). GLOMAP placed fox's 0073 and 0074 (near
+            duplicates) 52 deg off, held by their shared points alone (1 of 8 pairs
+            agreeing), and the silhouettes could not see it (agreement 0.54 / 0.56); the
+            cluster inserted next to them then lost its right pairs to them as
+            "contradicting". The incremental mapper registers every image against the
+            tracks of the others, so its models are not rechecked.
+        min_pair_support: see ``recheck_support`` (right fox cameras: 0.44-1.0 of their
+            pairs agree; the three 52 deg off: 0-0.13, 0097 at 1.9 deg: 0.22).
+        support_min_pairs: see ``recheck_support``.
     """
 
     max_error_px: float = 10.0
@@ -392,6 +408,9 @@ class ModelCheckConfig:
     cluster_max_error_rel: float = 0.02
     cluster_min_inliers: int = 15
     cluster_max_hypotheses: int = 10
+    recheck_support: bool = True
+    min_pair_support: float = 1.0 / 3.0
+    support_min_pairs: int = 3
 
 
 def _pose(image: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
@@ -686,6 +705,8 @@ def map_with_silhouette_check(
                     len(check.group), len(check.misplaced))
     if (deleted or check.misplaced) and check is not resected:
         recs, check = _register_remaining(recs, check, st)
+    if mapper == "global" and conf.recheck_support and isinstance(options, MappingConfig):
+        recs, check = _recheck_support(recs, check, st)
     if isinstance(final_options, MappingConfig) and (
             final_options.final_ba if mapper == "incremental"
             else final_options.global_retriangulate):
@@ -775,6 +796,89 @@ class Resection:
     num_hypotheses: int
 
 
+def _correspondences(
+    name: str,
+    rec: pycolmap.Reconstruction,
+    by_name: dict[str, pycolmap.Image],
+    keypoints: dict[str, np.ndarray],
+    candidates: dict[Pair, pycolmap.TwoViewGeometry],
+    track_ids: dict[str, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Pair]]:
+    """2D-3D correspondences of image ``name``: the inlier matches of its ``candidates``
+    pairs with the images ``by_name`` (registered), whose keypoints have 3D points.
+
+    Returns (x (N, 2) keypoints of ``name``, X (N, 3) points, label (N,) index into pairs,
+    pairs) ; ``track_ids`` caches :func:`_track_ids` per image name.
+    """
+    track_ids = track_ids if track_ids is not None else {}
+    xs, Xs, labels, pairs = [], [], [], []
+    for pair, tvg in candidates.items():
+        if name not in pair:
+            continue
+        other = pair[1] if pair[0] == name else pair[0]
+        if other not in by_name:
+            continue
+        inl = np.asarray(tvg.inlier_matches, dtype=np.int64).reshape(-1, 2)
+        if pair[0] != name:
+            inl = inl[:, ::-1]
+        if other not in track_ids:
+            track_ids[other] = _track_ids(by_name[other])
+        ids = track_ids[other][inl[:, 1]]
+        keep = ids >= 0
+        if not keep.any():
+            continue
+        xs.append(keypoints[name][inl[keep, 0]].astype(np.float64))
+        Xs.append(np.array([rec.points3D[int(i)].xyz for i in ids[keep]], dtype=np.float64))
+        labels.append(np.full(int(keep.sum()), len(pairs)))
+        pairs.append(pair)
+    if not xs:
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, dtype=np.int64), []
+    return np.concatenate(xs), np.concatenate(Xs), np.concatenate(labels), pairs
+
+
+def pair_support(
+    rec: pycolmap.Reconstruction,
+    keypoints: dict[str, np.ndarray],
+    candidates: dict[Pair, pycolmap.TwoViewGeometry],
+    conf: ModelCheckConfig = ModelCheckConfig(),
+) -> dict[str, tuple[int, int]]:
+    """How far each registered camera's verified pairs fit its pose.
+
+    For every registered image: its 2D-3D correspondences through ``candidates`` to the
+    points of the other registered images (:func:`_correspondences`), and per pair with at
+    least ``conf.pair_min_correspondences`` of them whether it *agrees* (a share of at
+    least ``conf.pair_agree_fraction`` within ``conf.resection_max_error_px`` of the
+    pose's projection).
+
+    Returns:
+        {name: (pairs judged, pairs agreeing)}.
+    """
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+    cache: dict[str, np.ndarray] = {}
+    out: dict[str, tuple[int, int]] = {}
+    for name, im in sorted(by_name.items()):
+        x, X, label, pairs = _correspondences(name, rec, by_name, keypoints, candidates, cache)
+        fits = _reprojection_errors(_pose(im), rec.cameras[im.camera_id], x, X) <= (
+            conf.resection_max_error_px)
+        judged = agree = 0
+        for k in range(len(pairs)):
+            sel = label == k
+            if sel.sum() < conf.pair_min_correspondences:
+                continue
+            judged += 1
+            agree += int(fits[sel].mean() >= conf.pair_agree_fraction)
+        out[name] = (judged, agree)
+    return out
+
+
+def weakly_supported(support: dict[str, tuple[int, int]],
+                     conf: ModelCheckConfig = ModelCheckConfig()) -> list[str]:
+    """The cameras of :func:`pair_support` with at least ``conf.support_min_pairs`` pairs
+    judged, fewer than ``conf.min_pair_support`` of which agree."""
+    return sorted(n for n, (judged, agree) in support.items()
+                  if judged >= conf.support_min_pairs and agree < conf.min_pair_support * judged)
+
+
 def resect_image(
     name: str,
     rec: pycolmap.Reconstruction,
@@ -806,34 +910,13 @@ def resect_image(
         camera: the camera of ``name`` (the model's when it refined a shared one).
         track_ids: cache of :func:`_track_ids` per image name, filled as needed.
     """
-    track_ids = track_ids if track_ids is not None else {}
     by_name = {im.name: im for im in rec.images.values() if im.has_pose and im.name in group}
-    xs, Xs, labels, pairs = [], [], [], []
-    for pair, tvg in candidates.items():
-        if name not in pair:
-            continue
-        other = pair[1] if pair[0] == name else pair[0]
-        if other not in by_name:
-            continue
-        inl = np.asarray(tvg.inlier_matches, dtype=np.int64).reshape(-1, 2)
-        if pair[0] != name:
-            inl = inl[:, ::-1]
-        if other not in track_ids:
-            track_ids[other] = _track_ids(by_name[other])
-        ids = track_ids[other][inl[:, 1]]
-        keep = ids >= 0
-        if not keep.any():
-            continue
-        xs.append(keypoints[name][inl[keep, 0]].astype(np.float64))
-        Xs.append(np.array([rec.points3D[int(i)].xyz for i in ids[keep]], dtype=np.float64))
-        labels.append(np.full(int(keep.sum()), len(pairs)))
-        pairs.append(pair)
-    n = int(sum(len(x) for x in xs))
+    x, X, label, pairs = _correspondences(name, rec, by_name, keypoints, candidates, track_ids)
+    n = len(x)
     none = Resection(None, float("nan"), [], [], n, 0)
     outline = outlines.get(name)
     if n < conf.resection_min_inliers or outline is None:
         return none
-    x, X, label = np.concatenate(xs), np.concatenate(Xs), np.concatenate(labels)
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.ransac.max_error = conf.resection_max_error_px
     group_images = sorted(by_name.values(), key=lambda im: im.name)
@@ -1241,6 +1324,59 @@ def _grow_by_resection(
         if new_check is check:
             failed.add(name)
         recs, check = new_recs, new_check
+
+
+def _recheck_support(
+    recs: list[pycolmap.Reconstruction], check: ModelCheck, st: _Rounds
+) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
+    """``ModelCheckConfig.recheck_support``: take the weakly supported cameras
+    (:func:`pair_support`, :func:`weakly_supported`) out of the largest model, write their
+    deleted pairs back and let the incremental mapper register them into the rest. The
+    result is kept when it registers at least as many images, its consistent group is not
+    smaller and it has no more misplaced cameras; else the pairs are deleted again and the
+    previous models restored."""
+    from sadnet_sfm.sfm.database import read_database, write_two_view_geometries
+    from sadnet_sfm.sfm.mapping import run_mapping_models
+
+    contents = read_database(st.database_path)
+    rec = recs[0]
+    support = pair_support(rec, contents.keypoints, st.candidates(contents), st.conf)
+    weak = weakly_supported(support, st.conf)
+    if not weak:
+        return recs, check
+    back = {p: g for p, g in st.deleted.items()
+            if (p[0] in weak or p[1] in weak) and p not in contents.two_view_geometries}
+    logger.info("support check: %d weakly supported cameras (%s: pairs agreeing / judged "
+                "%s); restored %d of their pairs, registering them again (incremental)",
+                len(weak), ", ".join(weak),
+                ", ".join(f"{support[n][1]}/{support[n][0]}" for n in weak), len(back))
+    write_two_view_geometries(st.database_path, back)
+    start = pycolmap.Reconstruction(rec)
+    for im in rec.images.values():
+        if im.name in weak and im.has_pose:
+            start.deregister_frame(im.frame_id)
+    try:
+        new = run_mapping_models(st.database_path, st.image_dir, st.output_dir, "incremental",
+                                 st.options, start)
+    except RuntimeError as exc:
+        logger.warning("support check: mapping failed (%s)", exc)
+        new = []
+    st.info["rounds"] += 1
+    new_check = check_model(new[0], st.masks, st.conf) if new else None
+    if (new_check is not None and new[0].num_reg_images() >= rec.num_reg_images()
+            and len(new_check.group) >= len(check.group)
+            and len(new_check.misplaced) <= len(check.misplaced)):
+        for p in back:
+            st.deleted.pop(p, None)
+        st.info["restored_pairs"] += len(back)
+        st.info["reregistered"] = weak
+        logger.info("support check: %d registered, %d consistent, %d misplaced cameras",
+                    new[0].num_reg_images(), len(new_check.group), len(new_check.misplaced))
+        return new, new_check
+    logger.info("support check: no improvement; restoring the previous model")
+    _delete_pairs(st.database_path, back)
+    write_models(recs, st.output_dir)
+    return recs, check
 
 
 def _reseeded(options: Any, attempt: int) -> Any:
