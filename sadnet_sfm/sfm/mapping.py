@@ -114,6 +114,12 @@ class MappingConfig:
     filter_max_reproj_error: float = 4.0  # incremental: px
     ba_global_function_tolerance: float = 0.0  # incremental: relative cost change (above)
     ba_global_max_refinements: int = 1  # incremental: BA + filter passes per global BA (above)
+    # incremental: the mapper's global BAs leave out points redundant for the image coverage
+    # (COLMAP's ba_global_ignore_redundant_points3D; the final BA adjusts every point).
+    # Off: fox mapping-only from four verified databases, 1-2.5 s faster (one 11 s, a noisy
+    # machine), rotation median / max 0.318 / 1.04 -> 0.383 / 2.36 (two databases),
+    # 0.341 / 0.67 -> 0.289 / 0.95, 0.307 / 1.21 -> 0.398 / 3.95 deg
+    ba_global_ignore_redundant_points: bool = False
     final_ba: bool = True  # incremental: a last global BA to convergence (above)
     # loss of that final BA: "cauchy" (robust, scale in px), "soft_l1", "huber" or "trivial"
     final_ba_loss: str = "cauchy"
@@ -174,6 +180,7 @@ def incremental_options(
     o.mapper.filter_max_reproj_error = conf.filter_max_reproj_error
     o.ba_global_function_tolerance = conf.ba_global_function_tolerance
     o.ba_global_max_refinements = conf.ba_global_max_refinements
+    o.mapper.ba_global_ignore_redundant_points3D = conf.ba_global_ignore_redundant_points
     o.mapper.num_threads = conf.num_threads
     o.mapper.random_seed = conf.random_seed
     o.triangulation.random_seed = conf.random_seed
