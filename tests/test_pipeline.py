@@ -127,3 +127,22 @@ def test_strongest_keeps_the_top_fraction_of_candidates():
     assert not _strongest(scores, np.zeros(6, bool), 0.5).any()
     with pytest.raises(ValueError, match="keypoint_fraction"):
         ReconstructConfig(keypoint_fraction=0.0)
+
+
+def test_empty_mask_is_reported(tmp_path, caplog):
+    import logging
+
+    import cv2
+
+    from sadnet_sfm.sfm.pipeline import _load_masks
+
+    (tmp_path / "images").mkdir()
+    (tmp_path / "masks").mkdir()
+    for name, value in (("a.png", 255), ("b.png", 0)):
+        cv2.imwrite(str(tmp_path / "images" / name), np.full((20, 30), 128, np.uint8))
+        cv2.imwrite(str(tmp_path / "masks" / name), np.full((20, 30), value, np.uint8))
+    with caplog.at_level(logging.WARNING, logger="sadnet_sfm"):
+        masks, sizes = _load_masks(tmp_path / "images", tmp_path / "masks", ["a.png", "b.png"])
+    assert masks["a.png"].all() and not masks["b.png"].any() and sizes["a.png"] == (30, 20)
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "b.png" in warned[0] and "empty" in warned[0]

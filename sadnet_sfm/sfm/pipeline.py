@@ -301,7 +301,11 @@ def _load_masks(
         if masks_dir is None:
             masks[n] = np.ones((h, w), bool)
         else:
-            masks[n] = read_mask(mask_path_for(masks_dir, n), (h, w))
+            path = mask_path_for(masks_dir, n)
+            masks[n] = read_mask(path, (h, w))
+            if not masks[n].any():
+                logger.warning("mask %s is empty (no nonzero pixel): image %s gets no "
+                               "keypoints and cannot be registered", path, n)
     return masks, sizes
 
 
