@@ -59,7 +59,8 @@ def fox(tmp_path_factory: pytest.TempPathFactory) -> dict:
     ours = _run(data.images_dir, data.masks_dir, data.reference, tmp / "ours", conf)
     masked = run_colmap_sift(data.images_dir, tmp / "colmap_masked", masks_dir=data.masks_dir,
                              camera_model=model, camera_params=params)
-    return {"ours": ours, "colmap_masked": masked.to_dict()}
+    return {"ours": ours, "colmap_masked": masked.to_dict(), "data": data, "conf": conf,
+            "database": tmp / "ours" / "database.db"}
 
 
 def test_lego_registers_every_view_on_the_object(lego: dict) -> None:
@@ -99,3 +100,28 @@ def test_fox_object_only_beats_masked_colmap(fox: dict) -> None:
                    "losses (pipelines/diagnose_pose_bias.py, BENCHMARKS.md)")
 def test_fox_rotation_target(fox: dict) -> None:
     assert fox["ours"]["pose_error"]["rotation_deg_median"] <= 0.2
+
+
+def test_fox_global_mapper_places_every_camera(fox: dict, tmp_path: Path) -> None:
+    # GLOMAP (mapping only, from the database of the incremental run above) put fox's
+    # near-duplicate views 0073 / 0074 and 0089 52 deg off, which the silhouettes do not
+    # see; the support check (ModelCheckConfig.recheck_support) re-registers the cameras
+    # most of whose pairs do not fit them. Measured: 50/50, 0.383 / 1.20-1.23 deg.
+    import shutil
+
+    from sadnet_sfm.io.reference import load_reference
+    from sadnet_sfm.sfm.evaluate import pose_error
+    from sadnet_sfm.sfm.pipeline import _load_masks, _mapping_options
+    from sadnet_sfm.sfm.silhouette import map_with_silhouette_check
+
+    data = fox["data"]
+    shutil.copy(fox["database"], tmp_path / "database.db")
+    names = sorted(p.name for p in data.images_dir.iterdir())
+    masks, _ = _load_masks(data.images_dir, data.masks_dir, names)
+    recs, info = map_with_silhouette_check(tmp_path / "database.db", data.images_dir, tmp_path,
+                                           masks, "global", _mapping_options(fox["conf"]))
+    err = pose_error(recs[0], load_reference(data.reference))
+    assert recs[0].num_reg_images() == 50, info
+    assert err["num_compared"] == 50
+    assert err["rotation_deg_max"] <= 10.0, (err["rotation_deg_max"], info)
+    assert err["rotation_deg_median"] <= 0.6

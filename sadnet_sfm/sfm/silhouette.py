@@ -382,7 +382,7 @@ class ModelCheckConfig:
             "contradicting". The incremental mapper registers every image against the
             tracks of the others, so its models are not rechecked.
         min_pair_support: see ``recheck_support`` (right fox cameras: 0.44-1.0 of their
-            pairs agree; the three 52 deg off: 0-0.13, 0097 at 1.9 deg: 0.22).
+            pairs agree; the three 52 deg off: 0-0.13, 0097 at 1.9 deg: 0-0.22).
         support_min_pairs: see ``recheck_support``.
     """
 
