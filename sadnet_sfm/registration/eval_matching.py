@@ -24,8 +24,8 @@ correspondence (the paper's rule). Per method we report
   stage started from the fine-level inliers (``registration/dense.py``, what
   ``sadnet-sfm register`` fits by default; settings chosen on the synthetic-warp TNO / LLVIP
   development set of ``datasets/ir_vis_dev.py``, not on msrs_flow); ``num_dense`` per pair.
-  A pair with too few inliers (< 4) is scored as unregistered (identity map) and counted in
-  ``epe_fallback_pairs``.
+  A pair with too few inliers (< ``RegisterConfig.min_inliers``, where ``register`` fails)
+  is scored as unregistered (identity map) and counted in ``epe_fallback_pairs``.
 
 sROIs (``roi="boxes"``): the protocol of ``datasets/msrs.py`` (person boxes; the infrared box
 moved into ``ir_warp`` as the bounding box of the warped box region); ``roi="full"``: the
@@ -203,10 +203,11 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     dense = DenseConfig(stride=0) if dense is None else dense
     if dense.stride <= 0:  # not run for this method
         out["epe_tps_dense"] = out["epe_hom_dense"] = None
-    if len(p0) < 4:
+    min_inliers = RegisterConfig().min_inliers  # what `register` accepts, else it fails
+    if len(p0) < min_inliers:
         return out
     inl = ransac_inliers(p0, p1, model="homography", threshold=RANSAC_PX)
-    if inl.sum() < 4:
+    if inl.sum() < min_inliers:
         return out
     out["epe_fallback"] = False
     vis = p1[inl].astype(np.float64)

@@ -129,7 +129,11 @@ class RegisterConfig:
             msrs_flow it turned 3 catastrophic night pairs (EPE 75-177 px) into 11-34 px).
         fusion: fusion method (``sadnet_sfm.fusion.classical.list_fusers()``).
         metrics_region: ``"bbox"`` or ``"pixels"`` (``fusion.metrics``).
-        min_inliers: fewer inlier matches -> ValueError (registration failed).
+        min_inliers: fewer inlier matches -> ValueError (registration failed). A RANSAC
+            homography finds 4-7 "inliers" among a handful of random matches: msrs_flow's
+            00016N (8 matches, none correct, 7 inliers) was warped 90 px off (no
+            registration: 14 px) when 4 were enough; every pair that registers there has
+            30-369.
         ir_box_tighten, vis_box_tighten: how YOLO boxes given to :func:`register` become
             sROIs (``sroi.sources``: ``"none"``, ``"hot"`` / ``"cold"`` for infrared,
             ``"grabcut"`` for visible).
@@ -165,7 +169,7 @@ class RegisterConfig:
     clahe: bool = True
     fusion: str = "laplacian"
     metrics_region: str = "bbox"
-    min_inliers: int = 4
+    min_inliers: int = 10
     ir_box_tighten: str = "none"
     vis_box_tighten: str = "none"
     rescale_tol: float = 0.1
