@@ -119,6 +119,10 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dense-stride", type=int, default=None,
                    help="px between the visible points of the dense coarse-to-fine stage "
                    "(default 4; 0 = off: the transform is fitted on the grid inliers)")
+    p.add_argument("--fusion", choices=["laplacian", "average", "ifm"], default="laplacian",
+                   help="fusion method (ifm: the paper's learned module, needs --ifm-weights)")
+    p.add_argument("--ifm-weights", type=Path, default=None,
+                   help="IFM checkpoint written by pipelines/train_ifm.py")
     p.add_argument("--overwrite", action="store_true")
 
 
@@ -224,7 +228,14 @@ def cmd_register(args: argparse.Namespace) -> int:
     from .registration.pipeline import RegisterConfig, register
 
     values: dict = {"transform": args.transform, "ir_box_tighten": args.ir_tighten,
-                    "vis_box_tighten": args.vis_tighten}
+                    "vis_box_tighten": args.vis_tighten, "fusion": args.fusion}
+    if args.ifm_weights is not None:
+        if args.fusion != "ifm":
+            raise ValueError("--ifm-weights needs --fusion ifm")
+        values["fusion_weights"] = str(args.ifm_weights)
+    elif args.fusion == "ifm":
+        raise ValueError("--fusion ifm needs --ifm-weights W (train W with "
+                         "`python pipelines/train_ifm.py --out W`)")
     if args.rescale_tol is not None:
         values["rescale_tol"] = args.rescale_tol
     if args.dense_stride is not None:

@@ -127,7 +127,10 @@ class RegisterConfig:
         clahe: equalise both working images (CLAHE, 8 x 8 tiles, clip 2) before
             description (default on: it lifts dark night-time visible images; on
             msrs_flow it turned 3 catastrophic night pairs (EPE 75-177 px) into 11-34 px).
-        fusion: fusion method (``sadnet_sfm.fusion.classical.list_fusers()``).
+        fusion: fusion method (``sadnet_sfm.fusion.list_fusers()``: ``"laplacian"``, the
+            weight-free default, ``"average"``, or ``"ifm"``, the paper's learned module,
+            which needs ``fusion_weights``).
+        fusion_weights: checkpoint of ``pipelines/train_ifm.py`` for ``fusion="ifm"``.
         metrics_region: ``"bbox"`` or ``"pixels"`` (``fusion.metrics``).
         min_inliers: fewer inlier matches -> ValueError (registration failed). A RANSAC
             homography finds 4-7 "inliers" among a handful of random matches: msrs_flow's
@@ -168,6 +171,7 @@ class RegisterConfig:
     dense: DenseConfig = DenseConfig()
     clahe: bool = True
     fusion: str = "laplacian"
+    fusion_weights: str | None = None
     metrics_region: str = "bbox"
     min_inliers: int = 10
     ir_box_tighten: str = "none"
@@ -690,10 +694,16 @@ def register(
     if ir_roi is None and vis_roi is None:
         ir_roi, vis_roi = cli_sroi_specs(roi, ir_mask, vis_mask, ir_boxes, vis_boxes, classes,
                                          conf.ir_box_tighten, conf.vis_box_tighten)
+    from sadnet_sfm.fusion import get_fuser
     from sadnet_sfm.io.images import read_image
     from sadnet_sfm.io.outputs import prepare_output_dir
 
     t_start = time.perf_counter()
+    # the fuser first: a missing or foreign weights file fails before any work or output
+    if conf.fusion_weights is not None and conf.fusion != "ifm":
+        raise ValueError(f"fusion_weights is for fusion='ifm', not {conf.fusion!r}")
+    fuser = get_fuser(conf.fusion, **({"weights": conf.fusion_weights}
+                                      if conf.fusion_weights is not None else {}))
     ir = read_image(ir_path)
     vis = read_image(vis_path)
     out = prepare_output_dir(out_dir, overwrite=overwrite)
@@ -709,7 +719,7 @@ def register(
         logger.warning("weak registration: %d inliers of %d matches; check matches.png",
                        int(res.inliers.sum()), res.inliers.size)
     t0 = time.perf_counter()
-    fused = fuse(res.warped_ir, vis, conf.fusion, valid=res.valid)
+    fused = fuse(res.warped_ir, vis, fuser, valid=res.valid)
     t_fuse = time.perf_counter() - t0
     t0 = time.perf_counter()
     metrics_mask = vis_mask & res.valid
