@@ -46,6 +46,11 @@ Two uses:
   the verified pairs that the model explains between the two are the ghost pairs that put
   them there.
 
+Not every misplacement shows in the silhouettes (fox's near-duplicate views placed 52 deg
+off by GLOMAP agree with 0.54 / 0.56 of the others); :func:`pair_support` checks each
+camera against its own verified pairs' 2D-3D correspondences instead, and the global
+mapper's model gets that check last (``ModelCheckConfig.recheck_support``).
+
 Coordinates: COLMAP pixel coordinates (origin at the top-left pixel's corner), like the F
 of :mod:`sadnet_sfm.sfm.database`; the hull is that of the mask's pixel *squares*.
 """
@@ -808,7 +813,7 @@ def _correspondences(
     pairs with the images ``by_name`` (registered), whose keypoints have 3D points.
 
     Returns (x (N, 2) keypoints of ``name``, X (N, 3) points, label (N,) index into pairs,
-    pairs) ; ``track_ids`` caches :func:`_track_ids` per image name.
+    pairs); ``track_ids`` caches :func:`_track_ids` per image name.
     """
     track_ids = track_ids if track_ids is not None else {}
     xs, Xs, labels, pairs = [], [], [], []
