@@ -133,6 +133,11 @@ def _add_eval_matching(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--roi", choices=["boxes", "full"], default="boxes")
     p.add_argument("--window-px", type=float, default=None,
                    help="optional search-window prior for HDM (max misalignment, px)")
+    p.add_argument("--descriptor", default=None,
+                   help="dense descriptor of HDM (default folded_orient_ms; learned_xmodal "
+                   "needs --descriptor-weights)")
+    p.add_argument("--descriptor-weights", type=Path, default=None,
+                   help="checkpoint of pipelines/train_xdesc.py for --descriptor learned_xmodal")
     p.add_argument("--overwrite", action="store_true")
 
 
@@ -254,8 +259,13 @@ def cmd_register(args: argparse.Namespace) -> int:
 def cmd_eval_matching(args: argparse.Namespace) -> int:
     from .registration.eval_matching import eval_matching
 
+    extra: dict = {}
+    if args.descriptor is not None:
+        extra["descriptor"] = args.descriptor
+    if args.descriptor_weights is not None:
+        extra["descriptor_options"] = {"weights": args.descriptor_weights}
     results = eval_matching(args.data, args.out, roi=args.roi, window_px=args.window_px,
-                            overwrite=args.overwrite)
+                            overwrite=args.overwrite, **extra)
     print((Path(args.out) / "results.md").read_text())
     return 0 if results else 1
 

@@ -28,6 +28,10 @@ def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
 
 
 def test_registry(monkeypatch):
+    # load every backend into the real registry first: a backend module imported while the
+    # copy below is in place would register there only, and (cached) never again, which
+    # broke tests that ran after this one and used another backend
+    list_descriptors()
     monkeypatch.setattr(base, "_REGISTRY", dict(base._REGISTRY))  # keep the test's entry local
     assert "rootsift" in list_descriptors()
     d = get_descriptor("rootsift", patch_size=24)

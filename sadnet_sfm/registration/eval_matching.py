@@ -330,6 +330,8 @@ def eval_matching(
     methods: Sequence[str] | None = None,
     classes: Sequence[int] = (0,),
     names: Sequence[str] | None = None,
+    descriptor: str = HDM_DESCRIPTOR,
+    descriptor_options: dict | None = None,
 ) -> dict:
     """Run the Table II protocol on an msrs_flow-like folder and write OUT/results.{json,md}.
 
@@ -342,6 +344,9 @@ def eval_matching(
         methods: subset of :data:`METHODS` (default all).
         classes: box classes forming the sROI (default person).
         names: evaluate only these pairs (file names, e.g. ``"00081D.png"``); default all.
+        descriptor, descriptor_options: the dense descriptor of hdm / hdm_plain
+            (``sadnet_sfm.features.get_descriptor``; e.g. ``"learned_xmodal"`` with
+            ``{"weights": PATH}``).
 
     Returns:
         The results dict written to ``OUT/results.json`` (see the module docstring).
@@ -390,7 +395,7 @@ def eval_matching(
         skipped = [n for n in skipped if n in wanted]
         all_names = [n for n in all_names if n in wanted]
     names = all_names
-    hdm_desc = get_descriptor(HDM_DESCRIPTOR)
+    hdm_desc = get_descriptor(descriptor, **(descriptor_options or {}))
     sift_desc = get_descriptor("dense_sift_folded")
     # the registration pipeline's matching configuration (one code path, one set of defaults)
     reg_conf = RegisterConfig()
@@ -481,7 +486,8 @@ def eval_matching(
         "correct_px": CORRECT_PX,
         "accuracy_averaging": "pooled: total correct / total matches over all pairs",
         "epe_none_median_px": float(np.median(none_epes)) if none_epes else None,
-        "hdm_descriptor": HDM_DESCRIPTOR,
+        "hdm_descriptor": descriptor,
+        "hdm_descriptor_options": {k: str(v) for k, v in (descriptor_options or {}).items()},
         "methods": {m: _summarise(rows[m]) for m in methods},
         "unavailable_methods": unavailable,
         "per_pair": {m: rows[m] for m in methods},
