@@ -119,6 +119,11 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dense-stride", type=int, default=None,
                    help="px between the visible points of the dense coarse-to-fine stage "
                    "(default 4; 0 = off: the transform is fitted on the grid inliers)")
+    p.add_argument("--descriptor", default=None,
+                   help="dense descriptor (default folded_orient_ms; learned_xmodal needs "
+                   "--descriptor-weights)")
+    p.add_argument("--descriptor-weights", type=Path, default=None,
+                   help="checkpoint of pipelines/train_xdesc.py for --descriptor learned_xmodal")
     p.add_argument("--fusion", choices=["laplacian", "average", "ifm"], default="laplacian",
                    help="fusion method (ifm: the paper's learned module, needs --ifm-weights)")
     p.add_argument("--ifm-weights", type=Path, default=None,
@@ -241,6 +246,10 @@ def cmd_register(args: argparse.Namespace) -> int:
     elif args.fusion == "ifm":
         raise ValueError("--fusion ifm needs --ifm-weights W (train W with "
                          "`python pipelines/train_ifm.py --out W`)")
+    if args.descriptor is not None:
+        values["descriptor"] = args.descriptor
+    if args.descriptor_weights is not None:
+        values["descriptor_weights"] = str(args.descriptor_weights)
     if args.rescale_tol is not None:
         values["rescale_tol"] = args.rescale_tol
     if args.dense_stride is not None:

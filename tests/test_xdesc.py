@@ -60,3 +60,32 @@ def test_checkpoint_and_backend(tmp_path) -> None:
         ref = XDesc.sample(m(torch.from_numpy(img)[None, None]), torch.from_numpy(kps)[None],
                            img.shape)[0].numpy()
     assert np.allclose(out, ref, atol=1e-5)
+
+
+def test_register_and_eval_matching_take_the_descriptor_flags(monkeypatch, tmp_path) -> None:
+    import sadnet_sfm.registration.eval_matching as em
+    import sadnet_sfm.registration.pipeline as rp
+    from sadnet_sfm.cli import main
+
+    seen = {}
+
+    def fake_register(ir, vis, out, conf=None, **kw):
+        seen["conf"] = conf
+        return {}
+
+    def fake_eval(data, out, **kw):
+        seen["eval"] = kw
+        (tmp_path / "e").mkdir(exist_ok=True)
+        (tmp_path / "e" / "results.md").write_text("x")
+        return {"ok": True}
+
+    monkeypatch.setattr(rp, "register", fake_register)
+    monkeypatch.setattr(em, "eval_matching", fake_eval)
+    assert main(["register", "ir.png", "vis.png", "--out", str(tmp_path / "o"), "--roi", "full",
+                 "--descriptor", "learned_xmodal", "--descriptor-weights", "w.pt"]) == 0
+    assert (seen["conf"].descriptor, seen["conf"].descriptor_weights) == ("learned_xmodal",
+                                                                          "w.pt")
+    assert main(["eval-matching", "--data", "d", "--out", str(tmp_path / "e"),
+                 "--descriptor", "learned_xmodal", "--descriptor-weights", "w.pt"]) == 0
+    assert seen["eval"]["descriptor"] == "learned_xmodal"
+    assert str(seen["eval"]["descriptor_options"]["weights"]) == "w.pt"

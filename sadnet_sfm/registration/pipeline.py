@@ -111,6 +111,8 @@ class RegisterConfig:
         descriptor: dense descriptor name (``sadnet_sfm.features.get_descriptor``).
         patch_size: descriptor window side (working px) for descriptors that take one
             (``dense_sift_folded``); None = the descriptor's default.
+        descriptor_weights: checkpoint for a learned descriptor (``"learned_xmodal"``,
+            ``pipelines/train_xdesc.py``).
         stride: sROI grid stride (the paper's 1/8).
         grid_refine: keypoint placement in a cell (``"center"`` or ``"dog"``); ``"center"``
             is modality-agnostic.
@@ -164,6 +166,7 @@ class RegisterConfig:
     resize: str = "height"
     descriptor: str = "folded_orient_ms"
     patch_size: float | None = None
+    descriptor_weights: str | None = None
     stride: int = 8
     grid_refine: str = "center"
     guided: GuidedConfig = GuidedConfig()
@@ -392,6 +395,8 @@ def register_images(
                          f"{int(vis_mask.sum())} px); check the masks / boxes, or use the "
                          "'full' source")
     opts = {} if conf.patch_size is None else {"patch_size": conf.patch_size}
+    if conf.descriptor_weights is not None:
+        opts["weights"] = conf.descriptor_weights
     desc = get_descriptor(conf.descriptor, **opts)
     t["prepare"] = time.perf_counter() - t0
 
