@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,7 @@ sys.path.insert(0, str(REPO))
 import cv2  # noqa: E402
 import torch  # noqa: E402
 
+from sadnet_sfm.models.checkpoint import fit  # noqa: E402
 from sadnet_sfm.models.ifm import IFM, IFMConfig, ifm_loss, save_ifm  # noqa: E402
 
 EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff"}
@@ -107,24 +107,15 @@ def main() -> None:
         sys.exit(f"error: no readable images of at least 64 px in {', '.join(map(str, dirs))}")
     print(f"{len(images)} training images from {', '.join(map(str, dirs))}", flush=True)
     model = IFM(IFMConfig())
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=args.steps)
-    start, history = time.perf_counter(), []
-    for step in range(1, args.steps + 1):
+
+    def batch_loss(step: int) -> torch.Tensor:
         x = batch(images, args.crop, args.batch, rng)
-        loss = ifm_loss(model(x), x)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        history.append(float(loss.detach()))
-        if step % 100 == 0 or step == args.steps:
-            print(f"step {step}/{args.steps}: loss {np.mean(history[-100:]):.4f} "
-                  f"({time.perf_counter() - start:.0f} s)", flush=True)
+        return ifm_loss(model(x), x)
+
+    stats = fit(model, batch_loss, args.steps, args.lr)
     meta = {"steps": args.steps, "batch": args.batch, "crop": args.crop, "lr": args.lr,
             "seed": args.seed, "num_images": len(images),
-            "folders": [str(d) for d in dirs], "final_loss": float(np.mean(history[-100:])),
-            "seconds": time.perf_counter() - start}
+            "folders": [str(d) for d in dirs], **stats}
     save_ifm(model, args.out, meta)
     print(f"wrote {args.out}: {json.dumps(meta)}")
 

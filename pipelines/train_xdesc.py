@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,7 @@ sys.path.insert(0, str(REPO))
 import cv2  # noqa: E402
 import torch  # noqa: E402
 
+from sadnet_sfm.models.checkpoint import fit  # noqa: E402
 from sadnet_sfm.models.xdesc import XDesc, XDescConfig, info_nce, save_xdesc  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data" / "ir_vis"
@@ -116,10 +116,9 @@ def main() -> None:
         sys.exit(f"error: no registered pairs found under {SHARED}")
     print(f"{len(pairs)} registered pairs", flush=True)
     model = XDesc(XDescConfig())
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=args.steps)
-    start, hist = time.perf_counter(), []
-    for step in range(1, args.steps + 1):
+    size = (args.crop, args.crop)
+
+    def batch_loss(step: int) -> torch.Tensor:
         irs, vis, pis, pvs = [], [], [], []
         for _ in range(args.batch):
             ir, vi = pairs[rng.integers(len(pairs))]
@@ -130,21 +129,13 @@ def main() -> None:
             pvs.append(pb)
         x_ir = torch.from_numpy(np.stack(irs)[:, None].astype(np.float32))
         x_vi = torch.from_numpy(np.stack(vis)[:, None].astype(np.float32))
-        size = (args.crop, args.crop)
         d_ir = XDesc.sample(model(x_ir), torch.from_numpy(np.stack(pis)), size)
         d_vi = XDesc.sample(model(x_vi), torch.from_numpy(np.stack(pvs)), size)
-        loss = info_nce(d_ir, d_vi)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        hist.append(float(loss.detach()))
-        if step % 100 == 0 or step == args.steps:
-            print(f"step {step}/{args.steps}: loss {np.mean(hist[-100:]):.3f} "
-                  f"({time.perf_counter() - start:.0f} s)", flush=True)
+        return info_nce(d_ir, d_vi)
+
+    stats = fit(model, batch_loss, args.steps, args.lr)
     meta = {"steps": args.steps, "batch": args.batch, "crop": args.crop, "points": args.points,
-            "lr": args.lr, "seed": args.seed, "num_pairs": len(pairs),
-            "final_loss": float(np.mean(hist[-100:])), "seconds": time.perf_counter() - start}
+            "lr": args.lr, "seed": args.seed, "num_pairs": len(pairs), **stats}
     save_xdesc(model, args.out, meta)
     print(f"wrote {args.out}: {json.dumps(meta)}")
 

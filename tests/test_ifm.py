@@ -86,7 +86,7 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path) -> None:
     with pytest.raises(ValueError, match="junk.pt"):
         load_ifm(tmp_path / "junk.pt")
     torch.save({"state_dict": {}}, tmp_path / "foreign.pt")
-    with pytest.raises(ValueError, match="not an IFM checkpoint"):
+    with pytest.raises(ValueError, match="not a checkpoint of the IFM"):
         load_ifm(tmp_path / "foreign.pt")
 
     assert "ifm" in list_fusers()

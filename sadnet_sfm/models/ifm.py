@@ -17,13 +17,15 @@ Training (the paper's second stage): reconstruct single grey images,
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from sadnet_sfm.models.checkpoint import load_checkpoint, save_checkpoint
 
 __all__ = ["IFMConfig", "IFM", "ifm_loss", "ssim_torch", "load_ifm", "save_ifm"]
 
@@ -135,10 +137,7 @@ def ifm_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 def save_ifm(model: IFM, path: str | Path, meta: dict[str, Any] | None = None) -> None:
     """Write a checkpoint :func:`load_ifm` reads (state dict, config, ``meta``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": CHECKPOINT_FORMAT, "config": asdict(model.conf),
-                "state_dict": model.state_dict(), "meta": dict(meta or {})}, path)
+    save_checkpoint(model, model.conf, path, CHECKPOINT_FORMAT, meta)
 
 
 def load_ifm(path: str | Path) -> IFM:
@@ -148,21 +147,7 @@ def load_ifm(path: str | Path) -> IFM:
         FileNotFoundError: ``path`` does not exist.
         ValueError: the file is not such a checkpoint (the message names it).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"IFM weights {path} do not exist; train them with "
-                                "`python pipelines/train_ifm.py --out PATH` or pass another path")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unpickling error: say which file
-        raise ValueError(f"{path} is not a readable torch checkpoint ({exc})") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not an IFM checkpoint of pipelines/train_ifm.py "
-                         f"(format {CHECKPOINT_FORMAT!r}); an official SA-DNet checkpoint "
-                         "expects MatchFormer's backbone features and does not load here")
-    model = IFM(IFMConfig(**ckpt["config"]))
-    try:
-        model.load_state_dict(ckpt["state_dict"])
-    except RuntimeError as exc:
-        raise ValueError(f"{path}: weights do not fit IFM{ckpt['config']} ({exc})") from exc
-    return model.eval()
+    return load_checkpoint(path, CHECKPOINT_FORMAT, lambda c: IFM(IFMConfig(**c)), "IFM",
+                           "pipelines/train_ifm.py",
+                           "; an official SA-DNet checkpoint expects MatchFormer's backbone "
+                           "features and does not load here")

@@ -11,13 +11,15 @@ backend ``"learned_xmodal"`` (``sadnet_sfm/features/learned.py``); no weights sh
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from sadnet_sfm.models.checkpoint import load_checkpoint, save_checkpoint
 
 __all__ = ["XDescConfig", "XDesc", "info_nce", "load_xdesc", "save_xdesc"]
 
@@ -84,10 +86,8 @@ def info_nce(a: torch.Tensor, b: torch.Tensor, temperature: float = 0.07) -> tor
 
 
 def save_xdesc(model: XDesc, path: str | Path, meta: dict[str, Any] | None = None) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": CHECKPOINT_FORMAT, "config": asdict(model.conf),
-                "state_dict": model.state_dict(), "meta": dict(meta or {})}, path)
+    """Write a checkpoint :func:`load_xdesc` reads (state dict, config, ``meta``)."""
+    save_checkpoint(model, model.conf, path, CHECKPOINT_FORMAT, meta)
 
 
 def load_xdesc(path: str | Path) -> XDesc:
@@ -96,17 +96,5 @@ def load_xdesc(path: str | Path) -> XDesc:
     Raises:
         FileNotFoundError: ``path`` does not exist; ValueError: not such a checkpoint.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"descriptor weights {path} do not exist; train them with "
-                                "`python pipelines/train_xdesc.py --out PATH`")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unpickling error: say which file
-        raise ValueError(f"{path} is not a readable torch checkpoint ({exc})") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a descriptor checkpoint of pipelines/train_xdesc.py "
-                         f"(format {CHECKPOINT_FORMAT!r})")
-    model = XDesc(XDescConfig(**ckpt["config"]))
-    model.load_state_dict(ckpt["state_dict"])
-    return model.eval()
+    return load_checkpoint(path, CHECKPOINT_FORMAT, lambda c: XDesc(XDescConfig(**c)),
+                           "descriptor", "pipelines/train_xdesc.py")
