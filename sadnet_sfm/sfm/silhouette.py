@@ -1167,10 +1167,7 @@ def insert_poses(
     missing from ``rec`` are added from the database's ``cameras``, ``image_ids`` and
     ``keypoints`` (COLMAP coordinates). Triangulate afterwards
     (:func:`sadnet_sfm.sfm.mapping.retriangulate`)."""
-    new = pycolmap.Reconstruction(rec)
-    for im in rec.images.values():
-        if (im.name in poses or im.name in drop) and im.has_pose:
-            new.deregister_frame(im.frame_id)
+    new = _without(rec, set(poses) | set(drop))
     for name, (R, t) in poses.items():
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.asarray(R, dtype=np.float64)),
                                 np.asarray(t, dtype=np.float64))
@@ -1356,13 +1353,9 @@ def _recheck_support(
                 len(weak), ", ".join(weak),
                 ", ".join(f"{support[n][1]}/{support[n][0]}" for n in weak), len(back))
     write_two_view_geometries(st.database_path, back)
-    start = pycolmap.Reconstruction(rec)
-    for im in rec.images.values():
-        if im.name in weak and im.has_pose:
-            start.deregister_frame(im.frame_id)
     try:
         new = run_mapping_models(st.database_path, st.image_dir, st.output_dir, "incremental",
-                                 st.options, start)
+                                 st.options, _without(rec, weak))
     except RuntimeError as exc:
         logger.warning("support check: mapping failed (%s)", exc)
         new = []
@@ -1413,8 +1406,13 @@ def _start_model(
         drop and len(drop) > conf.warm_start_max_fraction * n_reg
     ):
         return None
-    start = pycolmap.Reconstruction(rec)
+    return _without(rec, drop)
+
+
+def _without(rec: pycolmap.Reconstruction, drop: Any) -> pycolmap.Reconstruction:
+    """A copy of ``rec`` with the registered images named in ``drop`` de-registered."""
+    new = pycolmap.Reconstruction(rec)
     for im in rec.images.values():
         if im.name in drop and im.has_pose:
-            start.deregister_frame(im.frame_id)
-    return start
+            new.deregister_frame(im.frame_id)
+    return new
