@@ -63,7 +63,11 @@ def _adjust(rec: pycolmap.Reconstruction, loss: str = "cauchy", scale: float = 1
 
 
 def robust_cost(rec: pycolmap.Reconstruction, loss: str, scale: float) -> float:
-    """sum over observations of Ceres' rho(squared error) for ``loss`` (scale a)."""
+    """sum over observations of Ceres' rho(squared error) for ``loss`` (scale a).
+
+    Projects every observation, points behind a camera included, as the BA's residual does
+    (``sadnet_sfm.sfm.mapping.reprojection_errors`` gives those inf: a re-triangulated
+    start from the reference has a few)."""
     total = 0.0
     for im in rec.images.values():
         if not im.has_pose:
