@@ -187,7 +187,8 @@ def _in_mask(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
                inv_gt: np.ndarray, vi_mask: np.ndarray, none_epe: float,
-               fine: FineConfig, dense: DenseConfig | None = None) -> dict:
+               fine: FineConfig, dense: DenseConfig | None = None,
+               min_inliers: int = RegisterConfig.min_inliers) -> dict:
     """Median EPE inside the visible sROI of transforms fitted on the RANSAC inliers of the
     matches (p0 in ir_warp, p1 in vi): TPS (reg by UBRE with the grid quantisation noise
     8 / sqrt(12) px), TPS (fixed reg 0.05, the former setting), least-squares
@@ -203,7 +204,7 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     dense = DenseConfig(stride=0) if dense is None else dense
     if dense.stride <= 0:  # not run for this method
         out["epe_tps_dense"] = out["epe_hom_dense"] = None
-    min_inliers = RegisterConfig().min_inliers  # what `register` accepts, else it fails
+    # min_inliers: what `register` accepts (else it fails); below it, scored unregistered
     if len(p0) < min_inliers:
         return out
     inl = ransac_inliers(p0, p1, model="homography", threshold=RANSAC_PX)
@@ -468,7 +469,8 @@ def eval_matching(
             secs = time.perf_counter() - t0
             ok = is_correct(p0, p1, pair.gt, CORRECT_PX) if len(p0) else np.zeros(0, bool)
             scores = _epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, fine_conf,
-                                dense_conf if meth.startswith("hdm") else DenseConfig(stride=0))
+                                dense_conf if meth.startswith("hdm") else DenseConfig(stride=0),
+                                reg_conf.min_inliers)
             rows[meth].append({"name": name, "matches": int(len(p0)), "correct": int(ok.sum()),
                                **scores, "seconds": secs})
         logger.info("eval-matching %s: %s", name, {m: (rows[m][-1]["matches"],
