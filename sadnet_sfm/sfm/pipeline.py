@@ -447,6 +447,8 @@ def reconstruct(
 
     extra: dict[str, Any] = {
         "matcher": conf.matcher,
+        "images_dir": str(images_dir.resolve()),  # read by `export` / `mesh` / `viz`
+        "masks_dir": str(masks_dir.resolve()) if masks_dir is not None else None,
         "verification": conf.verification,
         "num_pairs": len(pairs),
         "num_candidate_pairs": num_candidate_pairs,
