@@ -1,4 +1,5 @@
-"""Sim(3) alignment, pose / surface / object-fraction evaluation and the reference format."""
+"""Sim(3) and rotation-aware alignment, relative pose errors and AUC, pose / surface /
+object-fraction evaluation and the reference format."""
 
 from __future__ import annotations
 
@@ -19,11 +20,15 @@ from sadnet_sfm.io.reference import (
     save_reference,
 )
 from sadnet_sfm.sfm.evaluate import (
+    align_rotation_aware,
     align_sim3,
     evaluate_output,
     object_fraction,
+    pose_auc,
     pose_error,
     reconstruction_from_reference,
+    relative_pose_errors,
+    rotation_median,
     surface_error,
     umeyama_sim3,
 )
@@ -128,6 +133,159 @@ def test_pose_error_too_few_cameras() -> None:
         rec.deregister_frame(rec.find_image_with_name(name).frame_id)
     err = pose_error(rec, ref)
     assert err["num_compared"] == 2 and np.isnan(err["rotation_deg_median"])
+
+
+# ------------------------------------------------------- alignment-free and rotation-aware
+
+
+def perturbed_reference(ref: Reference, theta_deg: float, center_sigma: float, seed: int,
+                        wrong: tuple[str, ...] = ()) -> tuple[Reference, dict[str, np.ndarray]]:
+    """``ref`` with every camera turned by exactly ``theta_deg`` about a random axis (in the
+    camera frame) and its centre moved by N(0, (center_sigma x radius)^2) per axis; the
+    cameras in ``wrong`` turned 30-170 deg and moved half the radius. Returns the
+    perturbed reference and the per-camera rotations P (R_new = P R)."""
+    rng = np.random.default_rng(seed)
+    radius = ref.radius()
+    cams, turns = {}, {}
+    for name in ref.names:
+        cam = ref.cameras[name]
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = rng.uniform(30.0, 170.0) if name in wrong else theta_deg
+        P = Rotation.from_rotvec(np.radians(angle) * axis).as_matrix()
+        shift = center_sigma * radius * rng.normal(size=3)
+        if name in wrong:
+            shift = shift + 0.5 * radius * axis
+        R = P @ cam.R
+        cams[name] = CameraReference(R, -R @ (cam.center + shift), cam.K, cam.width,
+                                     cam.height)
+        turns[name] = P
+    return Reference(cams), turns
+
+
+def test_rotation_aware_figures_recover_the_per_camera_noise() -> None:
+    """0.3 deg per camera and centres noisy by 5 % of the radius (per axis): the centre-only
+    alignment is tilted by about 1 deg and adds it to every camera; the rotation-aware
+    alignment and the relative errors measure the cameras."""
+    ref = ring_reference(40)
+    noisy, turns = perturbed_reference(ref, 0.3, 0.05, seed=0)
+    err = pose_error(reconstruction_from_reference(noisy, sim=SIM), ref)
+    assert err["rotation_deg_median"] == pytest.approx(0.3, abs=0.03)
+    assert err["rotation_deg_max"] < 0.4
+    assert err["num_rotation_inliers"] == 40
+    assert err["rotation_deg_median_center_aligned"] > 0.9  # the old figure: 3x the noise
+    assert err["center_alignment_rotation_deg"] > 0.8
+    # relative rotation errors: the angle of (R_j R_i^T)^T (P_j R_j) (P_i R_i)^T, by scipy
+    names, cams = ref.names, ref.cameras
+    expected = [np.degrees(Rotation.from_matrix(
+        (cams[b].R @ cams[a].R.T).T @ turns[b] @ cams[b].R @ (turns[a] @ cams[a].R).T
+    ).magnitude()) for k, a in enumerate(names) for b in names[k + 1:]]
+    assert err["num_pairs"] == err["num_pairs_registered"] == len(expected) == 780
+    assert err["relative_rotation_deg_median"] == pytest.approx(np.median(expected), abs=1e-9)
+    assert err["relative_rotation_deg_median"] == pytest.approx(0.3 * np.sqrt(2), rel=0.1)
+    assert err["per_image"]["007.png"]["rotation_deg"] == pytest.approx(0.3, abs=0.06)
+    assert set(err["per_image"]["007.png"]) == {
+        "rotation_deg", "center_rel", "rotation_deg_center_aligned",
+        "center_rel_center_aligned", "relative_rotation_deg_median"}
+    # the centres: both alignments put them about as far off as the noise (8 % radius)
+    assert 0.05 < err["center_rel_median"] < 0.1
+    assert 0.05 < err["center_rel_median_center_aligned"] < 0.1
+
+
+def test_relative_errors_invariant_to_a_similarity_of_the_estimate() -> None:
+    ref = ring_reference(15)
+    noisy, _ = perturbed_reference(ref, 0.5, 0.03, seed=1)
+    other = (4.2, Rotation.from_euler("zyx", [-120.0, 15.0, 200.0], degrees=True).as_matrix(),
+             np.array([-30.0, 4.0, 12.0]))
+    errs = [pose_error(reconstruction_from_reference(noisy, sim=sim), ref)
+            for sim in (None, SIM, other)]
+    keys = ["relative_rotation_deg_median", "relative_translation_deg_median",
+            "pose_auc_1deg", "pose_auc_2deg", "pose_auc_5deg", "pose_auc_10deg",
+            "rotation_deg_median", "rotation_deg_max", "center_rel_median"]
+    for e in errs[1:]:
+        for k in keys:
+            assert e[k] == pytest.approx(errs[0][k], abs=1e-7), k
+    assert errs[0]["relative_translation_deg_median"] > 0.1  # not trivially zero
+    R_est = np.stack([noisy.cameras[n].R for n in ref.names])
+    c_est = noisy.centers()
+    R_ref = np.stack([ref.cameras[n].R for n in ref.names])
+    rot, trans = relative_pose_errors(R_est, c_est, R_ref, ref.centers())
+    s, Rs, ts = other
+    R2 = R_est @ Rs.T
+    rot2, trans2 = relative_pose_errors(R2, s * c_est @ Rs.T + ts, R_ref, ref.centers())
+    upper = np.triu(np.ones((15, 15), bool), 1)
+    np.testing.assert_allclose(rot2[upper], rot[upper], atol=1e-9)
+    np.testing.assert_allclose(trans2[upper], trans[upper], atol=1e-7)
+    assert np.isnan(rot[~upper]).all()
+
+
+def test_pose_auc_hand_computed() -> None:
+    # errors 1 and 3 deg: the curve (0, 0), (1, .5), (3, 1); area to 2 = .25 + .5
+    assert pose_auc(np.array([1.0, 3.0]), (2.0, 5.0)) == pytest.approx([0.375, 0.75])
+    # an infinite error (failed pair) counts in the total, never recalled
+    assert pose_auc(np.array([0.5, np.inf]), (1.0,)) == pytest.approx([0.375])
+    assert pose_auc(np.array([20.0, 30.0])) == [0.0] * 4
+    assert pose_auc(np.zeros(4)) == pytest.approx([1.0] * 4)
+    assert all(np.isnan(pose_auc(np.array([]))))
+    with pytest.raises(ValueError, match="NaN"):
+        pose_auc(np.array([1.0, np.nan]))
+
+
+def test_pose_auc_of_a_reconstruction_and_unregistered_pairs() -> None:
+    """Five exact cameras but 003 turned 3 deg in place: its 4 pairs err 3 deg (rotation;
+    the direction of t_ij turns with camera j), the other 6 pairs 0: AUC@2 = .6 x 2 / 2,
+    AUC@5 = (3 x .65 + 2 x 1) / 5, AUC@10 = (3 x .65 + 7) / 10."""
+    ref = ring_reference(5)
+    rec = reconstruction_from_reference(ref, sim=SIM)
+    img = rec.find_image_with_name("003.png")
+    pose = img.cam_from_world()
+    R = pose.rotation.matrix()
+    c = -R.T @ pose.translation
+    R_new = Rotation.from_rotvec(np.radians(3.0) * np.array([0.0, 0.6, 0.8])).as_matrix() @ R
+    rec.frames[img.frame_id].rig_from_world = pycolmap.Rigid3d(
+        pycolmap.Rotation3d(R_new), -R_new @ c)
+    err = pose_error(rec, ref)
+    assert err["pose_auc_1deg"] == pytest.approx(0.6)
+    assert err["pose_auc_2deg"] == pytest.approx(0.6)
+    assert err["pose_auc_5deg"] == pytest.approx(0.79)
+    assert err["pose_auc_10deg"] == pytest.approx(0.895)
+    assert err["relative_rotation_deg_median"] == pytest.approx(0.0, abs=1e-9)
+    assert err["rotation_deg_max"] == pytest.approx(3.0, abs=1e-9)
+    assert err["per_image"]["003.png"]["relative_rotation_deg_median"] == pytest.approx(3.0)
+    # one camera unregistered: 4 of its 10 pairs count as infinite errors
+    exact = reconstruction_from_reference(ref, sim=SIM)
+    exact.deregister_frame(exact.find_image_with_name("001.png").frame_id)
+    err = pose_error(exact, ref)
+    assert err["num_pairs"] == 10 and err["num_pairs_registered"] == 6
+    assert err["pose_auc_2deg"] == pytest.approx(0.6)
+    assert err["relative_rotation_deg_median"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_rotation_aware_alignment_robust_to_wrong_cameras() -> None:
+    ref = ring_reference(20)
+    wrong = ("003.png", "011.png", "016.png")
+    noisy, _ = perturbed_reference(ref, 0.3, 0.01, seed=2, wrong=wrong)
+    err = pose_error(reconstruction_from_reference(noisy, sim=SIM), ref)
+    assert err["num_rotation_inliers"] == 17 and err["num_alignment_inliers"] == 17
+    good = [v for k, v in err["per_image"].items() if k not in wrong]
+    assert max(v["rotation_deg"] for v in good) < 0.4
+    assert err["rotation_deg_median"] == pytest.approx(0.3, abs=0.05)
+    assert max(v["center_rel"] for v in good) < 0.05
+    assert err["center_rel_median"] < 0.03
+    assert min(err["per_image"][k]["rotation_deg"] for k in wrong) > 25.0
+    assert err["accurate_fraction"] == pytest.approx(17 / 20)
+    assert err["alignment_scale"] == pytest.approx(1 / SIM[0], rel=0.02)
+
+
+def test_rotation_median_and_alignment_reject_bad_input() -> None:
+    with pytest.raises(ValueError, match="N, 3, 3"):
+        rotation_median(np.zeros((0, 3, 3)))
+    R = np.stack([np.eye(3)] * 3)
+    with pytest.raises(ValueError, match="coincide"):
+        align_rotation_aware(R, np.zeros((3, 3)), R, np.eye(3), threshold=0.1)
+    R_med, inl = rotation_median(np.stack([np.eye(3)] * 4))
+    np.testing.assert_allclose(R_med, np.eye(3), atol=1e-12)
+    assert inl.all()
 
 
 def hand_built_reconstruction() -> pycolmap.Reconstruction:
