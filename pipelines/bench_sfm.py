@@ -35,6 +35,11 @@ def run_timed(cmd: list[str], log_path: Path) -> dict:
             "exit_code": os.waitstatus_to_exitcode(status)}
 
 
+def _fmt(value: float | None) -> str:
+    """A figure of report.json (None for NaN, or absent in an older report) for the table."""
+    return "–" if value is None else f"{value:.3f}"
+
+
 def machine() -> str:
     cpu = platform.processor() or platform.machine()
     return f"{cpu}, {os.cpu_count()} cores, {platform.system()}"
@@ -105,18 +110,22 @@ def main() -> None:
 
     print(f"\nMachine: {machine()}\n")
     print("| run | exit | wall (s) | peak RSS (MiB) | registered | points | object points | "
-          "rot. err. median / max (deg) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "rot. err. median / max (deg), rotation-aware | rel. rot. median (deg) | "
+          "AUC@2deg | rot. median (deg), centre-aligned |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, res in results.items():
         rep = res.get("report", {})
         pe = rep.get("pose_error", {})
         frac = rep.get("object_fraction")
         pts = rep.get("num_points3d")
         obj = int(round(frac * pts)) if frac is not None and pts is not None else None
-        rot = (f"{pe['rotation_deg_median']:.3f} / {pe['rotation_deg_max']:.3f}" if pe else "–")
+        rot = (f"{_fmt(pe.get('rotation_deg_median'))} / {_fmt(pe.get('rotation_deg_max'))}"
+               if pe else "–")
         print(f"| {name} | {res['exit_code']} | {res['wall_s']:.1f} | {res['peak_rss_mib']:.0f} | "
               f"{rep.get('num_registered', '–')}/{rep.get('num_images', '–')} | {pts} | {obj} | "
-              f"{rot} |")
+              f"{rot} | {_fmt(pe.get('relative_rotation_deg_median'))} | "
+              f"{_fmt(pe.get('pose_auc_2deg'))} | "
+              f"{_fmt(pe.get('rotation_deg_median_center_aligned'))} |")
     if "colmap_full" in results:
         ratio = results["ours"]["wall_s"] / results["colmap_full"]["wall_s"]
         mem = results["ours"]["peak_rss_mib"] / results["colmap_full"]["peak_rss_mib"]

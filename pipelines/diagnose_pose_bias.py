@@ -47,9 +47,9 @@ LOSSES = [("cauchy", 1.5), ("cauchy", 0.5), ("cauchy", 4.0), ("soft_l1", 1.5), (
 
 def _rot(rec: pycolmap.Reconstruction, ref) -> dict:
     e = pose_error(rec, ref)
-    return {"rotation_deg_median": round(e["rotation_deg_median"], 4),
-            "rotation_deg_max": round(e["rotation_deg_max"], 4),
-            "num_registered": rec.num_reg_images()}
+    keys = ("rotation_deg_median", "rotation_deg_max", "relative_rotation_deg_median",
+            "pose_auc_2deg", "rotation_deg_median_center_aligned")
+    return {**{k: round(e[k], 4) for k in keys}, "num_registered": rec.num_reg_images()}
 
 
 def _adjust(rec: pycolmap.Reconstruction, loss: str = "cauchy", scale: float = 1.5,
