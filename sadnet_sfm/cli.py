@@ -146,6 +146,24 @@ def _add_eval_matching(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true")
 
 
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="hand the object-only model to nerfstudio, instant-ngp, "
+                       "3DGS, OpenMVS or COLMAP (undistorted images + masks)")
+    p.add_argument("out", type=Path, help="a reconstruct output folder")
+    p.add_argument("--to", required=True, dest="target",
+                   choices=["nerfstudio", "instant-ngp", "3dgs", "openmvs", "colmap"])
+    p.add_argument("--dest", type=Path, default=None, help="default OUT/export/<target>")
+    p.add_argument("--downscale", default=None,
+                   help="nerfstudio image pyramid, comma separated (default 1,2,4,8)")
+    p.add_argument("--background", choices=["keep", "black", "white", "alpha"],
+                   default="keep", help="pixels outside the mask: kept, filled, or alpha")
+    p.add_argument("--images", type=Path, default=None,
+                   help="images folder (default: the one recorded in OUT/report.json)")
+    p.add_argument("--masks", type=Path, default=None,
+                   help="masks folder (default: the one recorded in OUT/report.json)")
+    p.add_argument("--overwrite", action="store_true", help="replace a previous export")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sadnet-sfm",
@@ -155,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (_add_reconstruct, _add_baseline, _add_evaluate, _add_demo, _add_register,
-                _add_eval_matching):
+                _add_eval_matching, _add_export):
         add(sub)
     return parser
 
@@ -279,6 +297,25 @@ def cmd_eval_matching(args: argparse.Namespace) -> int:
     return 0 if results else 1
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from .handoff.export import ExportConfig, export_model
+
+    if args.downscale is None:
+        factors = (1, 2, 4, 8) if args.target == "nerfstudio" else (1,)
+    else:
+        try:
+            factors = tuple(int(v) for v in args.downscale.split(",") if v.strip())
+        except ValueError:
+            raise ValueError(f"--downscale {args.downscale!r} must be comma-separated "
+                             "integers, e.g. 1,2,4,8") from None
+    conf = ExportConfig(args.target, downscale=factors, background=args.background)
+    res = export_model(args.out, conf, dest=args.dest, images_dir=args.images,
+                       masks_dir=args.masks, overwrite=args.overwrite)
+    print(json.dumps({"dest": str(res.dest), "num_images": res.num_images,
+                      "num_points": res.num_points, "commands": list(res.commands)}, indent=2))
+    return 0
+
+
 def _print_summary(report) -> None:
     d = report if isinstance(report, dict) else report.to_dict()
     keys = ("num_images", "num_registered", "num_points3d", "mean_reprojection_error_px",
@@ -294,6 +331,7 @@ COMMANDS = {
     "demo": cmd_demo,
     "register": cmd_register,
     "eval-matching": cmd_eval_matching,
+    "export": cmd_export,
 }
 
 

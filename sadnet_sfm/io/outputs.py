@@ -11,7 +11,7 @@ PRODUCTS = (
     "database.db", "database.db-shm", "database.db-wal", "sparse", "points.ply", "points.glb",
     "report.json", "config.json", "pairs.txt", "comparison.md", "scene", "object", "baseline",
     "baseline_masked", "warped_ir.png", "fused.png", "matches.png", "results.json", "results.md",
-    "pairs", "colmap_masks",
+    "pairs", "colmap_masks", "export", "viewer.html", "mesh.ply", "mesh.glb",
 )
 
 
