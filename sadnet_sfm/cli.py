@@ -46,6 +46,9 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pairs", choices=["auto", "exhaustive", "retrieval", "sequential"],
                    default=None, help="image pair selection (auto: exhaustive for small sets)")
     p.add_argument("--num-neighbors", type=int, default=None, help="pairs per image (retrieval)")
+    p.add_argument("--orientation", choices=["auto", "upright"], default=None,
+                   help="auto (default): bring rotated / rescaled views to a canonical in-plane "
+                   "rotation and scale before describing them; upright: skip that stage")
     p.add_argument("--screen", action=argparse.BooleanOptionalAction, default=None,
                    help="screen the pairs by a coarse HDM match on 1/4 of the grid points and "
                    "match in full only those with enough coarse inliers")
@@ -62,6 +65,7 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                    "yes, unless --camera-params gives them)")
     p.add_argument("--remove-outliers", action="store_true", help="statistical outlier removal "
                    "on the exported point cloud")
+    p.add_argument("--viz", action="store_true", help="write OUT/viewer.html at the end")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty OUT")
 
 
@@ -164,6 +168,18 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace a previous export")
 
 
+def _add_viz(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("viz", help="write OUT/viewer.html: points, cameras, images, masks, "
+                       "matches (one static page)")
+    p.add_argument("out", type=Path, help="a reconstruct output folder")
+    p.add_argument("--baseline", type=Path, default=None,
+                   help="a baseline output folder to compare with (e.g. OUT_DEMO/baseline)")
+    p.add_argument("--images", type=Path, default=None,
+                   help="images folder (default: the one recorded in OUT/report.json)")
+    p.add_argument("--masks", type=Path, default=None,
+                   help="masks folder (default: the one recorded in OUT/report.json)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sadnet-sfm",
@@ -173,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (_add_reconstruct, _add_baseline, _add_evaluate, _add_demo, _add_register,
-                _add_eval_matching, _add_export):
+                _add_eval_matching, _add_export, _add_viz):
         add(sub)
     return parser
 
@@ -204,6 +220,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     values = _options(args, {
         "matcher": "matcher", "mapper": "mapper", "max_image_size": "max_image_size",
         "descriptor": "descriptor", "pairs": "pairs", "num_neighbors": "num_neighbors",
+        "orientation": "orientation",
     })
     if args.camera is not None:
         values["shared_camera"] = {"auto": None, "single": True, "per-image": False}[args.camera]
@@ -221,6 +238,10 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     conf = reconstruct_config_from_dict(values)
     report = reconstruct(args.images, args.masks, args.out, conf, overwrite=args.overwrite)
     _print_summary(report)
+    if args.viz and report.num_registered > 0:
+        from .handoff.viewer import write_viewer
+
+        write_viewer(args.out)
     return 0 if report.num_registered > 0 else 1
 
 
@@ -316,6 +337,14 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_viz(args: argparse.Namespace) -> int:
+    from .handoff.viewer import write_viewer
+
+    print(write_viewer(args.out, baseline_dir=args.baseline, images_dir=args.images,
+                       masks_dir=args.masks))
+    return 0
+
+
 def _print_summary(report) -> None:
     d = report if isinstance(report, dict) else report.to_dict()
     keys = ("num_images", "num_registered", "num_points3d", "mean_reprojection_error_px",
@@ -332,6 +361,7 @@ COMMANDS = {
     "register": cmd_register,
     "eval-matching": cmd_eval_matching,
     "export": cmd_export,
+    "viz": cmd_viz,
 }
 
 
