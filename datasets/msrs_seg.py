@@ -1,0 +1,257 @@
+"""MSRS pairs with person / bicycle / car boxes for training SAM (layout of ``ir_vis/msrs_seg``).
+
+Layout under ``root``: ``ir/NAME.png`` (grey), ``vi/NAME.png`` (RGB), ``boxes_ir/NAME.txt``,
+``boxes_vi/NAME.txt`` (YOLO boxes annotated separately on each image; ``classes.txt``:
+0 person, 1 bicycle, 2 car). No per-pixel labels exist, so :func:`pseudo_label` derives
+them from the boxes: inside a box the hot region of the infrared image (Otsu threshold of
+the box, largest component, holes filled: ``sroi.sources.tighten_box(mode="hot")``) or the
+GrabCut region of the visible image (``mode="grabcut"``); outside every box, background.
+
+Split by name (:func:`split_names`): a name goes to validation when crc32(name) % 5 == 0
+(deterministic, ~20 %). Names that also occur in ``msrs_flow`` (the matching benchmark) are
+refused. Evaluation (:func:`box_scores`): connected components of a predicted mask against
+the human boxes, one-to-one at IoU >= 0.5.
+"""
+
+from __future__ import annotations
+
+import logging
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from sadnet_sfm.io.boxes import YoloBox, boxes_to_xyxy, read_yolo_boxes
+
+logger = logging.getLogger("sadnet_sfm")
+
+__all__ = ["CLASS_IDS", "SegImage", "list_names", "split_names", "load_images",
+           "pseudo_label", "component_boxes", "box_iou", "box_scores", "parse_classes"]
+
+CLASS_IDS = {"person": 0, "bicycle": 1, "car": 2}
+MODALITIES = ("ir", "vi")
+
+
+def parse_classes(text: str | Sequence[str] | None) -> tuple[str, ...]:
+    """``"person,car"`` or a sequence -> ``("person", "car")``; None -> ``("person",)``.
+
+    Raises:
+        ValueError: an unknown class name.
+    """
+    if text is None:
+        return ("person",)
+    names = [c.strip() for c in (text.split(",") if isinstance(text, str) else text)]
+    names = [c for c in names if c]
+    bad = [c for c in names if c not in CLASS_IDS]
+    if bad or not names:
+        raise ValueError(f"unknown classes {bad or text!r}; choose from {sorted(CLASS_IDS)}")
+    return tuple(dict.fromkeys(names))
+
+
+@dataclass
+class SegImage:
+    """One image of msrs_seg.
+
+    Attributes:
+        name: pair file name (``"00111D.png"``); modality: ``"ir"`` or ``"vi"``.
+        grey: uint8 (H, W) grey image (the network's input); rgb: uint8 (H, W, 3).
+        boxes: the image's own boxes (all classes).
+    """
+
+    name: str
+    modality: str
+    grey: np.ndarray
+    rgb: np.ndarray
+    boxes: list[YoloBox]
+
+
+def list_names(root: str | Path, flow_root: str | Path | None = None) -> list[str]:
+    """Sorted pair names of ``root`` (files of ``root/ir`` with a ``vi`` partner).
+
+    Raises:
+        FileNotFoundError: ``root/ir`` missing; ValueError: a name also in ``flow_root/vi``
+        (default: ``root/../msrs_flow``), the matching benchmark, which must stay unseen.
+    """
+    root = Path(root)
+    ir = root / "ir"
+    if not ir.is_dir():
+        raise FileNotFoundError(f"{ir} does not exist; is {root} laid out like "
+                                "ir_vis/msrs_seg (ir/, vi/, boxes_ir/, boxes_vi/)?")
+    names = sorted(p.name for p in ir.iterdir()
+                   if p.suffix.lower() == ".png" and (root / "vi" / p.name).is_file())
+    flow_vi = Path(flow_root) / "vi" if flow_root is not None else root.parent / "msrs_flow" / "vi"
+    if flow_vi.is_dir():
+        clash = sorted(set(names) & {p.name for p in flow_vi.iterdir()})
+        if clash:
+            raise ValueError(f"{len(clash)} names of {root} are also in {flow_vi.parent} "
+                             f"(the matching benchmark, never trained on): {clash[:5]}")
+    return names
+
+
+def split_names(names: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(train, validation): validation when crc32(name) % 5 == 0."""
+    val = [n for n in names if zlib.crc32(n.encode()) % 5 == 0]
+    train = [n for n in names if zlib.crc32(n.encode()) % 5 != 0]
+    return train, val
+
+
+def load_images(root: str | Path, names: Sequence[str],
+                modalities: Sequence[str] = MODALITIES) -> list[SegImage]:
+    """The images of ``names`` (infrared and / or visible), with their own boxes."""
+    root = Path(root)
+    out = []
+    for name in names:
+        stem = Path(name).stem
+        for mod in modalities:
+            if mod not in MODALITIES:
+                raise ValueError(f"modality must be one of {MODALITIES}, got {mod!r}")
+            path = root / mod / name
+            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise ValueError(f"cannot read image {path}")
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+            bpath = root / f"boxes_{mod}" / f"{stem}.txt"
+            boxes = read_yolo_boxes(bpath) if bpath.is_file() else []
+            out.append(SegImage(name, mod, grey, rgb, boxes))
+    return out
+
+
+def pseudo_label(img: SegImage, classes: Sequence[str]) -> np.ndarray:
+    """bool (K, H, W) labels, one per class of ``classes``, from the image's boxes (module
+    docstring: hot region in infrared, GrabCut in visible, background outside boxes)."""
+    from sadnet_sfm.sroi.sources import tighten_box
+
+    h, w = img.grey.shape
+    out = np.zeros((len(classes), h, w), dtype=bool)
+    mode = "hot" if img.modality == "ir" else "grabcut"
+    source = img.grey if mode == "hot" else img.rgb
+    for k, cls in enumerate(classes):
+        boxes = [b for b in img.boxes if b.cls == CLASS_IDS[cls]]
+        for box in boxes_to_xyxy(boxes, (h, w)):
+            out[k] |= tighten_box(source, box, mode)
+    return out
+
+
+def component_boxes(mask: np.ndarray, min_area: int = 20) -> np.ndarray:
+    """Bounding boxes (x0, y0, x1, y1) pixel corners, float (K, 4), of the 8-connected
+    components of bool (H, W) ``mask`` with at least ``min_area`` pixels."""
+    labels, n = ndimage.label(mask, structure=np.ones((3, 3), bool))
+    boxes = []
+    for k, sl in enumerate(ndimage.find_objects(labels), start=1):
+        if sl is None or (labels[sl] == k).sum() < min_area:
+            continue
+        ys, xs = sl
+        boxes.append((xs.start - 0.5, ys.start - 0.5, xs.stop - 0.5, ys.stop - 0.5))
+    return np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU matrix (len(a), len(b)) of (K, 4) corner boxes."""
+    a = np.asarray(a, np.float64).reshape(-1, 4)
+    b = np.asarray(b, np.float64).reshape(-1, 4)
+    x0 = np.maximum(a[:, None, 0], b[None, :, 0])
+    y0 = np.maximum(a[:, None, 1], b[None, :, 1])
+    x1 = np.minimum(a[:, None, 2], b[None, :, 2])
+    y1 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
+    area = lambda r: (r[:, 2] - r[:, 0]) * (r[:, 3] - r[:, 1])  # noqa: E731
+    union = area(a)[:, None] + area(b)[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def box_scores(pred: np.ndarray, gt_boxes: np.ndarray, iou: float = 0.5,
+               min_area: int = 20) -> tuple[int, int, int]:
+    """(matched, number of human boxes, number of predicted components): components of bool
+    (H, W) ``pred`` matched one-to-one (greedy by IoU) to ``gt_boxes`` (K, 4) at >= ``iou``.
+    Recall = matched / boxes, precision = matched / components."""
+    comps = component_boxes(pred, min_area)
+    gt = np.asarray(gt_boxes, np.float64).reshape(-1, 4)
+    if len(comps) == 0 or len(gt) == 0:
+        return 0, len(gt), len(comps)
+    m = box_iou(comps, gt)
+    matched = 0
+    while True:
+        i, j = np.unravel_index(np.argmax(m), m.shape)
+        if m[i, j] < iou:
+            break
+        matched += 1
+        m[i, :] = -1.0
+        m[:, j] = -1.0
+    return matched, len(gt), len(comps)
+
+
+def cached_labels(root: str | Path, images: Sequence[SegImage], classes: Sequence[str],
+                  cache: str | Path | None) -> list[np.ndarray]:
+    """:func:`pseudo_label` of every image, read from / written to the ``.npz`` ``cache``
+    (keyed by data folder, classes and image names; GrabCut takes ~1 s per visible image)."""
+    key = f"{Path(root).resolve()}|{','.join(classes)}"
+    ids = [f"{im.modality}/{im.name}" for im in images]
+    store: dict[str, np.ndarray] = {}
+    if cache is not None and Path(cache).is_file():
+        with np.load(cache, allow_pickle=False) as z:
+            if str(z["key"]) == key:
+                store = {k: z[k] for k in z.files if k != "key"}
+    shape = {}
+    todo = [i for i, k in enumerate(ids) if k not in store]
+    if todo:
+        from tqdm import tqdm
+
+        for i in tqdm(todo, desc="pseudo-labels", unit="image"):
+            lab = pseudo_label(images[i], classes)
+            store[ids[i]] = np.packbits(lab.ravel())
+            shape[ids[i]] = lab.shape
+        if cache is not None:
+            Path(cache).parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(cache, key=np.asarray(key), **store)
+    out = []
+    for im, k in zip(images, ids, strict=True):
+        s = shape.get(k, (len(classes), *im.grey.shape))
+        out.append(np.unpackbits(store[k], count=int(np.prod(s))).reshape(s).astype(bool))
+    return out
+
+
+def evaluate_split(weights: str | Path, root: str | Path, names: Sequence[str] | None = None,
+                   device: str = "cpu", threshold: float = 0.5,
+                   cache: str | Path | None = None) -> dict:
+    """SAM ``weights`` on the validation split (default) of ``root``, per modality: person
+    box recall / precision (:func:`box_scores`, IoU >= 0.5) and pooled IoU of every class
+    map against the box-derived labels."""
+    from sadnet_sfm.models.sam import load_sam
+    from sadnet_sfm.segment.learned import sam_probabilities
+
+    model = load_sam(weights).to(device)
+    classes = model.conf.classes
+    if names is None:
+        names = split_names(list_names(root))[1]
+    images = load_images(root, names)
+    labels = cached_labels(root, images, classes, cache)
+    res: dict = {"weights": str(weights), "classes": list(classes), "num_pairs": len(names),
+                 "attention": model.conf.attention, "per_image": {}}
+    for mod in MODALITIES:
+        tp = nb = nc = 0
+        inter = np.zeros(len(classes))
+        union = np.zeros(len(classes))
+        for im, lab in zip(images, labels, strict=True):
+            if im.modality != mod:
+                continue
+            pred = sam_probabilities(model, im.grey if model.conf.in_channels == 1 else im.rgb,
+                                     device) > threshold
+            inter += (pred & lab).sum(axis=(1, 2))
+            union += (pred | lab).sum(axis=(1, 2))
+            if "person" in classes:
+                gt = boxes_to_xyxy([b for b in im.boxes if b.cls == CLASS_IDS["person"]],
+                                   im.grey.shape)
+                m, b, c = box_scores(pred[classes.index("person")], gt)
+                tp, nb, nc = tp + m, nb + b, nc + c
+                res["per_image"][f"{mod}/{im.name}"] = [m, b, c]
+        res[mod] = {"person_box_recall": tp / nb if nb else None,
+                    "person_box_precision": tp / nc if nc else None,
+                    "person_boxes": nb, "components": nc,
+                    "iou_vs_labels": {c: float(inter[k] / union[k]) if union[k] else None
+                                      for k, c in enumerate(classes)}}
+    return res

@@ -1,0 +1,169 @@
+"""Benchmarks of the SAM network (``sadnet_sfm.models.sam``), written as JSON + markdown.
+
+    # on-demand selection from 2 example masks (lego composited on grey 128; fox)
+    python pipelines/bench_sam.py examples --out outputs/sam_examples
+    # infrared/visible SAM on the msrs_seg validation split (box recall / precision, IoU)
+    python pipelines/bench_sam.py validate --weights W.pt [W2.pt ...] --out outputs/sam_val
+    # msrs_flow: eval-matching with SAM sROIs vs box sROIs, and Table I (decay, omega)
+    python pipelines/bench_sam.py matching --weights W.pt --out outputs/sam_matching [--table1]
+
+The example views are fixed: the sorted names' first and middle one; IoU is measured on
+every other view. Never trains on msrs_flow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import cv2  # noqa: E402
+
+SHARED = REPO.parent / "shared" / "data"
+LEGO_BACKGROUND = 128
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def load_multiview(name: str, root: Path = SHARED / "multiview"
+                   ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(images RGB uint8, exact / reference masks bool) of lego (alpha composited on grey
+    128, the alpha never in the image otherwise) or fox."""
+    images, masks = {}, {}
+    if name == "lego":
+        for p in sorted((root / "lego" / "train").glob("r_*.png")):
+            rgba = cv2.cvtColor(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGRA2RGBA)
+            a = rgba[..., 3:].astype(np.float32) / 255.0
+            rgb = rgba[..., :3].astype(np.float32) * a + LEGO_BACKGROUND * (1 - a)
+            images[p.name] = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+            masks[p.name] = rgba[..., 3] > 127
+    elif name == "fox":
+        for p in sorted((root / "fox" / "images").glob("*.jpg")):
+            images[p.name] = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+            m = cv2.imread(str(root / "fox" / "masks" / f"{p.name}.png"), cv2.IMREAD_GRAYSCALE)
+            masks[p.name] = m > 127
+    else:
+        raise ValueError(f"unknown set {name!r}")
+    if not images:
+        raise FileNotFoundError(f"no images of {name} under {root}")
+    return images, masks
+
+
+def bench_examples(out: Path, sets: list[str], steps: int | None, seed: int) -> dict:
+    from sadnet_sfm.segment.learned import ExamplesConfig, segment_from_examples
+
+    results = {}
+    for name in sets:
+        images, masks = load_multiview(name)
+        names = sorted(images)
+        ex = [names[0], names[len(names) // 2]]
+        conf = ExamplesConfig() if steps is None else ExamplesConfig(steps=steps)
+        t0 = time.perf_counter()
+        pred = segment_from_examples(images, {n: masks[n] for n in ex}, seed=seed, conf=conf)
+        secs = time.perf_counter() - t0
+        ious = {n: iou(pred[n], masks[n]) for n in names if n not in ex}
+        v = np.array(list(ious.values()))
+        results[name] = {"examples": ex, "median_iou": float(np.median(v)),
+                         "min_iou": float(v.min()), "views_below_0.9": int((v < 0.9).sum()),
+                         "views_below_0.8": int((v < 0.8).sum()), "num_views": len(v),
+                         "seconds": secs, "per_view": ious, "config": conf.__dict__}
+        print(f"{name}: median IoU {np.median(v):.3f}, min {v.min():.3f}, "
+              f"< 0.9: {(v < 0.9).sum()}/{len(v)} ({secs:.0f} s)", flush=True)
+        sheet = []
+        for n in names[:: max(1, len(names) // 12)][:12]:
+            img = cv2.resize(images[n], (256, round(256 * images[n].shape[0] / images[n].shape[1])))
+            m = cv2.resize(pred[n].astype(np.uint8), (img.shape[1], img.shape[0])) > 0
+            over = img.copy()
+            over[m] = (0.5 * over[m] + [0, 127, 0]).astype(np.uint8)
+            sheet.append(over)
+        h = max(s.shape[0] for s in sheet)
+        sheet = [np.pad(s, ((0, h - s.shape[0]), (0, 0), (0, 0))) for s in sheet]
+        rows = [np.hstack(sheet[i:i + 6]) for i in range(0, len(sheet), 6)]
+        rows = [np.pad(r, ((0, 0), (0, rows[0].shape[1] - r.shape[1]), (0, 0))) for r in rows]
+        cv2.imwrite(str(out / f"examples_{name}.jpg"), cv2.cvtColor(np.vstack(rows),
+                                                                     cv2.COLOR_RGB2BGR))
+    return results
+
+
+def bench_validate(out: Path, weights: list[Path], data: Path, device: str) -> dict:
+    from datasets.msrs_seg import evaluate_split
+
+    results = {}
+    for w in weights:
+        results[str(w)] = evaluate_split(w, data, device=device)
+        print(w, json.dumps({k: v for k, v in results[str(w)].items() if k != "per_image"}),
+              flush=True)
+    return results
+
+
+def bench_matching(out: Path, weights: Path, data: Path, table1: bool, grow: list[int],
+                   device: str) -> dict:
+    from sadnet_sfm.registration.eval_matching import eval_matching
+
+    res = {}
+    kw = {"methods": ("hdm",), "overwrite": True}
+    r = eval_matching(data, out / "boxes", roi="boxes", **kw)
+    res["boxes"] = r["methods"]["hdm"] | {"grid": r["grid_points_per_pair"]}
+    for g in grow:
+        r = eval_matching(data, out / f"sam_grow{g}", roi="sam", sam_weights=weights,
+                          sam_options={"grow_px": g, "device": device}, **kw)
+        res[f"sam_grow{g}"] = r["methods"]["hdm"] | {"grid": r["grid_points_per_pair"]}
+    if table1:
+        g = grow[0]
+        rows = {"no decay": {"use_decay": False}}
+        rows |= {f"omega={o:.1f}": {"omega": o} for o in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)}
+        res["table1"] = {}
+        for label, opts in rows.items():
+            r = eval_matching(data, out / f"t1_{label.replace(' ', '_')}", roi="sam",
+                              sam_weights=weights, sam_options={"grow_px": g, "device": device},
+                              stage1_options=opts, **kw)
+            res["table1"][label] = r["methods"]["hdm"]
+            m = r["methods"]["hdm"]
+            print(f"{label}: {m['mean_matches']:.1f} / {m['mean_correct']:.1f} / "
+                  f"{m['accuracy']:.3f}", flush=True)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("what", choices=["examples", "validate", "matching"])
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--weights", type=Path, nargs="*", default=[])
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--sets", default="lego,fox")
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--table1", action="store_true")
+    ap.add_argument("--grow", default="8,0", help="sam sROI growth (px) to compare")
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.what == "examples":
+        res = bench_examples(args.out, args.sets.split(","), args.steps, args.seed)
+    elif args.what == "validate":
+        if not args.weights:
+            sys.exit("error: validate needs --weights W.pt [...]")
+        res = bench_validate(args.out, args.weights,
+                             args.data or SHARED / "ir_vis" / "msrs_seg", args.device)
+    else:
+        if len(args.weights) != 1:
+            sys.exit("error: matching needs exactly one --weights W.pt")
+        res = bench_matching(args.out, args.weights[0],
+                             args.data or SHARED / "ir_vis" / "msrs_flow", args.table1,
+                             [int(g) for g in args.grow.split(",")], args.device)
+    (args.out / f"{args.what}.json").write_text(json.dumps(res, indent=2, default=float))
+    print(f"wrote {args.out / (args.what + '.json')}")
+
+
+if __name__ == "__main__":
+    main()

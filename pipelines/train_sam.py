@@ -1,0 +1,181 @@
+"""Train the infrared/visible SAM network (``sadnet_sfm.models.sam``) on msrs_seg.
+
+Pseudo-labels from the human boxes (``datasets/msrs_seg.py``: hot region inside each box in
+infrared, GrabCut inside each box in visible, background elsewhere; cached next to the
+output), one grey input channel, both modalities, the train half of the name split
+(validation: ``python pipelines/bench_sam.py validate --weights W``). Random crops at the
+native resolution (70 % centred on a labelled pixel) with scale 0.8-1.25, horizontal flips
+and gamma 0.7-1.4; targets are the labels averaged over each 8 x 8 cell; weighted BCE
+(w = 0.7), Adam (lr 1e-3, as in the paper) with cosine decay. Checkpoints every
+``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` continues from it), the loss
+every ``--log-every`` steps to ``OUT.log.jsonl``.
+
+    python pipelines/train_sam.py --data ../shared/data/ir_vis/msrs_seg --out W.pt \
+        [--classes person,car] [--attention both|lws|aesp]
+    sadnet-sfm register IR VIS --out OUT --roi sam --sam-weights W.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import cv2  # noqa: E402
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from datasets.msrs_seg import (  # noqa: E402
+    cached_labels,
+    list_names,
+    load_images,
+    parse_classes,
+    split_names,
+)
+from sadnet_sfm.models.sam import SAM, SamConfig, save_sam, weighted_bce  # noqa: E402
+
+
+def sample(grey: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
+           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One augmented crop: float32 (1, h, w) image, float32 (K, h / 8, w / 8) cell targets."""
+    s = rng.uniform(0.8, 1.25)
+    h0, w0 = grey.shape
+    hs, ws = max(crop[0], round(h0 * s)), max(crop[1], round(w0 * s))
+    img = cv2.resize(grey, (ws, hs), interpolation=cv2.INTER_LINEAR)
+    lab_s = np.stack([cv2.resize(c.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
+                      for c in lab])
+    ch, cw = crop
+    pos = np.argwhere(lab_s.max(axis=0) > 0.5)
+    if len(pos) and rng.random() < 0.7:
+        cy, cx = pos[rng.integers(len(pos))] + rng.integers(-cw // 3, cw // 3 + 1, 2)
+        y0 = int(np.clip(cy - ch // 2, 0, hs - ch))
+        x0 = int(np.clip(cx - cw // 2, 0, ws - cw))
+    else:
+        y0, x0 = int(rng.integers(0, hs - ch + 1)), int(rng.integers(0, ws - cw + 1))
+    img = img[y0:y0 + ch, x0:x0 + cw].astype(np.float32) / 255.0
+    lab_s = lab_s[:, y0:y0 + ch, x0:x0 + cw]
+    if rng.random() < 0.5:
+        img, lab_s = img[:, ::-1], lab_s[:, :, ::-1]
+    img = np.clip(img, 0, 1) ** rng.uniform(0.7, 1.4)
+    cells = lab_s.reshape(lab_s.shape[0], ch // 8, 8, cw // 8, 8).mean(axis=(2, 4))
+    return np.ascontiguousarray(img[None]), np.ascontiguousarray(cells)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="msrs_seg-like folder")
+    ap.add_argument("--out", type=Path, required=True, help="weights file to write")
+    ap.add_argument("--classes", default="person", help="comma separated: person,bicycle,car")
+    ap.add_argument("--attention", choices=["both", "lws", "aesp"], default="both")
+    ap.add_argument("--width", type=int, default=SamConfig.width, help="backbone width")
+    ap.add_argument("--dim", type=int, default=SamConfig.dim, help="attention width d")
+    ap.add_argument("--steps", type=int, default=1200)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--crop", default="240,320", help="crop height,width (multiples of 8)")
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--w", type=float, default=0.7, help="positive weight of the BCE")
+    ap.add_argument("--modalities", default="ir,vi")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--checkpoint-every", type=int, default=200)
+    ap.add_argument("--log-every", type=int, default=20)
+    ap.add_argument("--device", default=None, help="default: cuda when present, else cpu")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ap.add_argument("--label-cache", type=Path, default=None,
+                    help="pseudo-label cache (.npz; default OUT.labels.npz)")
+    ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
+    ap.add_argument("--overwrite", action="store_true")
+    args = ap.parse_args()
+    try:
+        classes = parse_classes(args.classes)
+        crop = tuple(int(v) for v in args.crop.split(","))
+        if len(crop) != 2 or any(c % 8 or c < 64 for c in crop):
+            raise ValueError(f"--crop {args.crop!r} must be two multiples of 8, >= 64")
+        conf = SamConfig(in_channels=1, width=args.width, dim=args.dim,
+                         attention=args.attention, classes=classes)
+        names = list_names(args.data)
+    except (ValueError, FileNotFoundError) as exc:
+        sys.exit(f"error: {exc}")
+    ckpt_path = args.out.with_name(args.out.name + ".ckpt")
+    log_path = args.out.with_name(args.out.name + ".log.jsonl")
+    if args.out.exists() and not (args.overwrite or args.resume):
+        sys.exit(f"error: {args.out} exists; pass --overwrite to replace it")
+    if args.resume and not ckpt_path.is_file():
+        sys.exit(f"error: --resume needs {ckpt_path} (written every --checkpoint-every steps)")
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    train_names, val_names = split_names(names)
+    images = load_images(args.data, train_names, args.modalities.split(","))
+    labels = cached_labels(args.data, images, classes, args.label_cache
+                           or args.out.with_name(args.out.name + ".labels.npz"))
+    print(f"{len(train_names)} train pairs ({len(images)} images), {len(val_names)} validation "
+          f"pairs; classes {classes}; device {device}", flush=True)
+    model = SAM(conf).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=args.steps)
+    start = 0
+    if args.resume:
+        state = torch.load(ckpt_path, map_location=device, weights_only=True)
+        if state.get("config") != conf.__dict__ | {"classes": classes}:
+            sys.exit(f"error: {ckpt_path} was written with another configuration "
+                     f"({state.get('config')}); drop --resume or match its options")
+        if state.get("steps") != args.steps:
+            sys.exit(f"error: {ckpt_path} is a run of --steps {state.get('steps')}, not "
+                     f"{args.steps}; resume with the same --steps")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        sched.load_state_dict(state["sched"])
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        start = state["step"]
+        print(f"resumed from {ckpt_path} at step {start}", flush=True)
+    elif log_path.exists():
+        log_path.unlink()
+    model.train()
+    recent: list[float] = []
+    t0 = time.perf_counter()
+    bar = tqdm(range(start + 1, args.steps + 1), initial=start, total=args.steps, unit="step")
+    for step in bar:
+        xs, ys = zip(*(sample(images[i].grey, labels[i], crop, rng)
+                       for i in rng.integers(len(images), size=args.batch)), strict=True)
+        x = torch.from_numpy(np.stack(xs)).to(device)
+        y = torch.from_numpy(np.stack(ys)).to(device)
+        loss = weighted_bce(model(x), y, args.w)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        recent.append(float(loss.detach()))
+        if step % args.log_every == 0 or step == args.steps:
+            mean = sum(recent) / len(recent)
+            bar.set_postfix(loss=f"{mean:.4f}")
+            with log_path.open("a") as f:
+                f.write(json.dumps({"step": step, "loss": mean, "lr": sched.get_last_lr()[0],
+                                    "seconds": time.perf_counter() - t0}) + "\n")
+            recent = []
+        if step % args.checkpoint_every == 0 or step == args.steps:
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
+                        "sched": sched.state_dict(), "rng": rng.bit_generator.state,
+                        "torch_rng": torch.get_rng_state(), "step": step, "steps": args.steps,
+                        "config": conf.__dict__ | {"classes": classes}}, ckpt_path)
+    bar.close()
+    model.eval()
+    meta = {"data": str(args.data), "steps": args.steps, "batch": args.batch, "crop": crop,
+            "lr": args.lr, "w": args.w, "seed": args.seed, "modalities": args.modalities,
+            "train_pairs": len(train_names), "validation_pairs": len(val_names),
+            "seconds": time.perf_counter() - t0, "device": device}
+    save_sam(model.cpu(), args.out, meta)
+    print(f"wrote {args.out}: {json.dumps(meta)}")
+
+
+if __name__ == "__main__":
+    main()

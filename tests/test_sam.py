@@ -1,0 +1,254 @@
+"""SAM (paper Sec. III-A): its pieces against their equations, a tiny training run, the
+checkpoint errors, on-demand selection from examples, and the msrs_seg helpers."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from sadnet_sfm.models.sam import (
+    DECISION_THRESHOLD,
+    SAM,
+    AttentionStripPool,
+    SamConfig,
+    load_sam,
+    save_sam,
+    strip_means,
+    weighted_bce,
+    window_attention,
+)
+
+
+def _naive_window_attention(q, k, v, window):
+    """Eq. 3 window by window with explicit loops, only the real (unpadded) tokens."""
+    b, d, h, w = q.shape
+    out = torch.zeros_like(q)
+    for bi in range(b):
+        for y0 in range(0, h, window):
+            for x0 in range(0, w, window):
+                ys, xs = slice(y0, min(y0 + window, h)), slice(x0, min(x0 + window, w))
+                qq = q[bi, :, ys, xs].reshape(d, -1).T
+                kk = k[bi, :, ys, xs].reshape(d, -1).T
+                vv = v[bi, :, ys, xs].reshape(d, -1).T
+                a = torch.softmax(qq @ kk.T / math.sqrt(d), dim=-1) @ vv
+                out[bi, :, ys, xs] = a.T.reshape(d, ys.stop - ys.start, xs.stop - xs.start)
+    return out
+
+
+@pytest.mark.parametrize("h,w", [(16, 24), (13, 19)])
+def test_window_attention_matches_a_naive_loop(h, w):
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 6, h, w, generator=g) for _ in range(3))
+    fast = window_attention(q, k, v, window=8)
+    assert fast.shape == (2, 6, h, w)
+    torch.testing.assert_close(fast, _naive_window_attention(q, k, v, 8), atol=1e-5, rtol=1e-5)
+    # attention never crosses a window: changing one window leaves the others unchanged
+    k2 = k.clone()
+    k2[:, :, :8, :8] += 5.0
+    other = window_attention(q, k2, v, window=8)
+    torch.testing.assert_close(other[:, :, 8:, :], fast[:, :, 8:, :])
+    assert not torch.allclose(other[:, :, :8, :8], fast[:, :, :8, :8])
+
+
+def test_strip_means_are_row_and_column_means():
+    x = torch.randn(2, 3, 5, 7)
+    y_h, y_w = strip_means(x)
+    assert y_h.shape == (2, 3, 5) and y_w.shape == (2, 3, 7)
+    for i in range(5):  # eq. 4: y^h_i = 1/W sum_j x_ij
+        torch.testing.assert_close(y_h[:, :, i], sum(x[:, :, i, j] for j in range(7)) / 7)
+    for j in range(7):  # eq. 5: y^w_j = 1/H sum_i x_ij
+        torch.testing.assert_close(y_w[:, :, j], sum(x[:, :, i, j] for i in range(5)) / 5)
+
+
+def test_aesp_sums_the_broadcast_strips():
+    """With the attention and MLP outputs zeroed the blocks are identities, so AESP returns
+    eq. 6 of the plain strip means: y_ij = y^h_i + y^w_j."""
+    aesp = AttentionStripPool(4, 2)
+    for blk in (aesp.row_block, aesp.col_block):
+        for lin in (blk.proj, blk.mlp[2]):
+            torch.nn.init.zeros_(lin.weight)
+            torch.nn.init.zeros_(lin.bias)
+    x = torch.randn(1, 4, 6, 9)
+    out = aesp(x)
+    y_h, y_w = x.mean(dim=3), x.mean(dim=2)
+    for i in range(6):
+        for j in range(9):
+            torch.testing.assert_close(out[0, :, i, j], y_h[0, :, i] + y_w[0, :, j])
+    # with attention, every row's strip feature depends on every other row (global context)
+    aesp2 = AttentionStripPool(4, 2)
+    x2 = x.clone()
+    x2[:, :, 0, :] += 3.0
+    diff = (aesp2(x2) - aesp2(x))[0].abs().sum(dim=(0, 2))
+    assert (diff[1:] > 1e-4).all()
+
+
+def test_weighted_bce_by_hand():
+    logits = torch.tensor([[[[2.0, -1.0], [0.5, -3.0]]]])
+    y = torch.tensor([[[[1.0, 0.0], [0.0, 1.0]]]])
+    r = 1 / (1 + np.exp(-logits.numpy().ravel()))
+    yy = y.numpy().ravel()
+    hand = -np.mean(0.7 * yy * np.log(r) + 0.3 * (1 - yy) * np.log(1 - r))
+    assert float(weighted_bce(logits, y, 0.7)) == pytest.approx(hand, rel=1e-6)
+    with pytest.raises(ValueError, match="differ"):
+        weighted_bce(logits, y[..., :1], 0.7)
+
+
+@pytest.mark.parametrize("attention", ["both", "lws", "aesp"])
+def test_sam_shapes_and_checks(attention):
+    model = SAM(SamConfig(attention=attention, classes=("person", "car"))).eval()
+    with torch.no_grad():
+        out = model(torch.rand(2, 1, 100, 132))
+        prob = model.probabilities(torch.rand(1, 1, 100, 132))
+    assert out.shape == (2, 2, 13, 17)
+    assert prob.shape == (1, 2, 100, 132) and 0 <= prob.min() and prob.max() <= 1
+    assert (model.lws is None) == (attention == "aesp")
+    assert (model.aesp is None) == (attention == "lws")
+    with pytest.raises(ValueError, match="expects"):
+        model(torch.rand(1, 3, 64, 64))
+    with pytest.raises(ValueError, match="attention"):
+        SamConfig(attention="swin")
+
+
+def _blob_set(n, size, rng):
+    """Bright or textured ellipses on a noisy background: images (n, 1, H, W), masks."""
+    ys, xs = np.mgrid[0:size, 0:size]
+    imgs, masks = [], []
+    for _ in range(n):
+        img = rng.normal(0.35, 0.08, (size, size))
+        m = np.zeros((size, size), bool)
+        for _ in range(rng.integers(1, 3)):
+            cy, cx = rng.uniform(24, size - 24, 2)
+            ry, rx = rng.uniform(12, 22, 2)
+            e = ((ys - cy) / ry) ** 2 + ((xs - cx) / rx) ** 2 < 1
+            m |= e
+        img[m] += 0.35
+        imgs.append(np.clip(img, 0, 1))
+        masks.append(m)
+    return (torch.from_numpy(np.stack(imgs)[:, None].astype(np.float32)),
+            torch.from_numpy(np.stack(masks)[:, None].astype(np.float32)))
+
+
+def test_tiny_sam_learns_blobs():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    x, y = _blob_set(48, 96, rng)
+    xv, yv = _blob_set(12, 96, rng)
+    model = SAM(SamConfig(width=8, dim=16, heads=2, lws_blocks=1))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    target = F.avg_pool2d(y, 8)
+    for step in range(120):
+        idx = torch.from_numpy(rng.integers(0, len(x), 8))
+        loss = weighted_bce(model(x[idx]), target[idx], 0.7)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        pred = model.probabilities(xv) > DECISION_THRESHOLD
+    inter = (pred & (yv > 0.5)).sum().item()
+    union = (pred | (yv > 0.5)).sum().item()
+    assert inter / union >= 0.9
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path: Path):
+    model = SAM(SamConfig(width=8, dim=16, classes=("person", "car"))).eval()
+    path = tmp_path / "sam.pt"
+    save_sam(model, path, {"steps": 1})
+    loaded = load_sam(path)
+    assert loaded.conf == model.conf and loaded.conf.classes == ("person", "car")
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x), model(x))
+    with pytest.raises(FileNotFoundError, match="train_sam.py"):
+        load_sam(tmp_path / "missing.pt")
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"format": "sadnet_sfm.xdesc.v1", "config": {}, "state_dict": {}}, foreign)
+    with pytest.raises(ValueError, match="not a checkpoint of the SAM"):
+        load_sam(foreign)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="junk.pt"):
+        load_sam(junk)
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["state_dict"].pop(next(iter(ckpt["state_dict"])))
+    broken = tmp_path / "broken.pt"
+    torch.save(ckpt, broken)
+    with pytest.raises(ValueError, match="do not fit"):
+        load_sam(broken)
+
+
+def test_segment_sam_and_its_errors(tmp_path: Path):
+    from sadnet_sfm.segment.learned import segment_sam
+
+    path = tmp_path / "sam.pt"
+    save_sam(SAM(SamConfig(width=8, dim=16, classes=("person", "car"))).eval(), path)
+    imgs = {"a": np.zeros((48, 64), np.uint8), "b": np.full((40, 56, 3), 90, np.uint8)}
+    out = segment_sam(imgs, path)
+    assert out["a"].shape == (48, 64) and out["b"].shape == (40, 56)
+    assert out["a"].dtype == bool
+    assert segment_sam(imgs, path, classes=["car"])["a"].shape == (48, 64)
+    with pytest.raises(ValueError, match="bicycle"):
+        segment_sam(imgs, path, classes=["bicycle"])
+    with pytest.raises(ValueError, match="uint8"):
+        segment_sam({"c": np.zeros((8, 8), np.float32)}, path)
+
+
+def _shapes_scene(n, rng):
+    """A red disc on a textured grey background (the object) plus a blue square (not)."""
+    ys, xs = np.mgrid[0:96, 0:128]
+    images, masks = {}, {}
+    for i in range(n):
+        img = rng.integers(60, 140, (96, 128, 1)).repeat(3, axis=2).astype(np.uint8)
+        cy, cx = rng.uniform(30, 66), rng.uniform(30, 98)
+        disc = (ys - cy) ** 2 + (xs - cx) ** 2 < rng.uniform(12, 20) ** 2
+        sy, sx = rng.integers(5, 70), rng.integers(5, 100)
+        img[sy:sy + 20, sx:sx + 20] = (40, 60, 200)
+        img[disc] = (200, 40, 40)
+        images[f"v{i}.png"] = img
+        masks[f"v{i}.png"] = disc
+    return images, masks
+
+
+def test_segment_from_examples_on_a_synthetic_capture():
+    from sadnet_sfm.segment.learned import ExamplesConfig, segment_from_examples
+
+    rng = np.random.default_rng(1)
+    images, masks = _shapes_scene(8, rng)
+    conf = ExamplesConfig(max_side=128, steps=120, grabcut=False)
+    pred = segment_from_examples(images, {"v0.png": masks["v0.png"], "v1.png": masks["v1.png"]},
+                                 seed=0, conf=conf)
+    assert set(pred) == set(images)
+    ious = [np.logical_and(pred[n], masks[n]).sum() / np.logical_or(pred[n], masks[n]).sum()
+            for n in images if n not in ("v0.png", "v1.png")]
+    assert np.median(ious) >= 0.8
+    with pytest.raises(ValueError, match="nope.png"):
+        segment_from_examples(images, {"nope.png": masks["v0.png"]})
+    with pytest.raises(ValueError, match="empty"):
+        segment_from_examples(images, {"v0.png": np.zeros((96, 128), bool)})
+    with pytest.raises(ValueError, match="at least one"):
+        segment_from_examples(images, {})
+
+
+def test_box_scores_and_split():
+    from datasets.msrs_seg import box_scores, component_boxes, parse_classes, split_names
+
+    pred = np.zeros((60, 80), bool)
+    pred[10:30, 10:20] = True  # matches box 0 exactly
+    pred[40:51, 50:70] = True  # 55 % of box 1 (IoU 0.55 -> matched)
+    pred[0:5, 70:80] = True  # a false positive
+    gt = np.array([[9.5, 9.5, 19.5, 29.5], [49.5, 39.5, 69.5, 59.5], [0, 50, 10, 60]])
+    assert len(component_boxes(pred)) == 3
+    assert box_scores(pred, gt) == (2, 3, 3)
+    assert box_scores(np.zeros((60, 80), bool), gt) == (0, 3, 0)
+    names = [f"{i:05d}D.png" for i in range(100)]
+    tr, va = split_names(names)
+    assert set(tr).isdisjoint(va) and len(tr) + len(va) == 100 and 8 <= len(va) <= 35
+    assert split_names(names) == (tr, va)
+    assert parse_classes("person, car") == ("person", "car")
+    with pytest.raises(ValueError, match="dog"):
+        parse_classes("person,dog")
