@@ -141,7 +141,7 @@ def test_tiny_sam_learns_blobs():
     model = SAM(SamConfig(width=8, dim=16, heads=2, lws_blocks=1))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     target = F.avg_pool2d(y, 8)
-    for step in range(120):
+    for _ in range(120):
         idx = torch.from_numpy(rng.integers(0, len(x), 8))
         loss = weighted_bce(model(x[idx]), target[idx], 0.7)
         opt.zero_grad()
@@ -252,3 +252,43 @@ def test_box_scores_and_split():
     assert parse_classes("person, car") == ("person", "car")
     with pytest.raises(ValueError, match="dog"):
         parse_classes("person,dog")
+
+
+def test_sam_sroi_source_and_command_line_errors(tmp_path: Path, capsys):
+    import cv2
+
+    from sadnet_sfm.cli import main
+    from sadnet_sfm.registration.eval_matching import eval_matching
+    from sadnet_sfm.registration.pipeline import SroiSpec, cli_sroi_specs
+    from sadnet_sfm.sroi.sources import get_sroi
+
+    weights = tmp_path / "sam.pt"
+    save_sam(SAM(SamConfig(width=8, dim=16, classes=("person", "car"))).eval(), weights)
+    grey = np.random.default_rng(0).integers(0, 255, (60, 84), dtype=np.uint8)
+    mask = get_sroi("sam", grey, weights=weights, classes=("car",), grow_px=2)
+    assert mask.dtype == bool and mask.shape == (60, 84)
+    with pytest.raises(ValueError, match="needs weights"):
+        get_sroi("sam", grey)
+    ir_spec, vis_spec = cli_sroi_specs("sam", sam_weights=weights, sam_classes=("person",))
+    assert ir_spec == vis_spec == SroiSpec("sam", {"weights": str(weights),
+                                                   "classes": ("person",)})
+    with pytest.raises(ValueError, match="--sam-weights"):
+        cli_sroi_specs("sam")
+    with pytest.raises(ValueError, match="drop --ir-mask"):
+        cli_sroi_specs("sam", ir_mask="m.png", sam_weights=weights)
+    with pytest.raises(ValueError, match="roi='sam'"):
+        cli_sroi_specs("boxes", ir_boxes="a.txt", vis_boxes="b.txt", sam_weights=weights)
+    with pytest.raises(ValueError, match="sam_weights"):
+        eval_matching(tmp_path, tmp_path / "o", roi="sam")
+    ir, vi = tmp_path / "ir.png", tmp_path / "vi.png"
+    cv2.imwrite(str(ir), grey)
+    cv2.imwrite(str(vi), grey)
+    out = tmp_path / "out"
+    code = main(["register", str(ir), str(vi), "--out", str(out), "--roi", "sam",
+                 "--sam-weights", str(tmp_path / "missing.pt")])
+    assert code == 2 and "missing.pt" in capsys.readouterr().err and not out.exists()
+    code = main(["register", str(ir), str(vi), "--out", str(out), "--roi", "sam",
+                 "--sam-weights", str(weights), "--classes", "bicycle"])
+    assert code == 2 and "bicycle" in capsys.readouterr().err
+    code = main(["eval-matching", "--data", str(tmp_path), "--out", str(out), "--roi", "sam"])
+    assert code == 2 and "--sam-weights" in capsys.readouterr().err

@@ -228,7 +228,8 @@ class SAM(nn.Module):
         self.reduce = nn.Sequential(conv_block(4 * w, 2 * d), conv_block(2 * d, d))
         self.lws = (LocalWindowSelfAttention(d, conf.heads, conf.window, conf.lws_blocks)
                     if conf.attention in ("both", "lws") else None)
-        self.aesp = AttentionStripPool(d, conf.heads) if conf.attention in ("both", "aesp") else None
+        self.aesp = (AttentionStripPool(d, conf.heads)
+                     if conf.attention in ("both", "aesp") else None)
         self.head = nn.Sequential(conv_block(2 * d, d), conv_block(d, d),
                                   nn.Conv2d(d, len(conf.classes), 1))
 

@@ -29,9 +29,11 @@ correspondence (the paper's rule). Per method we report
 
 sROIs (``roi="boxes"``): the protocol of ``datasets/msrs.py`` (person boxes; the infrared box
 moved into ``ir_warp`` as the bounding box of the warped box region); ``roi="full"``: the
-whole image on both sides. The sROI grid has one point per 8 px cell (>= 50 % covered),
-the cell centre; ``grid_points_per_pair`` (the infrared grid, the most matches a pair can
-have) is reported beside the numbers, with ``grid_points_vi_per_pair``.
+whole image on both sides; ``roi="sam"``: the SAM network (``sam_weights``) run on ``ir_warp``
+and on ``vi`` alone (sROI source ``"sam"``), on the same pairs as ``"boxes"`` (a pair where
+SAM finds nothing on a side counts with 0 matches and no registration). The sROI grid has
+one point per 8 px cell (>= 50 % covered), the cell centre; ``grid_points_per_pair`` (the
+infrared grid, the most matches a pair can have) is reported beside the numbers, with ``grid_points_vi_per_pair``.
 
 Methods:
 
@@ -333,13 +335,16 @@ def eval_matching(
     names: Sequence[str] | None = None,
     descriptor: str = HDM_DESCRIPTOR,
     descriptor_options: dict | None = None,
+    sam_weights: str | Path | None = None,
+    sam_options: dict | None = None,
+    stage1_options: dict | None = None,
 ) -> dict:
     """Run the Table II protocol on an msrs_flow-like folder and write OUT/results.{json,md}.
 
     Args:
         data_dir: folder with ``vi/``, ``ir_warp/``, ``flow/``, ``boxes_vi/``, ``boxes_ir/``.
         out_dir: output folder (must be empty unless ``overwrite``).
-        roi: ``"boxes"`` (the sROI protocol) or ``"full"`` (whole images).
+        roi: ``"boxes"`` (the sROI protocol), ``"full"`` (whole images) or ``"sam"``.
         window_px: optional search-window prior (px) for hdm / hdm_plain / dense_sift.
         overwrite: replace previous results in ``out_dir``.
         methods: subset of :data:`METHODS` (default all).
@@ -348,6 +353,11 @@ def eval_matching(
         descriptor, descriptor_options: the dense descriptor of hdm / hdm_plain
             (``sadnet_sfm.features.get_descriptor``; e.g. ``"learned_xmodal"`` with
             ``{"weights": PATH}``).
+        sam_weights, sam_options: for ``roi="sam"``: the ``pipelines/train_sam.py``
+            checkpoint and options of the ``"sam"`` sROI source (``classes``, ``grow_px``,
+            ``device``).
+        stage1_options: overrides of the stage-1 HDM options (``matching.hdm.HDMConfig``,
+            e.g. ``{"omega": 0.3}`` or ``{"use_decay": False}``: Table I).
 
     Returns:
         The results dict written to ``OUT/results.json`` (see the module docstring).
@@ -365,8 +375,14 @@ def eval_matching(
         sroi_masks,
     )
 
-    if roi not in ("boxes", "full"):
-        raise ValueError(f"roi must be 'boxes' or 'full', got {roi!r}")
+    if roi not in ("boxes", "full", "sam"):
+        raise ValueError(f"roi must be 'boxes', 'full' or 'sam', got {roi!r}")
+    if (roi == "sam") != (sam_weights is not None):
+        raise ValueError("roi='sam' needs sam_weights (and sam_weights needs roi='sam')")
+    if roi == "sam":
+        from sadnet_sfm.models.sam import load_sam
+
+        load_sam(sam_weights)  # a missing or foreign file fails before any work
     methods = tuple(METHODS if methods is None else methods)
     bad = [m for m in methods if m not in METHODS]
     if bad:
@@ -384,7 +400,7 @@ def eval_matching(
             raise FileNotFoundError(f"{data_dir / sub} does not exist; is {data_dir} laid out "
                                     "like ir_vis/msrs_flow (vi/, ir_warp/, flow/, boxes_*/)?")
     out_dir = prepare_output_dir(out_dir, overwrite=overwrite)
-    if roi == "boxes":
+    if roi in ("boxes", "sam"):
         all_names, skipped = evaluation_pairs(data_dir, classes=classes)
     else:
         all_names, skipped = list_pairs(data_dir), []
@@ -400,8 +416,8 @@ def eval_matching(
     sift_desc = get_descriptor("dense_sift_folded")
     # the registration pipeline's matching configuration (one code path, one set of defaults)
     reg_conf = RegisterConfig()
-    gconf = replace(reg_conf.guided, stage1=replace(reg_conf.guided.stage1, window_px=window_px),
-                    enabled=True)
+    gconf = replace(reg_conf.guided, stage1=replace(reg_conf.guided.stage1, window_px=window_px,
+                                                    **(stage1_options or {})), enabled=True)
     plain_conf = gconf.stage1
     fine_conf = reg_conf.fine if reg_conf.fine.radius > 0 else FineConfig()
     dense_conf = reg_conf.dense if reg_conf.dense.stride > 0 else DenseConfig()
@@ -418,12 +434,37 @@ def eval_matching(
                 skipped.append(name)
                 continue
             mask0, mask1 = masks
+        elif roi == "sam":
+            from sadnet_sfm.sroi.sources import get_sroi
+
+            opts = {"weights": sam_weights, **(sam_options or {})}
+            mask0 = get_sroi("sam", pair.ir_warp, **opts)
+            mask1 = get_sroi("sam", pair.vi, **opts)
         else:
             mask0 = mask1 = np.ones((h, w), dtype=bool)
         ir = pair.ir_warp.astype(np.float32) / 255.0
         vi = cv2.cvtColor(pair.vi, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
         base0 = extract_features(ir, mask0, hdm_desc, stride=STRIDE, refine="center")
         base1 = extract_features(vi, mask1, hdm_desc, stride=STRIDE, refine="center")
+        if (len(base0) == 0 or len(base1) == 0) and roi == "sam":
+            from sadnet_sfm.fusion.metrics import epe
+
+            h_, w_ = pair.ir_warp.shape
+            ys_, xs_ = np.mgrid[0:h_, 0:w_].astype(np.float32)
+            vmask = mask1 if mask1.any() else np.ones((h_, w_), bool)
+            none_epe = float(epe(np.stack([xs_, ys_], -1), invert_map(pair.gt), vmask)["median"])
+            used.append(name)
+            grid0.append(len(base0))
+            grid1.append(len(base1))
+            none_epes.append(none_epe)
+            for meth in methods:
+                empty = np.zeros((0, 2), np.float32)
+                rows[meth].append({"name": name, "matches": 0, "correct": 0, "seconds": 0.0,
+                                   **_epe_after(empty, empty, ir, vi, None, vmask, none_epe,
+                                                fine_conf, dense_conf if meth.startswith("hdm")
+                                                else DenseConfig(stride=0))})
+            logger.info("eval-matching %s: SAM found no sROI on a side", name)
+            continue
         if len(base0) == 0 or len(base1) == 0:
             skipped.append(name)
             continue
@@ -489,6 +530,9 @@ def eval_matching(
         "accuracy_averaging": "pooled: total correct / total matches over all pairs",
         "epe_none_median_px": float(np.median(none_epes)) if none_epes else None,
         "hdm_descriptor": descriptor,
+        "sam_weights": None if sam_weights is None else str(sam_weights),
+        "sam_options": {k: str(v) for k, v in (sam_options or {}).items()},
+        "stage1_options": dict(stage1_options or {}),
         "hdm_descriptor_options": {k: str(v) for k, v in (descriptor_options or {}).items()},
         "methods": {m: _summarise(rows[m]) for m in methods},
         "unavailable_methods": unavailable,

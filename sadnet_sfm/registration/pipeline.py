@@ -606,19 +606,39 @@ def cli_sroi_specs(
     classes: tuple[int, ...] | None = (0,),
     ir_tighten: str = "none",
     vis_tighten: str = "none",
+    sam_weights: str | Path | None = None,
+    sam_classes: tuple[str, ...] | None = None,
 ) -> tuple[SroiSpec, SroiSpec]:
     """The two sROI specs of the command line (``--roi``, ``--ir-mask`` ...).
 
     ``roi``: ``"masks"`` (both mask files required), ``"boxes"`` (both YOLO files
     required), ``"full"``, ``"hot"`` (infrared: its warmest objects, from its own pixels;
-    visible: inferred as below), or None = inferred per image: its mask if given, else its
-    boxes, else the whole image (giving both a mask and boxes for one image is ambiguous).
+    visible: inferred as below), ``"sam"`` (both from the SAM network ``sam_weights`` run on
+    each image alone, ``sam_classes`` = class names, None = all), or None = inferred per
+    image: its mask if given, else its boxes, else the whole image (giving both a mask and boxes for one image is ambiguous).
 
     Raises:
         ValueError: a required file is missing, or the choice is ambiguous.
     """
-    if roi not in (None, "masks", "boxes", "full", "hot"):
-        raise ValueError(f"roi must be 'masks', 'boxes', 'full', 'hot' or None, got {roi!r}")
+    if roi not in (None, "masks", "boxes", "full", "hot", "sam"):
+        raise ValueError(f"roi must be 'masks', 'boxes', 'full', 'hot', 'sam' or None, got "
+                         f"{roi!r}")
+    if roi == "sam":
+        if sam_weights is None:
+            raise ValueError("roi='sam' needs the SAM weights (--sam-weights W, trained with "
+                             "`python pipelines/train_sam.py --out W`)")
+        given = [n for n, v in (("--ir-mask", ir_mask), ("--vis-mask", vis_mask),
+                                ("--ir-boxes", ir_boxes), ("--vis-boxes", vis_boxes))
+                 if v is not None]
+        if given:
+            raise ValueError(f"roi='sam' predicts both sROIs; drop {', '.join(given)}")
+        from sadnet_sfm.models.sam import load_sam
+
+        load_sam(sam_weights)  # a missing or foreign file fails here, before any work
+        spec = SroiSpec("sam", {"weights": str(sam_weights), "classes": sam_classes})
+        return spec, spec
+    if sam_weights is not None:
+        raise ValueError("SAM weights are for roi='sam' (--roi sam)")
 
     def one(side: str, mask, boxes, tighten) -> SroiSpec:
         box_opts = {"path": boxes, "classes": classes, "tighten": tighten}
@@ -666,6 +686,8 @@ def register(
     vis_boxes: str | Path | None = None,
     roi: str | None = None,
     classes: tuple[int, ...] | None = (0,),
+    sam_weights: str | Path | None = None,
+    sam_classes: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     """Register the infrared image onto the visible one on the object, fuse, report.
 
@@ -681,6 +703,7 @@ def register(
             arguments (see :func:`cli_sroi_specs`); boxes are tightened per
             ``conf.ir_box_tighten`` / ``conf.vis_box_tighten``. Not combinable with
             ``ir_roi`` / ``vis_roi``.
+        sam_weights, sam_classes: for ``roi="sam"``: the SAM checkpoint and class names.
 
     Returns:
         The report (also written to ``out_dir/report.json``): ``num_matches``,
@@ -691,14 +714,15 @@ def register(
         FileNotFoundError: missing input; FileExistsError: non-empty ``out_dir``;
         ValueError: bad sROI arguments or registration failed (see :func:`register_images`).
     """
-    cli_args = (ir_mask, vis_mask, ir_boxes, vis_boxes, roi)
+    cli_args = (ir_mask, vis_mask, ir_boxes, vis_boxes, roi, sam_weights)
     if any(a is not None for a in cli_args):
         if ir_roi is not None or vis_roi is not None:
             raise ValueError("give the sROIs either as ir_roi/vis_roi or as ir_mask/vis_mask/"
                              "ir_boxes/vis_boxes/roi, not both")
     if ir_roi is None and vis_roi is None:
         ir_roi, vis_roi = cli_sroi_specs(roi, ir_mask, vis_mask, ir_boxes, vis_boxes, classes,
-                                         conf.ir_box_tighten, conf.vis_box_tighten)
+                                         conf.ir_box_tighten, conf.vis_box_tighten,
+                                         sam_weights, sam_classes)
     from sadnet_sfm.fusion import get_fuser
     from sadnet_sfm.io.images import read_image
     from sadnet_sfm.io.outputs import prepare_output_dir
@@ -746,6 +770,8 @@ def register(
         "vis_size": [int(vis.shape[1]), int(vis.shape[0])],
         "working_scales": {k: [float(v[0]), float(v[1])] for k, v in res.scales.items()},
         "sroi_pixels": {"ir": int(ir_mask.sum()), "vis": int(vis_mask.sum())},
+        "sroi_sources": {k: (v.source if isinstance(v, SroiSpec) else type(v).__name__)
+                         for k, v in (("ir", ir_roi), ("vis", vis_roi))},
         "num_matches": int(res.inliers.size),
         "num_inliers": int(res.inliers.sum()),
         "inlier_ratio": round(float(res.inliers.mean()), 4),

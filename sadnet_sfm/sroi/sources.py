@@ -18,6 +18,10 @@ registered under a name:
 
   A tightening that finds nothing (flat box, GrabCut failure) falls back to the box.
 - ``"full"``: the whole image.
+- ``"sam"``: the learned SAM network (``sadnet_sfm.models.sam``, paper Sec. III-A) run on
+  this image alone (``weights=`` a ``pipelines/train_sam.py`` checkpoint, ``classes=``
+  class names, default every class of the weights, ``grow_px=`` 0, ``device=``); the
+  loaded network is kept per weights file.
 
 Use :func:`get_sroi` to build a mask by name; :func:`register_sroi_source` adds a source.
 """
@@ -103,6 +107,39 @@ def _rgb_u8(image: np.ndarray) -> np.ndarray:
         scale = 255.0 if float(np.nanmax(img)) <= 1.0 else 1.0
         img = np.clip(np.rint(img.astype(np.float32) * scale), 0, 255).astype(np.uint8)
     return np.ascontiguousarray(img)
+
+
+_SAM_CACHE: dict[tuple[str, float, str], Any] = {}
+
+
+@register_sroi_source("sam")
+def sam_sroi(image: np.ndarray, weights: str | Path | None = None,
+             classes: Sequence[str] | None = None, grow_px: int = 0,
+             device: str = "cpu") -> np.ndarray:
+    """sROI predicted by a trained SAM network from ``image`` alone, grown by ``grow_px``."""
+    if weights is None:
+        raise ValueError("sROI source 'sam' needs weights=<checkpoint of pipelines/train_sam.py>")
+    from sadnet_sfm.models.sam import DECISION_THRESHOLD, load_sam
+    from sadnet_sfm.segment.learned import sam_probabilities
+
+    path = Path(weights)
+    key = (str(path.resolve()), path.stat().st_mtime if path.is_file() else 0.0, device)
+    if key not in _SAM_CACHE:
+        _SAM_CACHE.clear()
+        _SAM_CACHE[key] = load_sam(path).to(device)
+    model = _SAM_CACHE[key]
+    known = model.conf.classes
+    wanted = tuple(known if classes is None else classes)
+    bad = [c for c in wanted if c not in known]
+    if bad:
+        raise ValueError(f"SAM weights {path} know the classes {list(known)}, not {bad}")
+    prob = sam_probabilities(model, _rgb_u8(image) if model.conf.in_channels == 3
+                             else _grey_u8(image), device)
+    mask = (prob[[known.index(c) for c in wanted]] > DECISION_THRESHOLD).any(axis=0)
+    if grow_px > 0 and mask.any():
+        size = 2 * int(grow_px) + 1
+        mask = cv2.dilate(mask.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
+    return mask
 
 
 @register_sroi_source("full")
