@@ -33,7 +33,8 @@ whole image on both sides; ``roi="sam"``: the SAM network (``sam_weights``) run 
 and on ``vi`` alone (sROI source ``"sam"``), on the same pairs as ``"boxes"`` (a pair where
 SAM finds nothing on a side counts with 0 matches and no registration). The sROI grid has
 one point per 8 px cell (>= 50 % covered), the cell centre; ``grid_points_per_pair`` (the
-infrared grid, the most matches a pair can have) is reported beside the numbers, with ``grid_points_vi_per_pair``.
+infrared grid, the most matches a pair can have) is reported beside the numbers, with
+``grid_points_vi_per_pair``.
 
 Methods:
 
