@@ -54,14 +54,21 @@ class SceneConfig:
     ceiling_z: float = 3.0
     texel_size: float = 1.0 / 128.0  # room texture resolution (m per texel)
     ambient: float = 0.4  # share of ambient light in the Lambert shading
+    roll_deg: float = 0.0  # camera roll about the optical axis spread over [0, roll_deg)
+    distance_range: float = 1.0  # distances spread over camera_distance * r^[-1/2, 1/2]
 
     def __post_init__(self) -> None:
         if self.num_views < 1 or self.width < 8 or self.height < 8 or self.supersample < 1:
             raise ValueError(f"SceneConfig: need num_views >= 1, width/height >= 8 and "
                              f"supersample >= 1, got {self}")
-        if self.camera_distance >= self.room_half_extent:
-            raise ValueError(f"SceneConfig: camera_distance {self.camera_distance} must be "
-                             f"smaller than room_half_extent {self.room_half_extent}")
+        if not 0.0 <= self.roll_deg <= 360.0 or self.distance_range < 1.0:
+            raise ValueError(f"SceneConfig: roll_deg must be in [0, 360] and distance_range "
+                             f">= 1, got {self.roll_deg}, {self.distance_range}")
+        farthest = self.camera_distance * self.distance_range**0.5 * (1 + self.pose_jitter)
+        if farthest >= self.room_half_extent:
+            raise ValueError(f"SceneConfig: cameras up to {farthest:.2f} from the object must "
+                             f"stay inside the room (room_half_extent {self.room_half_extent}); "
+                             "raise room_half_extent or lower camera_distance / distance_range")
 
 
 @dataclass
@@ -160,17 +167,36 @@ def look_at(center: np.ndarray, target: np.ndarray,
     return R, -R @ center
 
 
+def roll_about_optical_axis(R: np.ndarray, t: np.ndarray,
+                            roll_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The camera (R, t) rolled about its optical axis: its image turns by ``roll_deg``
+    clockwise on screen about the principal point (``R' = Rz R``, ``t' = Rz t``)."""
+    a = np.radians(roll_deg)
+    rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    return rz @ R, rz @ t
+
+
 def make_cameras(conf: SceneConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """World-to-camera rotations (N, 3, 3) and translations (N, 3) on a jittered ring."""
+    """World-to-camera rotations (N, 3, 3) and translations (N, 3) on a jittered ring.
+
+    With ``roll_deg`` > 0 view i is rolled by ``roll_deg * frac(0.618 i)`` about its optical
+    axis, with ``distance_range`` > 1 its distance is ``camera_distance *
+    distance_range^(frac(0.382 i + 0.5) - 0.5)``: neighbouring views differ in roll and
+    distance (low-discrepancy spreads; the defaults draw exactly the upright ring).
+    """
     n, j = conf.num_views, conf.pose_jitter
     Rs, ts = [], []
     for i in range(n):
         az = 2 * np.pi * (i + rng.uniform(-j, j)) / n
         el = np.radians(conf.elevations_deg[i % len(conf.elevations_deg)]) + rng.uniform(-j, j)
         d = conf.camera_distance * (1 + rng.uniform(-j, j))
+        if conf.distance_range != 1.0:
+            d *= conf.distance_range ** (((0.381966 * i + 0.5) % 1.0) - 0.5)
         c = d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         target = rng.uniform(-j, j, size=3) * conf.object_radius
         R, t = look_at(c, target)
+        if conf.roll_deg:
+            R, t = roll_about_optical_axis(R, t, conf.roll_deg * ((0.618034 * i) % 1.0))
         Rs.append(R)
         ts.append(t)
     return np.stack(Rs), np.stack(ts)
@@ -374,6 +400,17 @@ def _bilinear(tex: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 3)[:n]
 
 
+def scene_config(**values: object) -> SceneConfig:
+    """:class:`SceneConfig` from ``values``; with ``distance_range`` > 1 and no
+    ``room_half_extent`` given, the room grows to hold the farthest camera (x 1.2)."""
+    if "room_half_extent" not in values and float(values.get("distance_range", 1.0)) > 1.0:
+        d = float(values.get("camera_distance", SceneConfig.camera_distance))
+        jitter = float(values.get("pose_jitter", SceneConfig.pose_jitter))
+        far = d * float(values["distance_range"]) ** 0.5 * (1 + jitter)
+        values = {**values, "room_half_extent": max(SceneConfig.room_half_extent, 1.2 * far)}
+    return SceneConfig(**values)
+
+
 def intrinsics(conf: SceneConfig) -> np.ndarray:
     """Pinhole K (3, 3) with the principal point at the image centre (+0.5 origin)."""
     return np.array([[conf.focal, 0.0, conf.width / 2.0], [0.0, conf.focal, conf.height / 2.0],
@@ -444,9 +481,13 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--width", type=int, default=defaults.width)
     parser.add_argument("--height", type=int, default=defaults.height)
     parser.add_argument("--focal", type=float, default=defaults.focal)
+    parser.add_argument("--roll", type=float, default=0.0, help="camera roll spread (deg)")
+    parser.add_argument("--distance-range", type=float, default=1.0,
+                        help="camera distances spread over this factor")
     args = parser.parse_args(argv)
-    conf = SceneConfig(num_views=args.num_views, seed=args.seed, width=args.width,
-                       height=args.height, focal=args.focal)
+    conf = scene_config(num_views=args.num_views, seed=args.seed, width=args.width,
+                        height=args.height, focal=args.focal, roll_deg=args.roll,
+                        distance_range=args.distance_range)
     out = write_scene(render_scene(conf), args.out_dir)
     print(f"wrote {conf.num_views} views to {out}")
     return out

@@ -66,21 +66,47 @@ def comparison_table(sections: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _mask_ious(images: Path, auto: Path, exact: Path) -> dict[str, Any]:
+    """IoU of the automatic masks against the exact ones (median, min, per image)."""
+    import numpy as np
+
+    from .io.images import list_images, mask_path_for, read_mask
+
+    ious = {}
+    for n in list_images(images):
+        a, b = read_mask(mask_path_for(auto, n)), read_mask(mask_path_for(exact, n))
+        ious[n] = float((a & b).sum() / max((a | b).sum(), 1))
+    values = list(ious.values())
+    return {"iou_median": float(np.median(values)), "iou_min": float(min(values)),
+            "iou": ious}
+
+
 def run_demo(
     out_dir: Path,
     num_views: int | None = None,
     seed: int = 0,
     overwrite: bool = False,
     masked_baseline: bool = True,
+    roll_deg: float = 0.0,
+    distance_range: float = 1.0,
+    masks: str = "given",
 ) -> dict[str, Any]:
     """Render the synthetic scene, run object-only SfM and the COLMAP baselines, compare.
+
+    ``roll_deg`` / ``distance_range``: camera roll spread and distance factor of the scene
+    (``datasets.synthetic.SceneConfig``; 0 / 1 = the upright ring).
 
     Writes ``OUT/scene`` (images, masks, reference.json, object.ply), ``OUT/object``
     (our reconstruction), ``OUT/baseline`` (COLMAP SIFT, full scene), optionally
     ``OUT/baseline_masked``, then ``OUT/report.json`` with one section per run and
     ``OUT/comparison.md``.
+
+    ``masks="auto"``: the object-only run and the masked baseline use masks the tool makes
+    itself (``reconstruct --masks auto``, in ``OUT/object/masks``) instead of the scene's
+    exact ones; every run is still evaluated against the exact masks, and
+    ``report["masks"]`` gives the IoU of the automatic masks.
     """
-    from datasets.synthetic import SceneConfig, render_scene, write_scene
+    from datasets.synthetic import render_scene, scene_config, write_scene
 
     from .sfm.baseline import run_colmap_sift
     from .sfm.evaluate import evaluate_output
@@ -88,16 +114,27 @@ def run_demo(
 
     out_dir = prepare_output_dir(out_dir, overwrite)
     start = time.perf_counter()
-    conf = SceneConfig(seed=seed) if num_views is None else SceneConfig(
-        seed=seed, num_views=num_views)
+    options: dict[str, Any] = {"seed": seed, "roll_deg": roll_deg,
+                               "distance_range": distance_range}
+    if num_views is not None:
+        options["num_views"] = num_views
+    conf = scene_config(**options)
     logger.info("rendering the synthetic scene (%d views)", conf.num_views)
     scene_dir = write_scene(render_scene(conf), out_dir / "scene")
-    images, masks = scene_dir / "images", scene_dir / "masks"
+    images = scene_dir / "images"
     reference = scene_dir / "reference.json"
 
+    if masks not in ("given", "auto"):
+        raise ValueError(f"masks must be 'given' or 'auto', got {masks!r}")
+    exact = scene_dir / "masks"
     sections: dict[str, dict[str, Any]] = {}
-    logger.info("object-only SfM (HDM)")
-    reconstruct(images, masks, out_dir / "object", ReconstructConfig(), overwrite=True)
+    logger.info("object-only SfM (HDM), %s masks", "automatic" if masks == "auto" else "exact")
+    reconstruct(images, "auto" if masks == "auto" else exact, out_dir / "object",
+                ReconstructConfig(), overwrite=True)
+    masks_info = {"source": masks}
+    if masks == "auto":
+        masks_info.update(_mask_ious(images, out_dir / "object" / "masks", exact))
+    masks = out_dir / "object" / "masks" if masks == "auto" else exact
     logger.info("COLMAP SIFT, full scene")
     run_colmap_sift(images, out_dir / "baseline", overwrite=True)
     runs = ["object", "baseline"]
@@ -110,12 +147,13 @@ def run_demo(
             logger.warning("masked COLMAP SIFT produced no model: %s", exc)
             sections["baseline_masked"] = {"failed": str(exc)}
     for name in runs:
-        evaluate_output(out_dir / name, reference, masks_dir=masks)
+        evaluate_output(out_dir / name, reference, masks_dir=exact)
         sections[name] = json.loads((out_dir / name / "report.json").read_text())
 
     report = {"scene": {"num_views": conf.num_views, "seed": seed,
-                        "width": conf.width, "height": conf.height},
-              **sections, "demo_total_s": time.perf_counter() - start}
+                        "width": conf.width, "height": conf.height,
+                        "roll_deg": roll_deg, "distance_range": distance_range},
+              "masks": masks_info, **sections, "demo_total_s": time.perf_counter() - start}
     (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     table = comparison_table({k: v for k, v in sections.items() if "failed" not in v})
     header = (

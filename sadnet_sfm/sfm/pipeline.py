@@ -53,14 +53,25 @@ from sadnet_sfm.matching.pairs import (
 from sadnet_sfm.sfm.database import (
     VerificationConfig,
     estimate_two_view_geometries,
+    read_database,
     verify_matches,
     write_database,
     write_two_view_geometries,
 )
 from sadnet_sfm.sfm.export import export_points
 from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
-from sadnet_sfm.sfm.report import Report, write_run_report
+from sadnet_sfm.sfm.report import Report, dropped_views, write_run_report
 from sadnet_sfm.sfm.silhouette import map_with_silhouette_check
+from sadnet_sfm.sroi.canonical import (
+    Canonical,
+    CanonicalConfig,
+    CoarseFeatures,
+    average_similarities,
+    canonical_warp,
+    coarse_features,
+    pair_similarities,
+    to_source,
+)
 from sadnet_sfm.sroi.grid import refine_keypoints
 from sadnet_sfm.types import ImageFeatures
 from sadnet_sfm.utils import parallel_map
@@ -69,6 +80,7 @@ logger = logging.getLogger("sadnet_sfm")
 
 MATCHERS = ("hdm", "sift")
 VERIFICATIONS = ("ours", "colmap")
+ORIENTATIONS = ("auto", "upright")
 
 
 # HDM preset for multi-view SfM. HOL (eqs. 9-11) describes the sROI *shape* around a point;
@@ -112,6 +124,14 @@ class ReconstructConfig:
             grid keypoint to the nearest fixed-scale |DoG| maximum of the original image
             (same physical scale) before it is written to the database
             (:func:`sadnet_sfm.sroi.grid.refine_keypoints`).
+        orientation: HDM matcher: "auto" (default) brings each view to a canonical in-plane
+            rotation and scale before its sROI grid, descriptors and HOL are computed
+            (:mod:`sadnet_sfm.sroi.canonical`: a coarse SIFT pass, pair similarities,
+            rotation / scale averaging); views left at the identity are described exactly
+            as with "upright", which skips the stage. ``timings["canonical"]`` (also counted
+            in ``timings["features"]``) is its cost; ``extra["canonical"]`` lists the
+            warped views. The search window ``hdm.window_px`` assumes "upright".
+        canonical: options of that stage.
         hdm: HOL-Deep matching options (eqs. 13-16).
         sift_max_features, sift_ratio: SIFT matcher options.
         pairs, max_exhaustive, num_neighbors: pair selection ("auto": exhaustive up to
@@ -157,6 +177,8 @@ class ReconstructConfig:
     min_coverage: float = 0.5
     refine_original: bool = False
     keypoint_fraction: float = 1.0
+    orientation: str = "auto"
+    canonical: CanonicalConfig = field(default_factory=CanonicalConfig)
     hdm: HDMConfig = field(default_factory=lambda: SFM_HDM)
     sift_max_features: int = 4096
     sift_ratio: float = 0.8
@@ -186,6 +208,9 @@ class ReconstructConfig:
             )
         if self.mapper not in ("incremental", "global"):
             raise ValueError(f"mapper must be 'incremental' or 'global', got {self.mapper!r}")
+        if self.orientation not in ORIENTATIONS:
+            raise ValueError(f"orientation must be one of {ORIENTATIONS}, got "
+                             f"{self.orientation!r}")
         if not 0.0 < self.keypoint_fraction <= 1.0:
             raise ValueError(f"keypoint_fraction must be in (0, 1], got {self.keypoint_fraction}")
         if self.max_image_size is not None and self.max_image_size < 16:
@@ -198,7 +223,7 @@ class ReconstructConfig:
 
 
 _NESTED = {"hdm": HDMConfig, "verify": VerificationConfig, "mapping": MappingConfig,
-           "screening": ScreenConfig}
+           "screening": ScreenConfig, "canonical": CanonicalConfig}
 
 
 def _strongest(scores: np.ndarray, candidates: np.ndarray, fraction: float) -> np.ndarray:
@@ -309,6 +334,125 @@ def _load_masks(
     return masks, sizes
 
 
+def _read_working(images_dir: Path, name: str, mask: np.ndarray,
+                  max_size: int | None) -> tuple[np.ndarray, float, np.ndarray]:
+    """(grey float32 (h, w) at the working resolution, its scale, mask bool (h, w))."""
+    grey, scale = read_grey(images_dir / name, max_size)
+    return grey, scale, _resize_mask(mask, grey.shape)
+
+
+def _hdm_features(images_dir: Path, name: str, grey: np.ndarray, scale: float,
+                  mask: np.ndarray, orig_mask: np.ndarray, descriptor: Any, dim: int,
+                  conf: ReconstructConfig, canon: Canonical) -> tuple[ImageFeatures, np.ndarray,
+                                                                      np.ndarray]:
+    """sROI grid features of one image in its canonical frame (the working image itself
+    when ``canon`` is the identity), keypoints in original pixels, descriptors; all inside
+    the original mask."""
+    work_scale = 1.0
+    if canon.is_identity:
+        M = None
+    else:
+        grey, mask, M = canonical_warp(grey, mask, canon, conf.canonical,
+                                       max_side=2 * max(grey.shape))
+        work_scale = float(np.hypot(M[0, 0], M[1, 0]))
+    f = extract_features(grey, mask, descriptor, conf.stride, conf.refine, conf.min_coverage)
+    f.scale = scale
+    if M is None:
+        kps = f.keypoints_original()
+    else:
+        kps = (to_source(f.keypoints, M) + 0.5) / scale - 0.5
+    total = scale * work_scale  # working-frame px per original px
+    if conf.refine_original and total < 1.0 and conf.refine == "dog":
+        full, _ = read_grey(images_dir / name, None)
+        kps = refine_keypoints(full, kps, conf.stride / 4.0 / total, max(1, round(0.5 / total)))
+    # The grid lives on the resized (and warped) mask; keep only points whose
+    # original-resolution pixel is in the original mask: every observation is an object pixel.
+    inside = _inside(orig_mask, kps)
+    if conf.keypoint_fraction < 1.0 and f.scores is not None:
+        inside &= _strongest(f.scores, inside, conf.keypoint_fraction)
+    f = f.subset(inside)
+    desc = f.descriptors if f.descriptors is not None else np.zeros((0, dim), np.float32)
+    return f, kps[inside].astype(np.float32), desc
+
+
+def _canonical_frames(images_dir: Path, names: list[str], masks: dict[str, np.ndarray],
+                      conf: ReconstructConfig) -> tuple[list, dict[str, Canonical], dict]:
+    """Working images (uint8 grey, scale, mask) of every image and the canonical
+    similarity of each (:mod:`sadnet_sfm.sroi.canonical`), with a summary for the report."""
+
+    def load(n: str) -> tuple[np.ndarray, float, np.ndarray, CoarseFeatures]:
+        grey, scale, mask = _read_working(images_dir, n, masks[n], conf.max_image_size)
+        # uint8 keeps the grey exactly (read_grey divides 8-bit values by 255)
+        g8 = np.rint(grey * 255.0).astype(np.uint8)
+        return g8, scale, mask, coarse_features(g8, mask, conf.canonical)
+
+    loaded = parallel_map(load, names, conf.num_workers, "coarse", "img")
+    edges = pair_similarities([x[3] for x in loaded], conf.canonical)
+    canon = average_similarities(len(names), edges, conf.canonical)
+    frames = {n: c for n, c in zip(names, canon, strict=True)}
+    moved = {n: [round(c.angle_deg, 2), round(c.scale, 4)] for n, c in frames.items()
+             if not c.is_identity}
+    logger.info("canonical frames: %d pair similarities, %d of %d images rotated / scaled%s",
+                len(edges), len(moved), len(names),
+                (": " + ", ".join(f"{n} {a:g} deg x{s:g}" for n, (a, s) in moved.items()))
+                if moved else "")
+    summary = {"num_pair_similarities": len(edges), "warped": moved}
+    return [x[:3] for x in loaded], frames, summary
+
+
+def _image_features(images_dir: Path, names: list[str], masks: dict[str, np.ndarray],
+                    conf: ReconstructConfig, timings: dict[str, float]) -> tuple[
+        dict[str, ImageFeatures], dict[str, tuple[np.ndarray, np.ndarray]],
+        dict[str, np.ndarray], list[np.ndarray], dict[str, Any] | None]:
+    """Feature stage: (HDM features, SIFT features, keypoints in original pixels, local
+    descriptors for retrieval, canonical-frame summary or None)."""
+    feats: dict[str, ImageFeatures] = {}
+    sift: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    keypoints: dict[str, np.ndarray] = {}
+    local_descs: list[np.ndarray] = []
+    descriptor = get_descriptor(conf.descriptor) if conf.matcher == "hdm" else None
+    dim = int(descriptor.dim) if descriptor is not None else 128
+    if conf.matcher == "hdm" and conf.orientation == "auto":
+        t = time.perf_counter()
+        loaded, frames, summary = _canonical_frames(images_dir, names, masks, conf)
+        timings["canonical"] = time.perf_counter() - t
+
+        def image_features(k: int) -> tuple[Any, np.ndarray, np.ndarray]:
+            g8, scale, mask = loaded[k]
+            loaded[k] = None  # free the working image once described
+            n = names[k]
+            return _hdm_features(images_dir, n, g8.astype(np.float32) / 255.0, scale, mask,
+                                 masks[n], descriptor, dim, conf, frames[n])
+
+        items: list[Any] = list(range(len(names)))
+    else:
+        summary = None
+
+        def image_features(n: str) -> tuple[Any, np.ndarray, np.ndarray]:
+            grey, scale, mask = _read_working(images_dir, n, masks[n], conf.max_image_size)
+            if conf.matcher == "hdm":
+                return _hdm_features(images_dir, n, grey, scale, mask, masks[n], descriptor,
+                                     dim, conf, Canonical())
+            xy, desc = sift_features(grey, mask, conf.sift_max_features)
+            xy_orig = ((xy + 0.5) / scale - 0.5).astype(np.float32)
+            inside = _inside(masks[n], xy_orig)
+            return (xy[inside], desc[inside]), xy_orig[inside], desc[inside]
+
+        items = list(names)
+
+    for n, (f, kps, desc) in zip(
+        names, parallel_map(image_features, items, conf.num_workers, "features", "img"),
+        strict=True,
+    ):
+        if conf.matcher == "hdm":
+            feats[n] = f
+        else:
+            sift[n] = f
+        keypoints[n] = kps
+        local_descs.append(desc)
+    return feats, sift, keypoints, local_descs, summary
+
+
 def reconstruct(
     images_dir: str | Path,
     masks_dir: str | Path | None,
@@ -321,7 +465,8 @@ def reconstruct(
     Args:
         images_dir: folder of images (listed recursively).
         masks_dir: masks (``<image name>.png`` or ``<stem>.png``, nonzero = object);
-            None = whole images.
+            None = whole images; "auto" = made first by :func:`sadnet_sfm.segment.
+            segment_images` into ``out_dir/masks``.
         out_dir: output folder; a non-empty one is refused unless ``overwrite``.
         conf: options (defaults when None).
 
@@ -332,11 +477,17 @@ def reconstruct(
     conf = conf if conf is not None else ReconstructConfig()
     t_start = time.perf_counter()
     images_dir, out_dir = Path(images_dir), Path(out_dir)
-    masks_dir = Path(masks_dir) if masks_dir is not None else None
+    auto_masks = masks_dir is not None and str(masks_dir) == "auto"
+    masks_dir = Path(masks_dir) if masks_dir is not None and not auto_masks else None
     if masks_dir is not None and not masks_dir.is_dir():
         raise FileNotFoundError(f"mask directory {masks_dir} does not exist")
     names = list_images(images_dir)
     prepare_output_dir(out_dir, overwrite)
+    if auto_masks:
+        from sadnet_sfm.segment import segment_images
+
+        masks_dir = out_dir / "masks"
+        segment_images(images_dir, masks_dir, overwrite=overwrite)
     write_config(conf, out_dir / "config.json")
     logger.info("reconstruct %d images from %s: %s", len(names), images_dir, to_dict(conf))
     timings: dict[str, float] = {}
@@ -352,53 +503,10 @@ def reconstruct(
         shared = len(set(sizes.values())) == 1
     timings["load"] = time.perf_counter() - t
 
-    # features (working resolution) -> keypoints in original pixels
+    # features (working resolution, canonical frame) -> keypoints in original pixels
     t = time.perf_counter()
-    feats: dict[str, ImageFeatures] = {}
-    sift: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    descriptor = get_descriptor(conf.descriptor) if conf.matcher == "hdm" else None
-    dim = int(descriptor.dim) if descriptor is not None else 128
-    keypoints: dict[str, np.ndarray] = {}
-    local_descs: list[np.ndarray] = []  # for the global (retrieval) descriptors
-
-    def image_features(n: str) -> tuple[Any, np.ndarray, np.ndarray]:
-        """(ImageFeatures or SIFT (xy, desc) at the working resolution, keypoints in
-        original pixels, descriptors) of one image, all inside its original mask."""
-        grey, scale = read_grey(images_dir / n, conf.max_image_size)
-        mask = _resize_mask(masks[n], grey.shape)
-        if conf.matcher == "hdm":
-            f = extract_features(
-                grey, mask, descriptor, conf.stride, conf.refine, conf.min_coverage
-            )
-            f.scale = scale
-            kps = f.keypoints_original()
-            if conf.refine_original and scale < 1.0 and conf.refine == "dog":
-                full, _ = read_grey(images_dir / n, None)
-                kps = refine_keypoints(full, kps, conf.stride / 4.0 / scale,
-                                       max(1, round(0.5 / scale)))
-            # The grid lives on the resized mask; keep only points whose original-resolution
-            # pixel is in the original mask, so that every observation is an object pixel.
-            inside = _inside(masks[n], kps)
-            if conf.keypoint_fraction < 1.0 and f.scores is not None:
-                inside &= _strongest(f.scores, inside, conf.keypoint_fraction)
-            f = f.subset(inside)
-            desc = f.descriptors if f.descriptors is not None else np.zeros((0, dim), np.float32)
-            return f, kps[inside].astype(np.float32), desc
-        xy, desc = sift_features(grey, mask, conf.sift_max_features)
-        xy_orig = ((xy + 0.5) / scale - 0.5).astype(np.float32)
-        inside = _inside(masks[n], xy_orig)
-        return (xy[inside], desc[inside]), xy_orig[inside], desc[inside]
-
-    for n, (f, kps, desc) in zip(
-        names, parallel_map(image_features, names, conf.num_workers, "features", "img"),
-        strict=True,
-    ):
-        if conf.matcher == "hdm":
-            feats[n] = f
-        else:
-            sift[n] = f
-        keypoints[n] = kps
-        local_descs.append(desc)
+    feats, sift, keypoints, local_descs, canonical = _image_features(
+        images_dir, names, masks, conf, timings)
     timings["features"] = time.perf_counter() - t
     num_kps = {n: len(k) for n, k in keypoints.items()}
     logger.info("features: mean %.0f keypoints per image", np.mean(list(num_kps.values())))
@@ -436,6 +544,7 @@ def reconstruct(
                                             conf.num_workers)
         write_two_view_geometries(database, tvgs)
         num_verified = len(tvgs)
+        verified = {pair: len(g.inlier_matches) for pair, g in tvgs.items()}
     else:
         import pycolmap
 
@@ -443,12 +552,19 @@ def reconstruct(
         opts.ransac.max_error = conf.verify.max_error_px
         opts.min_num_inliers = conf.verify.min_num_inliers
         num_verified = verify_matches(database, pairs_txt, opts)
+        verified = {pair: len(g.inlier_matches)
+                    for pair, g in read_database(database).two_view_geometries.items()}
     timings["verification"] = time.perf_counter() - t
+    best_inliers: dict[str, int] = {}
+    for (a, b), k in verified.items():
+        for n in (a, b):
+            best_inliers[n] = max(best_inliers.get(n, 0), k)
 
     extra: dict[str, Any] = {
         "matcher": conf.matcher,
         "images_dir": str(images_dir.resolve()),  # read by `export` / `mesh` / `viz`
         "masks_dir": str(masks_dir.resolve()) if masks_dir is not None else None,
+        "masks_source": "auto" if auto_masks else ("given" if masks_dir else "none"),
         "verification": conf.verification,
         "num_pairs": len(pairs),
         "num_candidate_pairs": num_candidate_pairs,
@@ -460,6 +576,8 @@ def reconstruct(
         else 0.0,
         "shared_camera": bool(shared),
     }
+    if canonical is not None:
+        extra["canonical"] = canonical
     t = time.perf_counter()
     recs = []
     mapping = _mapping_options(conf)
@@ -486,6 +604,11 @@ def reconstruct(
         )
         extra["num_exported_points"] = info["num_points"]
         timings["export"] = time.perf_counter() - t
+    extra["dropped_views"] = dropped_views(names, recs, num_kps, best_inliers,
+                                           mapping.abs_pose_min_num_inliers,
+                                           conf.verify.min_num_inliers)
+    for n, why in extra["dropped_views"].items():
+        logger.warning("view %s not registered: %s", n, why)
     timings["total"] = time.perf_counter() - t_start
     report = write_run_report(out_dir, recs, len(names), timings,
                               masks if masks_dir is not None else None,

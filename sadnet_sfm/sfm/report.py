@@ -174,3 +174,51 @@ def report_from_reconstruction(
         method=method,
         extra=dict(extra or {}),
     )
+
+
+def registered_names(rec: pycolmap.Reconstruction) -> set[str]:
+    """Names of the registered images of a model."""
+    return {rec.images[i].name for i in rec.reg_image_ids()}
+
+
+def dropped_views(
+    names: list[str],
+    recs: list[pycolmap.Reconstruction],
+    num_keypoints: dict[str, int],
+    best_inliers: dict[str, int],
+    min_points: int,
+    min_inliers: int,
+) -> dict[str, str]:
+    """One line per image not registered in the largest model (``recs[0]``) saying why.
+
+    Args:
+        names: every image of the run.
+        recs: the models, largest first (possibly empty).
+        num_keypoints: keypoints (sROI grid points inside the mask) of each image.
+        best_inliers: inliers of each image's best verified pair (0 or absent: none).
+        min_points: fewest points a view can be registered with (the mapper's
+            ``abs_pose_min_num_inliers``).
+        min_inliers: inliers a verified pair needs (``verify.min_num_inliers``).
+
+    Returns:
+        {image name: reason}, in the order of ``names``.
+    """
+    main = registered_names(recs[0]) if recs else set()
+    others = {n: k for k, rec in enumerate(recs[1:], start=1) for n in registered_names(rec)}
+    out: dict[str, str] = {}
+    for n in names:
+        if n in main:
+            continue
+        k, best = num_keypoints.get(n, 0), best_inliers.get(n, 0)
+        if k == 0:
+            out[n] = "no keypoint: the mask is empty or holds no full sROI grid cell"
+        elif k < min_points:
+            out[n] = f"mask has {k} grid points (< {min_points}, the fewest a view registers with)"
+        elif best < min_inliers:
+            out[n] = f"no verified pair with >= {min_inliers} inliers (best: {best})"
+        elif n in others:
+            out[n] = (f"registered only in model {others[n]} (sparse/{others[n]}), not in the "
+                      "largest one")
+        else:
+            out[n] = f"not registered by the mapper (best verified pair: {best} inliers)"
+    return out
