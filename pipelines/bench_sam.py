@@ -5,7 +5,8 @@
     # infrared/visible SAM on the msrs_seg validation split (box recall / precision, IoU)
     python pipelines/bench_sam.py validate --weights W.pt [W2.pt ...] --out outputs/sam_val
     # msrs_flow: eval-matching with SAM sROIs vs box sROIs, and Table I (decay, omega)
-    python pipelines/bench_sam.py matching --weights W.pt --out outputs/sam_matching [--table1]
+    python pipelines/bench_sam.py matching --weights W.pt --out outputs/sam_matching \
+        [--rows boxes,sam,sam_grow0,nodecay,omega0.3,...,omega1.0]
 
 The example views are fixed: the sorted names' first and middle one; IoU is measured on
 every other view. Never trains on msrs_flow.
@@ -106,31 +107,41 @@ def bench_validate(out: Path, weights: list[Path], data: Path, device: str) -> d
     return results
 
 
-def bench_matching(out: Path, weights: Path, data: Path, table1: bool, grow: list[int],
+MATCHING_ROWS = ("boxes", "sam", "sam_grow0", "nodecay",
+                 *(f"omega{o:.1f}" for o in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)))
+
+
+def bench_matching(out: Path, weights: Path, data: Path, rows: list[str], grow: int,
                    device: str) -> dict:
+    """eval-matching (HDM) per row: ``boxes`` (the box protocol), ``sam`` (SAM sROIs grown by
+    ``grow`` px), ``sam_grow0`` (not grown), ``nodecay`` / ``omegaX`` (Table I on SAM sROIs
+    grown by ``grow``: match counts only)."""
     from sadnet_sfm.registration.eval_matching import eval_matching
 
     res = {}
     kw = {"methods": ("hdm",), "overwrite": True}
-    r = eval_matching(data, out / "boxes", roi="boxes", **kw)
-    res["boxes"] = r["methods"]["hdm"] | {"grid": r["grid_points_per_pair"]}
-    for g in grow:
-        r = eval_matching(data, out / f"sam_grow{g}", roi="sam", sam_weights=weights,
-                          sam_options={"grow_px": g, "device": device}, **kw)
-        res[f"sam_grow{g}"] = r["methods"]["hdm"] | {"grid": r["grid_points_per_pair"]}
-    if table1:
-        g = grow[0]
-        rows = {"no decay": {"use_decay": False}}
-        rows |= {f"omega={o:.1f}": {"omega": o} for o in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)}
-        res["table1"] = {}
-        for label, opts in rows.items():
-            r = eval_matching(data, out / f"t1_{label.replace(' ', '_')}", roi="sam",
-                              sam_weights=weights, sam_options={"grow_px": g, "device": device},
-                              stage1_options=opts, **kw)
-            res["table1"][label] = r["methods"]["hdm"]
-            m = r["methods"]["hdm"]
-            print(f"{label}: {m['mean_matches']:.1f} / {m['mean_correct']:.1f} / "
-                  f"{m['accuracy']:.3f}", flush=True)
+    sam = {"roi": "sam", "sam_weights": weights}
+    for row in rows:
+        if row not in MATCHING_ROWS:
+            raise ValueError(f"unknown row {row!r}; choose from {MATCHING_ROWS}")
+        t0 = time.perf_counter()
+        if row == "boxes":
+            r = eval_matching(data, out / row, roi="boxes", **kw)
+        elif row in ("sam", "sam_grow0"):
+            g = grow if row == "sam" else 0
+            r = eval_matching(data, out / row, sam_options={"grow_px": g, "device": device},
+                              **sam, **kw)
+        else:
+            opts = {"use_decay": False} if row == "nodecay" else {"omega": float(row[5:])}
+            r = eval_matching(data, out / row, sam_options={"grow_px": grow, "device": device},
+                              stage1_options=opts, score_epe=False, **sam, **kw)
+        m = r["methods"]["hdm"]
+        res[row] = m | {"grid_points_per_pair": r["grid_points_per_pair"],
+                        "grid_points_vi_per_pair": r["grid_points_vi_per_pair"],
+                        "num_pairs": r["num_pairs"], "seconds": time.perf_counter() - t0}
+        print(f"{row}: {m['mean_matches']:.1f} / {m['mean_correct']:.1f} / "
+              f"{m['accuracy']:.3f}, EPE dense {m['epe_dense_median_px']}, grid "
+              f"{r['grid_points_per_pair']:.1f} ({time.perf_counter() - t0:.0f} s)", flush=True)
     return res
 
 
@@ -143,8 +154,9 @@ def main() -> None:
     ap.add_argument("--sets", default="lego,fox")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--table1", action="store_true")
-    ap.add_argument("--grow", default="8,0", help="sam sROI growth (px) to compare")
+    ap.add_argument("--rows", default="boxes,sam,sam_grow0",
+                    help=f"matching rows, comma separated, of {MATCHING_ROWS}")
+    ap.add_argument("--grow", type=int, default=8, help="growth (px) of the SAM sROIs")
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -159,10 +171,11 @@ def main() -> None:
         if len(args.weights) != 1:
             sys.exit("error: matching needs exactly one --weights W.pt")
         res = bench_matching(args.out, args.weights[0],
-                             args.data or SHARED / "ir_vis" / "msrs_flow", args.table1,
-                             [int(g) for g in args.grow.split(",")], args.device)
-    (args.out / f"{args.what}.json").write_text(json.dumps(res, indent=2, default=float))
-    print(f"wrote {args.out / (args.what + '.json')}")
+                             args.data or SHARED / "ir_vis" / "msrs_flow",
+                             args.rows.split(","), args.grow, args.device)
+    tag = args.what if args.what != "matching" else "matching_" + args.rows.replace(",", "_")
+    (args.out / f"{tag}.json").write_text(json.dumps(res, indent=2, default=float))
+    print(f"wrote {args.out / (tag + '.json')}")
 
 
 if __name__ == "__main__":

@@ -240,6 +240,11 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     return out
 
 
+_NO_EPE = {k: None for k in ("epe_tps", "epe_tps_fixed", "epe_hom", "epe_tps_fine",
+                              "epe_tps_fixed_fine", "epe_hom_fine", "epe_tps_dense",
+                              "epe_hom_dense")} | {"epe_fallback": False, "num_dense": 0}
+
+
 def _summarise(rows: list[dict]) -> dict:
     n = len(rows)
     tm = sum(r["matches"] for r in rows)
@@ -339,6 +344,7 @@ def eval_matching(
     sam_weights: str | Path | None = None,
     sam_options: dict | None = None,
     stage1_options: dict | None = None,
+    score_epe: bool = True,
 ) -> dict:
     """Run the Table II protocol on an msrs_flow-like folder and write OUT/results.{json,md}.
 
@@ -359,6 +365,7 @@ def eval_matching(
             ``device``).
         stage1_options: overrides of the stage-1 HDM options (``matching.hdm.HDMConfig``,
             e.g. ``{"omega": 0.3}`` or ``{"use_decay": False}``: Table I).
+        score_epe: False skips the transforms and EPEs (match counts only; EPE keys None).
 
     Returns:
         The results dict written to ``OUT/results.json`` (see the module docstring).
@@ -510,9 +517,9 @@ def eval_matching(
             p0, p1 = runners[meth]()
             secs = time.perf_counter() - t0
             ok = is_correct(p0, p1, pair.gt, CORRECT_PX) if len(p0) else np.zeros(0, bool)
-            scores = _epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, fine_conf,
-                                dense_conf if meth.startswith("hdm") else DenseConfig(stride=0),
-                                reg_conf.min_inliers)
+            scores = (_epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, fine_conf,
+                                 dense_conf if meth.startswith("hdm") else DenseConfig(stride=0),
+                                 reg_conf.min_inliers) if score_epe else _NO_EPE)
             rows[meth].append({"name": name, "matches": int(len(p0)), "correct": int(ok.sum()),
                                **scores, "seconds": secs})
         logger.info("eval-matching %s: %s", name, {m: (rows[m][-1]["matches"],
