@@ -180,6 +180,18 @@ def _add_viz(sub: argparse._SubParsersAction) -> None:
                    help="masks folder (default: the one recorded in OUT/report.json)")
 
 
+def _add_mesh(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("mesh", help="object mesh on the CPU (visual hull from the masks + the "
+                       "sparse points, Poisson): OUT/mesh.ply and OUT/mesh.glb")
+    p.add_argument("out", type=Path, help="a reconstruct output folder")
+    p.add_argument("--resolution", type=int, default=None,
+                   help="voxels along the longest side of the carving box (default 128)")
+    p.add_argument("--images", type=Path, default=None,
+                   help="images folder (default: the one recorded in OUT/report.json)")
+    p.add_argument("--masks", type=Path, default=None,
+                   help="masks folder (default: the one recorded in OUT/report.json)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sadnet-sfm",
@@ -189,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (_add_reconstruct, _add_baseline, _add_evaluate, _add_demo, _add_register,
-                _add_eval_matching, _add_export, _add_viz):
+                _add_eval_matching, _add_export, _add_viz, _add_mesh):
         add(sub)
     return parser
 
@@ -345,6 +357,18 @@ def cmd_viz(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_mesh(args: argparse.Namespace) -> int:
+    from .handoff.mesh import MeshConfig, mesh_reconstruction, write_mesh_report
+
+    conf = MeshConfig() if args.resolution is None else MeshConfig(resolution=args.resolution)
+    res = mesh_reconstruction(args.out, conf, images_dir=args.images, masks_dir=args.masks)
+    write_mesh_report(Path(args.out), res)
+    print(json.dumps({"ply": str(res.ply), "glb": str(res.glb), "vertices": res.num_vertices,
+                      "triangles": res.num_triangles, "seconds": round(res.seconds, 1)},
+                     indent=2))
+    return 0
+
+
 def _print_summary(report) -> None:
     d = report if isinstance(report, dict) else report.to_dict()
     keys = ("num_images", "num_registered", "num_points3d", "mean_reprojection_error_px",
@@ -362,6 +386,7 @@ COMMANDS = {
     "eval-matching": cmd_eval_matching,
     "export": cmd_export,
     "viz": cmd_viz,
+    "mesh": cmd_mesh,
 }
 
 

@@ -626,6 +626,9 @@ def evaluate_output(
         metrics["object_fraction"] = float("nan") if frac is None else float(frac)
     if reference.object_mesh is not None:
         metrics.update(surface_error(rec, reference, reference.object_mesh))
+        from sadnet_sfm.handoff.mesh import evaluate_mesh  # OUT/mesh.ply of `sadnet-sfm mesh`
+
+        metrics.update(evaluate_mesh(out_dir, rec, reference))
     report_path = out_dir / "report.json"
     report: dict[str, Any] = {}
     if report_path.is_file():
