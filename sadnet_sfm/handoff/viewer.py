@@ -253,7 +253,7 @@ def _read_report(run_dir: Path) -> dict[str, Any]:
         return {}
 
 
-def _fmt(v: Any, spec: str = ".3f") -> str:
+def _fmt(v: Any, spec: str = ".4g") -> str:
     if v is None:
         return "–"
     if isinstance(v, bool):
