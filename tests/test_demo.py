@@ -43,6 +43,7 @@ def test_demo_outputs(demo_dir: Path) -> None:
 
     table = (demo_dir / "comparison.md").read_text()
     assert "| object fraction |" in table and "baseline" in table
+    assert "| pose AUC@2deg" in table and "| relative rotation error median" in table
     obj = demo_dir / "object"
     rec = pycolmap.Reconstruction(str(obj / "sparse" / "0"))
     report = json.loads((obj / "report.json").read_text())
@@ -91,6 +92,9 @@ def test_evaluate_command_adds_pose_error(demo_dir: Path, capsys) -> None:
                  str(scene / "reference.json"), "--masks", str(scene / "masks")])
     assert code == 0
     report = json.loads((demo_dir / "baseline" / "report.json").read_text())
-    for key in ("rotation_deg_median", "rotation_deg_max", "center_rel_median"):
-        assert np.isfinite(report["pose_error"][key])
+    for key in ("rotation_deg_median", "rotation_deg_max", "center_rel_median",
+                "relative_rotation_deg_median", "relative_translation_deg_median",
+                "pose_auc_2deg", "rotation_deg_median_center_aligned"):
+        assert np.isfinite(report["pose_error"][key]), key
+    assert 0.0 <= report["pose_error"]["pose_auc_2deg"] <= 1.0
     assert report["object_fraction"] < 0.5

@@ -57,9 +57,11 @@ def fox(tmp_path_factory: pytest.TempPathFactory) -> dict:
     model, params = reference_intrinsics(data.reference)
     conf = ReconstructConfig(intrinsics={"model": model, "params": params})
     ours = _run(data.images_dir, data.masks_dir, data.reference, tmp / "ours", conf)
-    masked = run_colmap_sift(data.images_dir, tmp / "colmap_masked", masks_dir=data.masks_dir,
-                             camera_model=model, camera_params=params)
-    return {"ours": ours, "colmap_masked": masked.to_dict(), "data": data, "conf": conf,
+    run_colmap_sift(data.images_dir, tmp / "colmap_masked", masks_dir=data.masks_dir,
+                    camera_model=model, camera_params=params)
+    evaluate_output(tmp / "colmap_masked", data.reference, masks_dir=data.masks_dir)
+    masked = json.loads((tmp / "colmap_masked" / "report.json").read_text())
+    return {"ours": ours, "colmap_masked": masked, "data": data, "conf": conf,
             "database": tmp / "ours" / "database.db"}
 
 
@@ -86,18 +88,26 @@ def test_fox_object_only_beats_masked_colmap(fox: dict) -> None:
     assert ours["object_fraction"] >= 0.98
     object_points = ours["object_fraction"] * ours["num_points3d"]
     assert object_points >= 2 * masked["num_points3d"]
-    # measured with the true intrinsics: median 0.266-0.273 deg, max 0.93-1.03 deg against
-    # transforms.json (COLMAP masked SIFT, same intrinsics: 37/50 registered, 0.262 deg)
+    # Measured with the true intrinsics against transforms.json (one loaded-machine run,
+    # BENCHMARKS.md): rotation-aware median / max 0.293 / 0.973 deg (centre-only aligned
+    # 0.318 / 1.04; earlier runs 0.266-0.273), relative rotation median 0.439 deg, pose
+    # AUC@2deg 0.730. COLMAP masked SIFT, same intrinsics: 37/50 registered, 0.171 / 0.655,
+    # relative 0.281, AUC@2deg 0.418 (its 13 unregistered cameras' pairs count as failed).
     assert ours["pose_error"]["rotation_deg_median"] <= 0.5
     assert ours["pose_error"]["num_compared"] == 50
+    assert ours["pose_error"]["pose_auc_2deg"] > masked["pose_error"]["pose_auc_2deg"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 2: fox median rotation error 0.27-0.32 deg "
-                   "against transforms.json with the true intrinsics. The reference is a "
-                   "full-scene COLMAP model (0.022 deg); COLMAP's own object points, "
-                   "adjusted from those poses, go 0.31-0.54 deg away, and our "
-                   "observations fit our poses better than the reference's under five "
-                   "losses (pipelines/diagnose_pose_bias.py, BENCHMARKS.md)")
+@pytest.mark.xfail(strict=True, reason="issue 2: fox median rotation error after the "
+                   "rotation-aware alignment 0.293 deg (relative rotation 0.439) against "
+                   "transforms.json with the true intrinsics. The reference is a full-scene "
+                   "COLMAP model (COLMAP full-scene SIFT: 0.019, relative 0.027); masked "
+                   "COLMAP SIFT is 0.171 / 0.281 on its 37 cameras (ours on those 37: "
+                   "0.244 / 0.334); for both object-only runs the relative rotation error "
+                   "grows with the baseline (a smooth deformation of the camera set, not "
+                   "per-camera noise), and our observations fit our poses better than the "
+                   "reference's under five losses (pipelines/diagnose_pose_bias.py, "
+                   "BENCHMARKS.md)")
 def test_fox_rotation_target(fox: dict) -> None:
     assert fox["ours"]["pose_error"]["rotation_deg_median"] <= 0.2
 
