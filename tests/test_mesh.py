@@ -86,3 +86,21 @@ def test_cli_mesh(meshed, capsys):
     printed = json.loads(capsys.readouterr().out)
     assert printed["vertices"] > 0
     assert json.loads((run["out"] / "report.json").read_text())["mesh"]["num_vertices"] > 0
+
+
+def test_rendered_mesh_covers_the_mask(meshed):
+    import open3d as o3d
+
+    from sadnet_sfm.handoff.mesh import render_mesh
+
+    run, res = meshed
+    mesh = o3d.io.read_triangle_mesh(str(res.ply))
+    rec = run["rec"]
+    image = rec.images[sorted(rec.reg_image_ids())[0]]
+    pose = image.cam_from_world()
+    img = render_mesh(mesh, rec.cameras[image.camera_id], np.asarray(pose.rotation.matrix()),
+                      np.asarray(pose.translation), background=(255, 0, 255))
+    drawn = np.any(img != (255, 0, 255), axis=2)
+    mask = run["masks"][image.name]
+    iou = (drawn & mask).sum() / (drawn | mask).sum()
+    assert iou > 0.9

@@ -55,8 +55,12 @@ class MeshConfig:
         point_radius_voxels: hull samples within this distance of an object point are
             replaced by the points.
         poisson_depth: octree depth of the Poisson reconstruction.
-        density_quantile: vertices with a Poisson density below this quantile are removed.
+        density_quantile: vertices with a Poisson density below this quantile are removed
+            (0: none; the hull cut bounds the surface, and trimming opens holes where the
+            samples are sparse).
         hull_tolerance_voxels: vertices farther than this outside the hull are removed.
+        refine_with_points: add the object points to the Poisson samples (False: the
+            visual hull alone).
     """
 
     resolution: int = 128
@@ -66,8 +70,9 @@ class MeshConfig:
     min_views: int = 3
     point_radius_voxels: float = 1.5
     poisson_depth: int = 8
-    density_quantile: float = 0.02
+    density_quantile: float = 0.0
     hull_tolerance_voxels: float = 1.0
+    refine_with_points: bool = True
 
     def __post_init__(self) -> None:
         if not 16 <= self.resolution <= 512:
@@ -271,7 +276,8 @@ def poisson_mesh(samples: np.ndarray, normals: np.ndarray, points: np.ndarray, g
     grown = ndimage.binary_dilation(grid.occupancy, iterations=max(1, int(np.ceil(tol))))
     grown_field = np.pad(grown, 2).astype(np.float32)
     in_hull = _inside_field(grid, grown_field, verts) > 0.5
-    low = density < np.quantile(density, conf.density_quantile)
+    low = (density < np.quantile(density, conf.density_quantile) if conf.density_quantile > 0
+           else np.zeros(len(density), bool))
     mesh.remove_vertices_by_mask(~in_hull | low)
     mesh.remove_degenerate_triangles()
     mesh.remove_unreferenced_vertices()
@@ -372,7 +378,8 @@ def mesh_reconstruction(
         raise RuntimeError("the visual hull is empty: the masks do not agree with the "
                            "cameras (check the masks folder)")
     samples, normals, field = hull_samples(grid)
-    mesh = poisson_mesh(samples, normals, points, grid, field, conf)
+    mesh = poisson_mesh(samples, normals, points if conf.refine_with_points else points[:0],
+                        grid, field, conf)
     imgs = {v.name: read_image(images / v.name) for v in views}
     mesh.vertex_colors = o3d.utility.Vector3dVector(vertex_colours(mesh, views, imgs))
     ply, glb = out_dir / "mesh.ply", out_dir / "mesh.glb"
@@ -476,3 +483,36 @@ def write_mesh_report(out_dir: Path, result: MeshResult) -> None:
                       "hull_voxels": result.hull_voxels, "voxel_size": result.voxel_size,
                       "seconds": result.seconds}
     path.write_text(json.dumps(report, indent=2) + "\n")
+
+
+def render_mesh(mesh, camera: pycolmap.Camera, R: np.ndarray, t: np.ndarray,
+                background: tuple[int, int, int] = (255, 255, 255)) -> np.ndarray:
+    """uint8 (H, W, 3) picture of a vertex-coloured open3d mesh seen by a PINHOLE-like
+    ``camera`` at world-to-camera (R, t): ray casting, interpolated vertex colours times a
+    headlight Lambert term (no GPU, no display)."""
+    import open3d as o3d
+
+    w, h = int(camera.width), int(camera.height)
+    cols, rows = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays_cam = np.asarray(camera.cam_from_img(np.stack([cols.ravel(), rows.ravel()], 1)))
+    d = np.concatenate([rays_cam, np.ones((len(rays_cam), 1))], axis=1) @ R  # R^T d
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    centre = -R.T @ t
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    rays = np.concatenate([np.repeat(centre[None], len(d), 0), d], axis=1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    prim = hit["primitive_ids"].numpy().astype(np.int64)
+    ok = np.isfinite(hit["t_hit"].numpy())
+    out = np.tile(np.asarray(background, np.float64), (len(d), 1))
+    if ok.any():
+        tris = np.asarray(mesh.triangles)[prim[ok]]
+        uv = hit["primitive_uvs"].numpy()[ok]
+        bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+        colours = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full(
+            (len(mesh.vertices), 3), 0.7)
+        col = (colours[tris] * bary[..., None]).sum(axis=1)
+        n = hit["primitive_normals"].numpy()[ok]
+        shade = 0.35 + 0.65 * np.abs((n * d[ok]).sum(axis=1))
+        out[ok] = np.clip(col * shade[:, None] * 255.0, 0, 255)
+    return out.reshape(h, w, 3).astype(np.uint8)
