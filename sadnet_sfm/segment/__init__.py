@@ -1,0 +1,524 @@
+"""Automatic object masks for multi-view captures (``sadnet-sfm segment``).
+
+:func:`segment_images` writes ``OUT/<image name>.png`` (255 = object, COLMAP's naming),
+``OUT/overlays.jpg`` (contact sheet) and ``OUT/segment_report.json``. Methods:
+
+- ``salient``: the U²-Net-p first guess of each image alone (:mod:`.salient`), refined
+  against the image (:mod:`.refine`);
+- ``auto`` (default): rough cameras from a quick whole-image reconstruction
+  (:mod:`.cameras`), the fixation point and a voxel hull of the first guesses with a vote
+  (:mod:`.multiview`), re-projected into every view and refined, twice; a view whose
+  first guess disagrees with the hull gets the re-projected hull as its prior. Without
+  onnxruntime it runs as ``carve``; without usable cameras it falls back to ``salient``
+  and the report says so;
+- ``carve``: the same loop seeded from the fixation point and the sparse points alone;
+- ``sam`` / ``examples``: the SA-DNet semantic-aware network (:mod:`.learned`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from sadnet_sfm.config import to_dict
+from sadnet_sfm.io.images import list_images, mask_path_for, read_image, read_mask
+from sadnet_sfm.segment.cameras import CameraConfig, QuickModel, ViewCamera, quick_cameras
+from sadnet_sfm.segment.multiview import (
+    Fixation,
+    HullConfig,
+    fixation_point,
+    project_hull,
+    visual_hull,
+)
+from sadnet_sfm.segment.refine import RefineConfig, grabcut_refine, keep_components
+
+logger = logging.getLogger("sadnet_sfm")
+
+METHODS = ("auto", "salient", "carve", "examples", "sam")
+#: everything :func:`segment_images` writes besides the masks
+PRODUCTS = ("overlays.jpg", "segment_report.json")
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """Options of :func:`segment_images`.
+
+    Attributes:
+        method: one of :data:`METHODS`.
+        work_size: long side (px) at which masks are refined (the masks are written at
+            the images' own size).
+        hull_size: long side (px) of the masks that carve the hull.
+        salient_threshold: saliency above which a pixel is object, as a share of the
+            image's peak saliency (rembg's min-max normalisation).
+        min_saliency: an image whose peak saliency (the network's sigmoid) stays below
+            this has no salient object: its first guess is empty.
+        replace_below: a view's first guess is replaced by the re-projected hull when it
+            covers less than this share of the hull's silhouette, or when more than
+            ``outside_above`` of it lies outside the (slightly grown) silhouette.
+        rounds: hull + refinement rounds.
+        hull_tolerance: per round, the share of views whose masks may leave a voxel out.
+        min_registered: the multi-view loop needs at least this share of the views
+            registered by the quick reconstruction (else: per-image fallback).
+        min_conditioning: the optical axes must pin the fixation point down (smallest
+            eigenvalue of mean(I - d d^T)); all-parallel axes (a static camera, a
+            turntable reconstructed on its background) give 0.
+        min_coverage: a mask covering less of its image than this is reported empty.
+        sam_weights, classes, device: ``method="sam"``.
+        examples_dir: ``method="examples"``: masks the user drew for some of the images.
+    """
+
+    method: str = "auto"
+    work_size: int = 800
+    hull_size: int = 320
+    salient_threshold: float = 0.5
+    min_saliency: float = 0.3
+    replace_below: float = 0.5
+    outside_above: float = 0.25
+    rounds: int = 2
+    hull_tolerance: tuple[float, ...] = (0.2, 0.1)
+    min_registered: float = 0.5
+    min_conditioning: float = 0.02
+    min_coverage: float = 0.002
+    cameras: CameraConfig = field(default_factory=CameraConfig)
+    hull: HullConfig = field(default_factory=lambda: HullConfig(resolution=96,
+                                                                coarse_resolution=32))
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    sam_weights: str | None = None
+    classes: tuple[str, ...] | None = None
+    device: str = "cpu"
+    examples_dir: str | None = None
+    num_threads: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.rounds < 1 or len(self.hull_tolerance) < 1:
+            raise ValueError(f"rounds must be >= 1 and hull_tolerance non-empty: {self}")
+        if self.work_size < 32 or self.hull_size < 32:
+            raise ValueError(f"work_size and hull_size must be >= 32, got {self}")
+        if self.method == "sam" and not self.sam_weights:
+            raise ValueError("--method sam needs --sam-weights W (train W with "
+                             "`python pipelines/train_sam.py --data DIR --out W`)")
+        if self.method == "examples" and not self.examples_dir:
+            raise ValueError("--method examples needs --examples DIR (masks you drew for "
+                             "some of the images, named DIR/<image name>.png)")
+
+
+@dataclass
+class ViewResult:
+    """Per image: the mask (work size) and how it was obtained."""
+
+    mask: np.ndarray
+    source: str
+    first_guess_coverage: float | None = None  # of the hull silhouette
+    first_guess_outside: float | None = None  # share of the first guess outside it
+    replaced: bool = False
+    hull_iou: float | None = None  # final mask vs. the last re-projected hull
+
+
+def _work_image(path: Path, size: int) -> tuple[np.ndarray, tuple[int, int]]:
+    rgb = read_image(path)
+    h, w = rgb.shape[:2]
+    s = min(1.0, size / max(h, w))
+    if s < 1.0:
+        rgb = cv2.resize(rgb, (max(1, round(w * s)), max(1, round(h * s))),
+                         interpolation=cv2.INTER_AREA)
+    return rgb, (w, h)
+
+
+def _resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """bool mask resized to (W, H) (smooth boundary: bilinear, then > 0.5)."""
+    if mask.shape[::-1] == tuple(size):
+        return mask
+    up = cv2.resize(mask.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+    return up > 0.5
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def _grow(mask: np.ndarray, r: int) -> np.ndarray:
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
+
+
+def _salient_guesses(rgbs: dict[str, np.ndarray], conf: SegmentConfig) -> dict[str, np.ndarray]:
+    from tqdm import tqdm
+
+    from sadnet_sfm.segment.salient import SalientNet
+
+    net = SalientNet(num_threads=conf.num_threads)
+    out = {}
+    for name in tqdm(rgbs, desc="salient", unit="img"):
+        raw = net.predict(rgbs[name], normalise=False)
+        peak = float(raw.max())
+        if peak < conf.min_saliency:
+            out[name] = np.zeros(raw.shape, bool)  # nothing stands out in this image
+        else:
+            out[name] = raw > conf.salient_threshold * peak
+    return out
+
+
+def _usable_cameras(model: QuickModel, names: list[str],
+                    conf: SegmentConfig) -> tuple[Fixation | None, str | None]:
+    """(fixation point, None) when the quick model supports the multi-view loop, else
+    (None, why not)."""
+    if model.error:
+        return None, model.error
+    n = len(model.cameras)
+    if n < max(3, conf.min_registered * len(names)):
+        return None, (f"the whole-image reconstruction registered only {n} of {len(names)} "
+                      "views")
+    fix = fixation_point(model.cameras)
+    if fix.conditioning < conf.min_conditioning or fix.spread < 0.05:
+        return None, ("the cameras of the whole-image reconstruction do not converge on a "
+                      "point (static camera or a turntable reconstructed on its background: "
+                      f"conditioning {fix.conditioning:.3f}, spread {fix.spread:.3f})")
+    if fix.in_front < 0.8:
+        return None, (f"the point nearest all optical axes is in front of only "
+                      f"{fix.in_front:.0%} of the cameras")
+    return fix, None
+
+
+def _refine_all(rgbs: dict[str, np.ndarray], priors: dict[str, np.ndarray],
+                hulls: dict[str, np.ndarray], conf: RefineConfig) -> dict[str, np.ndarray]:
+    from tqdm import tqdm
+
+    return {n: grabcut_refine(rgbs[n], priors[n], hulls[n], conf)
+            for n in tqdm(priors, desc="refine", unit="img")}
+
+
+def _carve_seeds(model: QuickModel, fix: Fixation, rgbs: dict[str, np.ndarray],
+                 sizes: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
+    """First guesses without a network: GrabCut from the sparse points near the fixation
+    point (object) and those far from it (background), per registered view."""
+    radius = 0.5 * fix.min_distance
+    pts = model.points
+    d = np.linalg.norm(pts - fix.point, axis=1) if len(pts) else np.zeros(0)
+    near, far = pts[d <= radius], pts[d > radius]
+    out = {}
+    for name, cam in model.cameras.items():
+        rgb = rgbs[name]
+        h, w = rgb.shape[:2]
+        s = w / float(sizes[name][0])
+        trimap = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
+        uv_n, _ = cam.project(near)
+        uv_n = uv_n[np.isfinite(uv_n).all(1)] * s
+        uv_n = uv_n[(uv_n[:, 0] >= 0) & (uv_n[:, 0] < w) & (uv_n[:, 1] >= 0)
+                    & (uv_n[:, 1] < h)]
+        if len(uv_n) < 8:
+            out[name] = np.zeros((h, w), bool)
+            continue
+        hull_poly = cv2.convexHull(uv_n.astype(np.float32)).astype(np.int32)
+        region = np.zeros((h, w), np.uint8)
+        cv2.fillConvexPoly(region, hull_poly, 1)
+        trimap[region > 0] = cv2.GC_PR_FGD
+        r = max(2, round(0.01 * max(h, w)))
+        uv_f, _ = cam.project(far)
+        uv_f = uv_f[np.isfinite(uv_f).all(1)] * s
+        for u, v in uv_f.astype(np.int64):
+            if 0 <= u < w and 0 <= v < h and not region[v, u]:
+                cv2.circle(trimap, (int(u), int(v)), r, cv2.GC_BGD, -1)
+        trimap[:2], trimap[-2:], trimap[:, :2], trimap[:, -2:] = (cv2.GC_BGD,) * 4
+        bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+        try:
+            cv2.grabCut(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), trimap, None, bgd, fgd, 4,
+                        cv2.GC_INIT_WITH_MASK)
+            m = (trimap == cv2.GC_FGD) | (trimap == cv2.GC_PR_FGD)
+        except cv2.error:
+            m = region > 0
+        out[name] = keep_components(m, 0.05)
+    return out
+
+
+def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
+               model: QuickModel, fix: Fixation, guesses: dict[str, np.ndarray],
+               conf: SegmentConfig, info: dict[str, Any]) -> dict[str, ViewResult]:
+    """The hull + refinement loop on the registered views (``guesses``: first guesses
+    at work size, None where there is none)."""
+    cams: dict[str, ViewCamera] = model.cameras
+    names = [n for n in rgbs if n in cams]
+    current = {n: guesses[n] for n in names}
+    results: dict[str, ViewResult] = {}
+    for rnd in range(conf.rounds):
+        tol = conf.hull_tolerance[min(rnd, len(conf.hull_tolerance) - 1)]
+        t = time.perf_counter()
+        small = {}
+        for n in names:
+            h, w = current[n].shape
+            s = conf.hull_size / max(h, w)
+            small[n] = cv2.resize(current[n].astype(np.uint8),
+                                  (max(1, round(w * s)), max(1, round(h * s))),
+                                  interpolation=cv2.INTER_AREA) > 0
+        hull = visual_hull({n: cams[n] for n in names}, small, fix,
+                           _replace(conf.hull, tolerance=tol), sizes)
+        info.setdefault("hull_voxels", []).append(hull.num_occupied)
+        if hull.num_occupied == 0:
+            raise ValueError("no object found: the masks of the views have no common 3D "
+                             "region around the point the cameras look at")
+        silhouettes = {}
+        for n in names:
+            h, w = rgbs[n].shape[:2]
+            sil = project_hull(hull, cams[n], (h, w), w / float(sizes[n][0]))
+            silhouettes[n] = sil
+        info.setdefault("hull_s", []).append(time.perf_counter() - t)
+        priors = {}
+        for n in names:
+            sil, g = silhouettes[n], current[n]
+            grown = _grow(sil, max(2, round(0.01 * max(sil.shape))))
+            cov = float((g & sil).sum() / max(sil.sum(), 1))
+            outside = float((g & ~grown).sum() / max(g.sum(), 1))
+            replaced = cov < conf.replace_below or outside > conf.outside_above
+            priors[n] = sil if replaced else g & grown
+            if rnd == 0:
+                results[n] = ViewResult(g, "", cov, outside, replaced)
+            elif replaced:
+                results[n].replaced = True
+        current = _refine_all(rgbs, priors, silhouettes, conf.refine)
+        for n in names:
+            results[n].mask = current[n]
+            results[n].hull_iou = _iou(current[n], silhouettes[n])
+    return results
+
+
+def _replace(conf: Any, **kw: Any) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(conf, **kw)
+
+
+def _per_image(rgbs: dict[str, np.ndarray], guesses: dict[str, np.ndarray],
+               conf: SegmentConfig, source: str) -> dict[str, ViewResult]:
+    """Each first guess refined against its image alone (no multi-view check)."""
+    hulls = {n: _grow(g, max(3, round(0.03 * max(g.shape)))) for n, g in guesses.items()}
+    refined = _refine_all(rgbs, guesses, hulls, conf.refine)
+    return {n: ViewResult(refined[n], source) for n in guesses}
+
+
+def check_examples(examples_dir: Path, names: list[str]) -> dict[str, Path]:
+    """Example masks named after images: ``{image name: mask path}``.
+
+    Raises:
+        FileNotFoundError: the folder does not exist.
+        ValueError: it holds no mask, or masks naming images that are not in the image
+            folder (all such files are named).
+    """
+    examples_dir = Path(examples_dir)
+    if not examples_dir.is_dir():
+        raise FileNotFoundError(f"examples folder {examples_dir} does not exist")
+    files = sorted(p for p in examples_dir.rglob("*") if p.is_file()
+                   and p.suffix.lower() == ".png")
+    if not files:
+        raise ValueError(f"examples folder {examples_dir} holds no mask (.png named "
+                         "<image name>.png, e.g. IMG_0001.jpg.png)")
+    by_colmap = {f"{n}.png": n for n in names}
+    by_stem = {str(Path(n).with_suffix(".png")): n for n in names}
+    found, unknown = {}, []
+    for f in files:
+        rel = f.relative_to(examples_dir).as_posix()
+        name = by_colmap.get(rel) or by_stem.get(rel)
+        if name is None:
+            unknown.append(str(f))
+        else:
+            found[name] = f
+    if unknown:
+        raise ValueError(f"example masks name images that are not in the image folder: "
+                         f"{', '.join(unknown)}; name each mask <image name>.png after an "
+                         "image of the folder")
+    return found
+
+
+def _learned(method: str, images_dir: Path, names: list[str], rgbs: dict[str, np.ndarray],
+             conf: SegmentConfig, examples: dict[str, Path]) -> dict[str, ViewResult]:
+    from sadnet_sfm.segment import learned
+
+    full = {n: read_image(images_dir / n) for n in names}
+    if method == "sam":
+        masks = learned.segment_sam(full, Path(conf.sam_weights),
+                                    list(conf.classes) if conf.classes else None, conf.device)
+    else:
+        ex = {}
+        for n, p in examples.items():
+            h, w = full[n].shape[:2]
+            ex[n] = read_mask(p, (h, w))
+        masks = learned.segment_from_examples(full, ex)
+    out = {}
+    for n in names:
+        h, w = rgbs[n].shape[:2]
+        m = cv2.resize(np.asarray(masks[n], np.uint8), (w, h),
+                       interpolation=cv2.INTER_NEAREST) > 0
+        out[n] = ViewResult(m, "example" if n in examples else method)
+    return out
+
+
+def segment_images(images_dir: str | Path, out_dir: str | Path,
+                   conf: SegmentConfig | None = None, overwrite: bool = False) -> dict[str, Any]:
+    """Object masks for every image of ``images_dir``, written to ``out_dir``.
+
+    Returns the report (also ``out_dir/segment_report.json``): per image the mask's
+    coverage, its ``source`` and whether the multi-view check replaced the first guess.
+
+    Raises:
+        FileExistsError: ``out_dir`` already holds masks or products (without
+            ``overwrite``); nothing is written then.
+        ValueError: no object found in any image; bad examples; unknown method.
+        RuntimeError: ``method="salient"`` without onnxruntime (the message says how to
+            install the extra).
+    """
+    conf = conf or SegmentConfig()
+    t0 = time.perf_counter()
+    images_dir, out_dir = Path(images_dir), Path(out_dir)
+    names = list_images(images_dir)
+    examples = check_examples(Path(conf.examples_dir), names) if conf.method == "examples" \
+        else {}
+    _check_output(out_dir, names, overwrite)
+    from sadnet_sfm.segment.salient import salient_available
+
+    method = conf.method
+    notes: list[str] = []
+    unavailable = salient_available()
+    if method == "salient" and unavailable:
+        raise RuntimeError(f"--method salient needs the U2-Net-p network: {unavailable}")
+    if method == "auto" and unavailable:
+        msg = (f"the salient first guess is unavailable ({unavailable}); segmenting with "
+               "--method carve (fixation point and sparse points only)")
+        logger.warning("%s", msg)
+        notes.append(msg)
+        method = "carve"
+    logger.info("segment %d images of %s (method %s)", len(names), images_dir, method)
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    rgbs, sizes = {}, {}
+    for n in names:
+        rgbs[n], sizes[n] = _work_image(images_dir / n, conf.work_size)
+    timings["load"] = time.perf_counter() - t
+
+    info: dict[str, Any] = {}
+    if method in ("sam", "examples"):
+        t = time.perf_counter()
+        results = _learned(method, images_dir, names, rgbs, conf, examples)
+        timings[method] = time.perf_counter() - t
+    else:
+        guesses: dict[str, np.ndarray] = {}
+        if method in ("auto", "salient"):
+            t = time.perf_counter()
+            guesses = _salient_guesses(rgbs, conf)
+            timings["salient"] = time.perf_counter() - t
+        results = {}
+        fix = None
+        if method in ("auto", "carve"):
+            t = time.perf_counter()
+            model = quick_cameras(images_dir, names, conf.cameras,
+                                  work_dir=out_dir.parent if out_dir.parent.is_dir() else None)
+            timings["cameras"] = time.perf_counter() - t
+            fix, why = _usable_cameras(model, names, conf)
+            info["registered"] = len(model.cameras)
+            if fix is None:
+                msg = f"multi-view check skipped: {why}; each image is segmented alone"
+                logger.warning("%s", msg)
+                notes.append(msg)
+            else:
+                info["fixation_point"] = fix.point.tolist()
+                t = time.perf_counter()
+                if method == "carve":
+                    guesses.update(_carve_seeds(model, fix, rgbs, sizes))
+                results = _multiview(rgbs, sizes, model, fix, guesses, conf, info)
+                for r in results.values():
+                    r.source = "hull" if r.replaced else (
+                        "salient+hull" if method == "auto" else "carve")
+                timings["multiview"] = time.perf_counter() - t
+        rest = [n for n in names if n not in results]
+        if rest:
+            if not guesses:
+                raise ValueError(
+                    "no object found: without the salient network (onnxruntime) the masks "
+                    "come from the cameras alone, and the whole-image reconstruction gave "
+                    f"none usable for {len(rest)} images ({notes[-1] if notes else ''}); "
+                    'install the extra: pip install "sadnet_sfm[segment]"')
+            t = time.perf_counter()
+            source = "salient" if method == "salient" or fix is None else "salient (unregistered)"
+            results.update(_per_image(rgbs, {n: guesses[n] for n in rest}, conf, source))
+            timings["per_image"] = time.perf_counter() - t
+
+    coverage = {n: float(results[n].mask.mean()) for n in names}
+    empty = [n for n in names if coverage[n] < conf.min_coverage]
+    if len(empty) == len(names):
+        raise ValueError(f"no object found in any of the {len(names)} images of {images_dir} "
+                         "(every mask is empty); give masks with --masks, or try "
+                         "--method examples with a few masks you draw")
+    t = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    full_masks = {}
+    for n in names:
+        m = _resize_mask(results[n].mask, sizes[n])
+        if n in examples:
+            m = read_mask(examples[n], sizes[n][::-1])
+        full_masks[n] = m
+        dst = out_dir / f"{n}.png"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(m.astype(np.uint8) * 255).save(dst)
+    from sadnet_sfm.segment.overlays import contact_sheet
+
+    contact_sheet([(n, rgbs[n], results[n].mask) for n in names], out_dir / "overlays.jpg",
+                  notes={n: _note(results[n]) for n in names})
+    timings["write"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    report = {
+        "images_dir": str(images_dir),
+        "method": method,
+        "requested_method": conf.method,
+        "notes": notes,
+        "num_images": len(names),
+        "num_replaced": sum(r.replaced for r in results.values()),
+        "empty": empty,
+        "images": {n: {"coverage": coverage[n], "source": results[n].source,
+                       "replaced_by_hull": results[n].replaced,
+                       "first_guess_hull_coverage": results[n].first_guess_coverage,
+                       "first_guess_outside_hull": results[n].first_guess_outside,
+                       "hull_iou": results[n].hull_iou} for n in names},
+        "multiview": info,
+        "timings_s": timings,
+        "config": to_dict(conf),
+    }
+    (out_dir / "segment_report.json").write_text(json.dumps(report, indent=2) + "\n")
+    for n in empty:
+        logger.warning("no object found in %s: its mask is empty", n)
+    logger.info("segment: %d masks in %s (%d replaced by the hull), %.1f s (%s)", len(names),
+                out_dir, report["num_replaced"], timings["total"],
+                ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
+    return report
+
+
+def _note(r: ViewResult) -> str:
+    return "hull" if r.replaced else ""
+
+
+def _check_output(out_dir: Path, names: list[str], overwrite: bool) -> None:
+    """Refuse to overwrite earlier masks or products unless ``overwrite``."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FileExistsError(f"output path {out_dir} exists and is not a folder; choose "
+                              "another --out")
+    if overwrite or not out_dir.is_dir():
+        return
+    clash = [p for p in PRODUCTS if (out_dir / p).exists()]
+    for n in names:
+        try:
+            clash.append(mask_path_for(out_dir, n).name)
+        except FileNotFoundError:
+            pass
+        if len(clash) > 3:
+            break
+    if clash:
+        raise FileExistsError(f"output folder {out_dir} already holds masks or products "
+                              f"({', '.join(clash[:4])}); pass --overwrite to replace them, "
+                              "or choose another --out")

@@ -1,0 +1,160 @@
+"""Rough cameras for segmentation: a quick whole-image COLMAP SIFT reconstruction.
+
+The images are matched at a reduced size with few features (pycolmap's SIFT extraction
+and exhaustive matching; sequential matching for long sets) and mapped with fast mapper
+settings. The cameras only need to be good enough to carve a voxel hull, not for SfM.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+logger = logging.getLogger("sadnet_sfm")
+
+
+@dataclass(frozen=True)
+class ViewCamera:
+    """One calibrated view: ``x_cam = R @ x_world + t``; ``camera`` projects to pixels
+    (COLMAP's +0.5 origin) of the original image."""
+
+    R: np.ndarray  # float64 (3, 3)
+    t: np.ndarray  # float64 (3,)
+    camera: pycolmap.Camera
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) camera centre in world coordinates."""
+        return -self.R.T @ self.t
+
+    @property
+    def axis(self) -> np.ndarray:
+        """(3,) unit viewing direction (camera +z) in world coordinates."""
+        return self.R[2].copy()
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (N, 2) of world points (N, 3) (pixel centres at integers, our
+        convention) and depths (N,); points behind the camera get NaN pixels."""
+        cam = np.asarray(points, np.float64) @ self.R.T + self.t
+        depth = cam[:, 2].copy()
+        uv = np.full((len(cam), 2), np.nan)
+        front = depth > 1e-9
+        if front.any():
+            uv[front] = np.asarray(self.camera.img_from_cam(cam[front]), np.float64) - 0.5
+        return uv, depth
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Options of :func:`quick_cameras`.
+
+    Attributes:
+        max_image_size: SIFT extraction size (px, long side).
+        max_num_features: SIFT features per image.
+        max_exhaustive: exhaustive matching up to this many images, else sequential
+            matching with ``sequential_overlap`` neighbours (plus loop detection off).
+        num_threads: -1 = all cores.
+    """
+
+    max_image_size: int = 640
+    max_num_features: int = 2048
+    max_exhaustive: int = 80
+    sequential_overlap: int = 15
+    num_threads: int = -1
+
+
+@dataclass
+class QuickModel:
+    """What the quick reconstruction gave: cameras of the registered views, the sparse
+    points (P, 3) and the seconds it took."""
+
+    cameras: dict[str, ViewCamera]
+    points: np.ndarray
+    seconds: float
+    error: str | None = None
+
+
+def _mapper_options(num_threads: int) -> pycolmap.IncrementalPipelineOptions:
+    o = pycolmap.IncrementalPipelineOptions()
+    o.num_threads = num_threads
+    o.random_seed = 0
+    o.extract_colors = False
+    o.multiple_models = False
+    o.ba_global_max_refinements = 1
+    o.ba_global_function_tolerance = 1e-3
+    o.ba_refine_principal_point = False
+    o.mapper.num_threads = num_threads
+    o.mapper.random_seed = 0
+    return o
+
+
+def model_cameras(rec: pycolmap.Reconstruction) -> dict[str, ViewCamera]:
+    """Cameras of the registered images of a COLMAP model, by image name."""
+    out = {}
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        M = np.asarray(im.cam_from_world().matrix(), np.float64)
+        out[im.name] = ViewCamera(M[:, :3].copy(), M[:, 3].copy(), rec.cameras[im.camera_id])
+    return out
+
+
+def quick_cameras(images_dir: Path, names: list[str], conf: CameraConfig | None = None,
+                  work_dir: Path | None = None) -> QuickModel:
+    """Whole-image SIFT reconstruction of ``names`` at reduced size (COLMAP via pycolmap).
+
+    Returns the largest model's cameras (in original-image pixels) and points; an empty
+    :class:`QuickModel` with ``error`` set when no model could be built.
+    """
+    conf = conf or CameraConfig()
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
+        database = Path(tmp) / "database.db"
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.max_image_size = int(conf.max_image_size)
+        extraction.num_threads = conf.num_threads
+        extraction.use_gpu = pycolmap.has_cuda
+        extraction.sift.max_num_features = int(conf.max_num_features)
+        sizes = set()
+        from sadnet_sfm.io.images import image_size
+
+        for n in names:
+            sizes.add(image_size(Path(images_dir) / n))
+        mode = pycolmap.CameraMode.SINGLE if len(sizes) == 1 else pycolmap.CameraMode.AUTO
+        pycolmap.extract_features(database, images_dir, image_names=names, camera_mode=mode,
+                                  extraction_options=extraction)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = conf.num_threads
+        matching.use_gpu = pycolmap.has_cuda
+        if len(names) <= conf.max_exhaustive:
+            pycolmap.match_exhaustive(database, matching_options=matching)
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = int(conf.sequential_overlap)
+            pycolmap.match_sequential(database, matching_options=matching,
+                                      pairing_options=pairing)
+        t_match = time.perf_counter() - t0
+        try:
+            models = pycolmap.incremental_mapping(database, images_dir, tmp,
+                                                  _mapper_options(conf.num_threads))
+        except RuntimeError as exc:
+            models = {}
+            logger.info("quick reconstruction failed: %s", exc)
+    recs = sorted((r for r in models.values() if r.num_reg_images() > 0),
+                  key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
+    seconds = time.perf_counter() - t0
+    if not recs:
+        return QuickModel({}, np.zeros((0, 3)), seconds,
+                          "the whole-image SIFT reconstruction built no model")
+    rec = recs[0]
+    pts = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
+    logger.info("quick reconstruction: %d/%d views registered, %d points, %.1f s "
+                "(features + matching %.1f s)", rec.num_reg_images(), len(names), len(pts),
+                seconds, t_match)
+    return QuickModel(model_cameras(rec), pts, seconds)

@@ -1,0 +1,273 @@
+"""Multi-view consistency: fixation point, voxel visual hull with a vote, re-projection.
+
+After Campbell et al., "Automatic object segmentation from calibrated images" (CVMP 2011):
+the object of an object-centric capture is where the cameras look, the point nearest
+every optical axis (the "center of attention" of instant-ngp's ``colmap2nerf.py``). A
+voxel grid around it is carved by the per-view masks with a vote (a voxel stays when the
+masks of at least 1 - ``tolerance`` of the views that see it contain it, so a minority of wrong
+masks cannot remove the object nor add the background), and the hull is projected back
+into every view as the prior of the refinement.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from sadnet_sfm.segment.cameras import ViewCamera
+
+logger = logging.getLogger("sadnet_sfm")
+
+
+@dataclass(frozen=True)
+class HullConfig:
+    """Options of :func:`visual_hull`.
+
+    Attributes:
+        resolution: voxels along the longest side of the fine grid.
+        coarse_resolution: voxels along a side of the first, coarse grid (the cube around
+            the fixation point that no camera enters), which bounds the fine grid.
+        tolerance: share of the views that see a voxel whose masks may leave it out
+            (0 = the plain visual hull; a larger share resists wrong masks but keeps more
+            background voxels next to the object).
+        min_views: a voxel seen by fewer views is empty.
+        padding: the fine grid is the coarse hull's box grown by this share per side.
+    """
+
+    resolution: int = 128
+    coarse_resolution: int = 48
+    tolerance: float = 0.25
+    min_views: int = 3
+    padding: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.tolerance < 1.0:
+            raise ValueError(f"HullConfig.tolerance must be in [0, 1), got {self.tolerance}")
+        if self.resolution < 8 or self.coarse_resolution < 8 or self.min_views < 1:
+            raise ValueError(f"HullConfig: resolutions must be >= 8 and min_views >= 1, "
+                             f"got {self}")
+
+
+@dataclass
+class Fixation:
+    """The point nearest every optical axis and how well the axes pin it down."""
+
+    point: np.ndarray  # (3,)
+    conditioning: float  # smallest eigenvalue of mean(I - d d^T): 0 = all axes parallel
+    in_front: float  # share of the cameras that have the point in front of them
+    min_distance: float  # distance of the nearest camera centre to the point
+    spread: float  # median distance of the camera centres to their mean / min_distance
+
+
+def fixation_point(cameras: dict[str, ViewCamera]) -> Fixation:
+    """Least-squares point nearest all optical axes (camera centre + s * axis)."""
+    if len(cameras) < 2:
+        raise ValueError(f"the fixation point needs >= 2 cameras, got {len(cameras)}")
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    centres = []
+    for cam in cameras.values():
+        d, c = cam.axis, cam.center
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ c
+        centres.append(c)
+    n = len(cameras)
+    eig = np.linalg.eigvalsh(A / n)
+    point = np.linalg.lstsq(A, b, rcond=None)[0]
+    centres = np.asarray(centres)
+    depths = np.array([(cam.R @ point + cam.t)[2] for cam in cameras.values()])
+    dist = np.linalg.norm(centres - point, axis=1)
+    spread = float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1)))
+    return Fixation(point, float(eig[0]), float(np.mean(depths > 0)), float(dist.min()),
+                    spread / max(float(dist.min()), 1e-12))
+
+
+@dataclass
+class VoxelHull:
+    """Occupied voxels of a regular grid: ``occupied`` bool (X, Y, Z), voxel (i, j, k) has
+    centre ``origin + (i, j, k) * voxel_size``."""
+
+    occupied: np.ndarray
+    origin: np.ndarray  # (3,)
+    voxel_size: float
+
+    def centres(self, only_surface: bool = True) -> np.ndarray:
+        """(N, 3) centres of the occupied voxels (only those with an empty 6-neighbour)."""
+        occ = self.occupied
+        if only_surface:
+            occ = occ & ~ndimage.binary_erosion(occ, border_value=0)
+        return self.origin + np.argwhere(occ) * self.voxel_size
+
+    @property
+    def num_occupied(self) -> int:
+        return int(self.occupied.sum())
+
+
+def _lookup(mask: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(inside image, mask value) of pixel positions uv (N, 2) (NaN = not visible)."""
+    h, w = mask.shape
+    ok = np.isfinite(uv).all(axis=1)
+    col = np.full(len(uv), -1, np.int64)
+    row = np.full(len(uv), -1, np.int64)
+    col[ok] = np.floor(uv[ok, 0] + 0.5).astype(np.int64)
+    row[ok] = np.floor(uv[ok, 1] + 0.5).astype(np.int64)
+    inside = ok & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    value = np.zeros(len(uv), bool)
+    value[inside] = mask[row[inside], col[inside]]
+    return inside, value
+
+
+def _carve(points: np.ndarray, radius: float, cameras: dict[str, ViewCamera],
+           dist: dict[str, np.ndarray], scales: dict[str, float],
+           conf: HullConfig) -> np.ndarray:
+    """bool (N,): voxels (centres (N, 3), half side ``radius``) kept by the masks.
+
+    A voxel counts as inside a view's mask when the disc of its projected half side meets the
+    mask (``dist``: per view, the distance of each pixel to the nearest mask pixel), so
+    that parts thinner than a voxel are kept.
+    """
+    seen = np.zeros(len(points), np.int32)
+    misses = np.zeros(len(points), np.int32)
+    for name, cam in cameras.items():
+        uv, depth = cam.project(points)
+        s = scales[name]
+        d = dist[name]
+        h, w = d.shape
+        ok = np.isfinite(uv).all(axis=1)
+        col = np.full(len(uv), -1, np.int64)
+        row = np.full(len(uv), -1, np.int64)
+        col[ok] = np.floor((uv[ok, 0] + 0.5) * s).astype(np.int64)
+        row[ok] = np.floor((uv[ok, 1] + 0.5) * s).astype(np.int64)
+        inside = ok & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        r_px = radius * float(cam.camera.mean_focal_length()) * s / np.maximum(depth, 1e-9)
+        miss = np.zeros(len(uv), bool)
+        miss[inside] = d[row[inside], col[inside]] > r_px[inside]
+        seen += inside
+        misses += miss
+    return (seen >= conf.min_views) & (misses <= np.floor(conf.tolerance * seen + 1e-9))
+
+
+def _distance_maps(masks: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per mask: float32 distance (px) of each pixel to the nearest mask pixel."""
+    out = {}
+    for name, m in masks.items():
+        if m.any():
+            out[name] = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 3)
+        else:
+            out[name] = np.full(m.shape, np.inf, np.float32)
+    return out
+
+
+def _grid(lo: np.ndarray, hi: np.ndarray, resolution: int) -> tuple[np.ndarray, float, tuple]:
+    size = float(np.max(hi - lo)) / resolution
+    shape = tuple(int(v) for v in np.maximum(np.ceil((hi - lo) / size), 1))
+    origin = lo + 0.5 * size
+    return origin, size, shape
+
+
+def _points(origin: np.ndarray, size: float, shape: tuple) -> np.ndarray:
+    idx = np.indices(shape).reshape(3, -1).T
+    return origin + idx * size
+
+
+def visual_hull(cameras: dict[str, ViewCamera], masks: dict[str, np.ndarray],
+                fixation: Fixation, conf: HullConfig | None = None,
+                image_sizes: dict[str, tuple[int, int]] | None = None) -> VoxelHull:
+    """Voxel visual hull of ``masks`` (bool, any size: each is scaled to its image's
+    (W, H) in ``image_sizes``, default the camera's) with the tolerance of ``conf``.
+
+    The coarse grid is the cube around the fixation point of half side the nearest
+    camera's distance; the fine grid covers the coarse hull's bounding box.
+    """
+    conf = conf or HullConfig()
+    names = [n for n in cameras if n in masks]
+    cams = {n: cameras[n] for n in names}
+    scales = {}
+    for n in names:
+        w = image_sizes[n][0] if image_sizes else cameras[n].camera.width
+        scales[n] = masks[n].shape[1] / float(w)
+    half = fixation.min_distance
+    lo, hi = fixation.point - half, fixation.point + half
+    origin, size, shape = _grid(lo, hi, conf.coarse_resolution)
+    pts = _points(origin, size, shape)
+    dist = _distance_maps({n: masks[n] for n in names})
+    keep = _carve(pts, 0.5 * size, cams, dist, scales, conf)
+    if not keep.any():
+        return VoxelHull(np.zeros((1, 1, 1), bool), fixation.point.copy(), size)
+    occ = keep.reshape(shape)
+    # the object is the component that holds (or is nearest to) the fixation point
+    labels, num = ndimage.label(occ)
+    if num > 1:
+        idx = np.argwhere(occ)
+        fix_idx = (fixation.point - origin) / size
+        nearest = idx[np.argmin(np.linalg.norm(idx - fix_idx, axis=1))]
+        sizes = ndimage.sum(occ, labels, range(1, num + 1))
+        lab = labels[tuple(nearest)]
+        big = int(np.argmax(sizes)) + 1
+        # a large component elsewhere wins over a speck at the fixation point
+        keep_label = lab if sizes[lab - 1] >= 0.2 * sizes[big - 1] else big
+        occ = labels == keep_label
+    idx = np.argwhere(occ)
+    lo = origin + (idx.min(0) - 0.5) * size
+    hi = origin + (idx.max(0) + 0.5) * size
+    pad = conf.padding * (hi - lo) + size
+    coarse_origin, coarse_size = origin, size
+    coarse = ndimage.binary_dilation(occ, iterations=2)
+    origin, size, shape = _grid(lo - pad, hi + pad, conf.resolution)
+    pts = _points(origin, size, shape)
+    # only the fine voxels whose coarse voxel (grown by two) is occupied are carved
+    cidx = np.floor((pts - coarse_origin) / coarse_size + 0.5).astype(np.int64)
+    valid = np.all((cidx >= 0) & (cidx < np.array(coarse.shape)), axis=1)
+    cand = np.zeros(len(pts), bool)
+    cand[valid] = coarse[tuple(cidx[valid].T)]
+    keep = np.zeros(len(pts), bool)
+    keep[cand] = _carve(pts[cand], 0.5 * size, cams, dist, scales, conf)
+    occ = keep.reshape(shape)
+    labels, num = ndimage.label(occ)
+    if num > 1:
+        sizes = ndimage.sum(occ, labels, range(1, num + 1))
+        occ = labels == (int(np.argmax(sizes)) + 1)
+    return VoxelHull(occ, origin, size)
+
+
+def project_hull(hull: VoxelHull, cam: ViewCamera, shape: tuple[int, int],
+                 scale: float) -> np.ndarray:
+    """bool ``shape`` (H, W): the silhouette of ``hull`` in a view, at ``scale`` x the
+    camera's pixels (voxels drawn as discs of their projected size, holes filled)."""
+    out = np.zeros(shape, bool)
+    pts = hull.centres(only_surface=True)
+    if len(pts) == 0:
+        return out
+    uv, depth = cam.project(pts)
+    ok = np.isfinite(uv).all(axis=1) & (depth > 0)
+    if not ok.any():
+        return out
+    # drawn k times finer and averaged down, so that the boundary is sub-pixel exact
+    # even where a voxel projects to about a pixel
+    half = 0.5 * hull.voxel_size * float(cam.camera.mean_focal_length()) * scale / depth[ok]
+    k = int(np.clip(np.ceil(2.0 / max(float(np.median(half)), 1e-6)), 1, 4))
+    uv = (uv[ok] + 0.5) * scale * k
+    r_px = np.maximum(np.round(half * k), 1).astype(np.int64)
+    pad = int(min(r_px.max(), k * max(shape)))
+    h, w = shape[0] * k, shape[1] * k
+    col = np.floor(uv[:, 0]).astype(np.int64) + pad
+    row = np.floor(uv[:, 1]).astype(np.int64) + pad
+    inside = (col >= 0) & (col < w + 2 * pad) & (row >= 0) & (row < h + 2 * pad)
+    canvas = np.zeros((h + 2 * pad, w + 2 * pad), np.uint8)
+    for r in np.unique(r_px[inside]):  # by radius class: near voxels get larger discs
+        sel = inside & (r_px == r)
+        layer = np.zeros_like(canvas)
+        layer[row[sel], col[sel]] = 1
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(r) + 1, 2 * int(r) + 1))
+        canvas |= cv2.dilate(layer, disc)
+    canvas = ndimage.binary_fill_holes(canvas)[pad:pad + h, pad:pad + w]
+    if k > 1:
+        small = cv2.resize(canvas.astype(np.float32), (shape[1], shape[0]),
+                           interpolation=cv2.INTER_AREA)
+        return small >= 0.5
+    return canvas.copy()

@@ -1,0 +1,103 @@
+"""Refinement of a mask against its image: GrabCut (OpenCV) with the prior as trimap.
+
+The prior (a first guess, or the re-projected hull) fixes where the object surely is
+(the prior eroded by ``band``) and surely is not (outside the hull grown by
+``2 * band``); GrabCut's colour models decide the band in between.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Options of :func:`grabcut_refine`.
+
+    Attributes:
+        band: width of the undecided band as a share of the prior's equivalent diameter
+            (sqrt of its area), at least ``min_band_px``.
+        iterations: GrabCut iterations.
+        min_component: connected components smaller than this share of the largest
+            are dropped.
+    """
+
+    band: float = 0.04
+    min_band_px: int = 3
+    iterations: int = 4
+    min_component: float = 0.02
+
+
+def _disk(r: int) -> np.ndarray:
+    r = max(int(r), 1)
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def keep_components(mask: np.ndarray, min_share: float) -> np.ndarray:
+    """``mask`` without components under ``min_share`` of the largest one's area, holes
+    filled."""
+    labels, num = ndimage.label(mask)
+    if num > 1:
+        sizes = ndimage.sum(mask, labels, range(1, num + 1))
+        keep = np.flatnonzero(sizes >= min_share * sizes.max()) + 1
+        mask = np.isin(labels, keep)
+    return ndimage.binary_fill_holes(mask)
+
+
+def band_px(mask: np.ndarray, conf: RefineConfig) -> int:
+    return max(conf.min_band_px, int(round(conf.band * np.sqrt(max(mask.sum(), 1)))))
+
+
+def grabcut_refine(rgb: np.ndarray, prior: np.ndarray, hull: np.ndarray | None = None,
+                   conf: RefineConfig | None = None) -> np.ndarray:
+    """Refine ``prior`` against the image.
+
+    Args:
+        rgb: uint8 (H, W, 3) RGB.
+        prior: bool (H, W), the mask to refine.
+        hull: bool (H, W), where the object may be at most (default: the prior); pixels
+            farther than ``2 * band`` from it are background.
+
+    Returns:
+        bool (H, W). An empty prior gives an empty mask.
+    """
+    conf = conf or RefineConfig()
+    if rgb.shape[:2] != prior.shape:
+        raise ValueError(f"image {rgb.shape} and prior {prior.shape} differ in size")
+    if not prior.any():
+        return np.zeros_like(prior, bool)
+    hull = prior if hull is None else hull
+    b = band_px(prior, conf)
+    region = prior | hull
+    sure_fg = cv2.erode((prior & hull).astype(np.uint8), _disk(b)).astype(bool)
+    maybe_fg = cv2.dilate(prior.astype(np.uint8), _disk(b // 2)).astype(bool) & \
+        cv2.dilate(hull.astype(np.uint8), _disk(b)).astype(bool)
+    maybe_bg = cv2.dilate(region.astype(np.uint8), _disk(2 * b)).astype(bool)
+    trimap = np.full(prior.shape, cv2.GC_BGD, np.uint8)
+    trimap[maybe_bg] = cv2.GC_PR_BGD
+    trimap[maybe_fg] = cv2.GC_PR_FGD
+    trimap[sure_fg] = cv2.GC_FGD
+    if not sure_fg.any():
+        trimap[prior] = cv2.GC_PR_FGD
+    # crop to the undecided region plus a background margin for the colour model
+    rows, cols = np.nonzero(maybe_bg)
+    m = 4 * b
+    r0, r1 = max(rows.min() - m, 0), min(rows.max() + m + 1, prior.shape[0])
+    c0, c1 = max(cols.min() - m, 0), min(cols.max() + m + 1, prior.shape[1])
+    crop = np.ascontiguousarray(trimap[r0:r1, c0:c1])
+    if not (crop == cv2.GC_BGD).any() and not (crop == cv2.GC_PR_BGD).any():
+        return prior.copy()  # the object fills the image: nothing to learn the background from
+    img = np.ascontiguousarray(cv2.cvtColor(rgb[r0:r1, c0:c1], cv2.COLOR_RGB2BGR))
+    bgd = np.zeros((1, 65), np.float64)
+    fgd = np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(img, crop, None, bgd, fgd, conf.iterations, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return prior.copy()  # a degenerate colour model (e.g. one colour): keep the prior
+    out = np.zeros(prior.shape, bool)
+    out[r0:r1, c0:c1] = (crop == cv2.GC_FGD) | (crop == cv2.GC_PR_FGD)
+    return keep_components(out, conf.min_component)

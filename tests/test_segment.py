@@ -1,0 +1,214 @@
+"""Automatic object masks (``sadnet-sfm segment``): the hull, the refinement, the stage on
+the synthetic scene, and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+from PIL import Image
+
+from sadnet_sfm.cli import main
+from sadnet_sfm.segment import SegmentConfig, check_examples, segment_images
+from sadnet_sfm.segment.cameras import ViewCamera
+from sadnet_sfm.segment.multiview import (
+    HullConfig,
+    fixation_point,
+    project_hull,
+    visual_hull,
+)
+from sadnet_sfm.segment.refine import grabcut_refine
+from sadnet_sfm.segment.salient import salient_available
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def _ring(n: int, target: np.ndarray, radius: float = 4.0, size: int = 320,
+          focal: float = 400.0) -> dict[str, ViewCamera]:
+    """``n`` cameras on a ring (two heights) looking at ``target``."""
+    cams = {}
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        c = target + np.array([radius * np.cos(a), radius * np.sin(a), 1.5 * (-1) ** i])
+        z = (target - c) / np.linalg.norm(target - c)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R = np.stack([x, y, z])
+        cam = pycolmap.Camera(model="PINHOLE", width=size, height=size,
+                              params=[focal, focal, size / 2, size / 2])
+        cams[f"{i:02d}.png"] = ViewCamera(R, -R @ c, cam)
+    return cams
+
+
+def _ellipsoid_masks(cams: dict[str, ViewCamera], centre: np.ndarray,
+                     axes: np.ndarray) -> dict[str, np.ndarray]:
+    """Exact silhouettes of an axis-aligned ellipsoid (dense surface samples)."""
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 200), np.linspace(0, np.pi, 100))
+    pts = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], -1)
+    pts = centre + pts.reshape(-1, 3) * axes
+    out = {}
+    for n, cam in cams.items():
+        uv, _ = cam.project(pts)
+        m = np.zeros((cam.camera.height, cam.camera.width), np.uint8)
+        hull = cv2.convexHull(np.round(uv).astype(np.int32))
+        cv2.fillConvexPoly(m, hull, 1)
+        out[n] = m > 0
+    return out
+
+
+def test_fixation_point_is_where_the_cameras_look() -> None:
+    target = np.array([0.3, -0.2, 0.5])
+    fix = fixation_point(_ring(10, target))
+    np.testing.assert_allclose(fix.point, target, atol=1e-9)
+    assert fix.in_front == 1.0 and fix.conditioning > 0.1
+    # parallel optical axes (a static camera seen from one place) pin nothing down
+    cams = _ring(10, target)
+    one = next(iter(cams.values()))
+    same = {f"{i}": ViewCamera(one.R, one.t + 1e-3 * i, one.camera) for i in range(5)}
+    assert fixation_point(same).conditioning < 1e-6
+
+
+def test_hull_reprojects_the_silhouettes_and_resists_a_wrong_mask() -> None:
+    centre, axes = np.array([0.3, -0.2, 0.5]), np.array([0.8, 0.5, 0.6])
+    cams = _ring(12, centre)
+    masks = _ellipsoid_masks(cams, centre, axes)
+    wrong = dict(masks)
+    wrong["00.png"] = np.zeros_like(masks["00.png"])  # the salient net found nothing
+    wrong["01.png"] = np.ones_like(masks["01.png"])  # ... or took the whole image
+    fix = fixation_point(cams)
+    # tolerance 0.1: one miss of 12 views; the vote then keeps a little more around it
+    for given, tol, least in ((masks, 0.0, 0.92), (wrong, 0.1, 0.87)):
+        hull = visual_hull(cams, given, fix, HullConfig(resolution=96, tolerance=tol))
+        assert hull.num_occupied > 0
+        for n in ("00.png", "01.png", "05.png"):
+            sil = project_hull(hull, cams[n], masks[n].shape, 1.0)
+            assert _iou(sil, masks[n]) > least, (n, tol, _iou(sil, masks[n]))
+            assert (sil & masks[n]).sum() / masks[n].sum() > 0.98  # nothing cut off
+
+
+def test_grabcut_refine_recovers_a_disc_from_a_rough_prior() -> None:
+    rng = np.random.default_rng(0)
+    h, w = 160, 200
+    img = rng.integers(0, 80, (h, w, 3)).astype(np.uint8)  # dark noisy background
+    truth = np.zeros((h, w), np.uint8)
+    cv2.circle(truth, (100, 80), 40, 1, -1)
+    truth = truth > 0
+    img[truth] = rng.integers(150, 255, (truth.sum(), 3))
+    prior = np.zeros((h, w), np.uint8)
+    cv2.circle(prior, (108, 84), 44, 1, -1)  # shifted and too large
+    out = grabcut_refine(img, prior > 0)
+    assert _iou(out, truth) > 0.97
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from datasets.synthetic import SceneConfig, render_scene, write_scene
+
+    out = tmp_path_factory.mktemp("segscene")
+    return write_scene(render_scene(SceneConfig(num_views=16, width=400, height=300,
+                                                focal=320.0, seed=3)), out / "scene")
+
+
+def _scene_ious(masks_dir: Path, scene: Path) -> np.ndarray:
+    from sadnet_sfm.io.images import mask_path_for, read_mask
+
+    names = sorted(p.name for p in (scene / "images").iterdir())
+    return np.array([_iou(read_mask(mask_path_for(masks_dir, n)),
+                          read_mask(mask_path_for(scene / "masks", n))) for n in names])
+
+
+@pytest.mark.skipif(salient_available() is not None, reason="needs the segment extra")
+def test_auto_masks_on_the_synthetic_scene(scene: Path, tmp_path: Path) -> None:
+    out = tmp_path / "masks"
+    assert main(["segment", str(scene / "images"), "--out", str(out)]) == 0
+    report = json.loads((out / "segment_report.json").read_text())
+    assert report["method"] == "auto" and report["notes"] == []
+    assert report["multiview"]["registered"] == 16
+    assert all(v["source"] in ("salient+hull", "hull") for v in report["images"].values())
+    ious = _scene_ious(out, scene)
+    assert np.median(ious) >= 0.93 and ious.min() >= 0.85, ious
+    assert (out / "overlays.jpg").is_file()
+    with Image.open(out / "overlays.jpg") as im:
+        assert im.size[0] >= 4 * 200
+
+
+def test_carve_without_the_extra(scene: Path, tmp_path: Path, monkeypatch,
+                                 caplog) -> None:
+    """Missing onnxruntime: ``auto`` runs as ``carve`` and says how to install the extra;
+    ``salient`` fails with that message and writes nothing."""
+    import sadnet_sfm.segment.salient as salient
+
+    monkeypatch.setattr(salient, "salient_available",
+                        lambda weights=None: "onnxruntime is not installed: "
+                        + salient.EXTRA_HINT)
+    out = tmp_path / "masks"
+    code = main(["segment", str(scene / "images"), "--out", str(tmp_path / "s"),
+                 "--method", "salient"])
+    assert code == 1 and not (tmp_path / "s").exists()
+    report = segment_images(scene / "images", out)
+    assert report["method"] == "carve"
+    assert any('pip install "sadnet_sfm[segment]"' in n for n in report["notes"])
+    ious = _scene_ious(out, scene)
+    assert np.median(ious) >= 0.85, ious
+
+
+def _blank_folder(path: Path, n: int = 6) -> Path:
+    path.mkdir(parents=True)
+    for i in range(n):
+        Image.fromarray(np.full((120, 160, 3), 128, np.uint8)).save(path / f"{i}.png")
+    return path
+
+
+def test_folder_without_an_object_fails_clearly(tmp_path: Path, capsys) -> None:
+    images = _blank_folder(tmp_path / "blank")
+    code = main(["segment", str(images), "--out", str(tmp_path / "m")])
+    err = capsys.readouterr().err
+    assert code == 2 and "no object found" in err, err
+    assert not (tmp_path / "m").exists()
+
+
+def test_examples_naming_missing_images(scene: Path, tmp_path: Path, capsys) -> None:
+    ex = tmp_path / "examples"
+    ex.mkdir()
+    for name in ("0000.png.png", "nope.jpg.png", "other.png"):
+        Image.fromarray(np.zeros((300, 400), np.uint8)).save(ex / name)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "0000.png.png").write_bytes(b"user mask")
+    code = main(["segment", str(scene / "images"), "--out", str(out), "--method", "examples",
+                 "--examples", str(ex)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "nope.jpg.png" in err and "other.png" in err and "0000.png.png" not in err, err
+    assert (out / "0000.png.png").read_bytes() == b"user mask"
+    with pytest.raises(ValueError, match="nope.jpg.png"):
+        check_examples(ex, ["0000.png"])
+    assert check_examples(ex, ["0000.png", "nope.jpg", "other.jpg"]) == {
+        "0000.png": ex / "0000.png.png", "nope.jpg": ex / "nope.jpg.png",
+        "other.jpg": ex / "other.png"}
+
+
+def test_existing_masks_are_not_overwritten(scene: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "0003.png.png").write_bytes(b"user mask")
+    code = main(["segment", str(scene / "images"), "--out", str(out)])
+    assert code == 2 and "--overwrite" in capsys.readouterr().err
+    assert (out / "0003.png.png").read_bytes() == b"user mask"
+    assert sorted(p.name for p in out.iterdir()) == ["0003.png.png"]
+
+
+def test_config_rejects_bad_options() -> None:
+    with pytest.raises(ValueError, match="method"):
+        SegmentConfig(method="magic")
+    with pytest.raises(ValueError, match="--sam-weights"):
+        SegmentConfig(method="sam")
+    with pytest.raises(ValueError, match="--examples"):
+        SegmentConfig(method="examples")
