@@ -36,7 +36,8 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("images", type=Path, help="folder of images")
     p.add_argument(
-        "--masks", type=Path, required=True, help="object masks, COLMAP naming MASKS/<image>.png"
+        "--masks", type=Path, required=True, help="object masks, COLMAP naming MASKS/<image>.png; "
+        "'auto': segment the images first into OUT/masks (as `sadnet-sfm segment`)"
     )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--matcher", choices=["hdm", "sift"], default="hdm")
@@ -96,6 +97,9 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--num-views", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--masks", choices=["given", "auto"], default="given",
+                   help="given: the scene's exact masks; auto: masks the tool makes itself "
+                   "(reconstruct --masks auto), evaluated against the exact ones")
     p.add_argument("--overwrite", action="store_true")
 
 
@@ -192,6 +196,26 @@ def _add_mesh(sub: argparse._SubParsersAction) -> None:
                    help="masks folder (default: the one recorded in OUT/report.json)")
 
 
+def _add_segment(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("segment", help="object masks for the images of a capture (COLMAP "
+                       "naming), a contact sheet overlays.jpg and segment_report.json")
+    p.add_argument("images", type=Path, help="folder of images")
+    p.add_argument("--out", type=Path, required=True, help="masks folder")
+    p.add_argument("--method", choices=["auto", "salient", "carve", "examples", "sam"],
+                   default="auto", help="auto: salient first guess + multi-view hull + "
+                   "refinement (carve without onnxruntime); salient: each image alone; carve: "
+                   "no network; examples: from masks you drew (--examples); sam: the SAM "
+                   "network (--sam-weights)")
+    p.add_argument("--examples", type=Path, default=None,
+                   help="masks you drew for 1-3 of the images (DIR/<image name>.png)")
+    p.add_argument("--sam-weights", type=Path, default=None,
+                   help="SAM checkpoint written by pipelines/train_sam.py (--method sam)")
+    p.add_argument("--classes", default=None,
+                   help="with --method sam: SAM class names, comma separated (default: all)")
+    p.add_argument("--device", default="cpu", help="torch device of --method sam/examples")
+    p.add_argument("--overwrite", action="store_true", help="replace masks already in OUT")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sadnet-sfm",
@@ -200,8 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sadnet-sfm {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_reconstruct, _add_baseline, _add_evaluate, _add_demo, _add_register,
-                _add_eval_matching, _add_export, _add_viz, _add_mesh):
+    for add in (_add_reconstruct, _add_segment, _add_baseline, _add_evaluate, _add_demo,
+                _add_register, _add_eval_matching, _add_export, _add_viz, _add_mesh):
         add(sub)
     return parser
 
@@ -257,6 +281,27 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0 if report.num_registered > 0 else 1
 
 
+def cmd_segment(args: argparse.Namespace) -> int:
+    from .config import from_dict
+    from .segment import SegmentConfig, segment_images
+
+    values: dict = {"method": args.method, "device": args.device}
+    if args.examples is not None:
+        if args.method != "examples":
+            raise ValueError("--examples needs --method examples")
+        values["examples_dir"] = str(args.examples)
+    if args.sam_weights is not None:
+        values["sam_weights"] = str(args.sam_weights)
+    if args.classes is not None:
+        values["classes"] = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+    report = segment_images(args.images, args.out, from_dict(SegmentConfig, values),
+                            overwrite=args.overwrite)
+    print(json.dumps({k: report[k] for k in ("method", "num_images", "num_replaced", "empty",
+                                             "notes")}
+                     | {"total_s": report["timings_s"]["total"]}, indent=2))
+    return 0
+
+
 def cmd_baseline(args: argparse.Namespace) -> int:
     from .sfm.baseline import run_colmap_sift
 
@@ -279,7 +324,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
-    run_demo(args.out, num_views=args.num_views, seed=args.seed, overwrite=args.overwrite)
+    run_demo(args.out, num_views=args.num_views, seed=args.seed, overwrite=args.overwrite,
+             masks=args.masks)
     print((Path(args.out) / "comparison.md").read_text())
     return 0
 
@@ -379,6 +425,7 @@ def _print_summary(report) -> None:
 
 COMMANDS = {
     "reconstruct": cmd_reconstruct,
+    "segment": cmd_segment,
     "baseline": cmd_baseline,
     "evaluate": cmd_evaluate,
     "demo": cmd_demo,
