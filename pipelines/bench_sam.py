@@ -2,7 +2,8 @@
 
     # on-demand selection from 2 example masks (lego composited on grey 128; fox)
     python pipelines/bench_sam.py examples --out outputs/sam_examples
-    # infrared/visible SAM on the msrs_seg validation split (box recall / precision, IoU)
+    # infrared/visible SAM on the msrs_seg validation split (box recall / precision, IoU);
+    # without --weights: the weight-free `hot` sROI source on the validation infrared images
     python pipelines/bench_sam.py validate --weights W.pt [W2.pt ...] --out outputs/sam_val
     # msrs_flow: eval-matching with SAM sROIs vs box sROIs, and Table I (decay, omega)
     python pipelines/bench_sam.py matching --weights W.pt --out outputs/sam_matching \
@@ -96,12 +97,35 @@ def bench_examples(out: Path, sets: list[str], steps: int | None, seed: int) -> 
     return results
 
 
-def bench_validate(out: Path, weights: list[Path], data: Path, device: str) -> dict:
+def bench_hot(data: Path) -> dict:
+    """The weight-free ``hot`` sROI source (warmest 8 % of the infrared image) on the
+    validation infrared images: person box recall / precision, for reference."""
+    from datasets.msrs_seg import (
+        CLASS_IDS,
+        box_scores,
+        list_names,
+        load_images,
+        split_names,
+    )
+    from sadnet_sfm.io.boxes import boxes_to_xyxy
+    from sadnet_sfm.sroi.sources import get_sroi
+
+    tp = nb = nc = 0
+    for im in load_images(data, split_names(list_names(data))[1], ("ir",)):
+        gt = boxes_to_xyxy([b for b in im.boxes if b.cls == CLASS_IDS["person"]], im.grey.shape)
+        m, b, c = box_scores(get_sroi("hot", im.grey), gt)
+        tp, nb, nc = tp + m, nb + b, nc + c
+    return {"hot": {"ir": {"person_box_recall": tp / nb, "person_box_precision": tp / nc,
+                           "person_boxes": nb, "components": nc}}}
+
+
+def bench_validate(out: Path, weights: list[Path], data: Path, device: str,
+                   cache: Path | None) -> dict:
     from datasets.msrs_seg import evaluate_split
 
     results = {}
     for w in weights:
-        results[str(w)] = evaluate_split(w, data, device=device)
+        results[str(w)] = evaluate_split(w, data, device=device, cache=cache)
         print(w, json.dumps({k: v for k, v in results[str(w)].items() if k != "per_image"}),
               flush=True)
     return results
@@ -158,15 +182,20 @@ def main() -> None:
                     help=f"matching rows, comma separated, of {MATCHING_ROWS}")
     ap.add_argument("--grow", type=int, default=8, help="growth (px) of the SAM sROIs")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--label-cache", type=Path, default=None,
+                    help="validate: pseudo-label cache (.npz) of the validation images")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     if args.what == "examples":
         res = bench_examples(args.out, args.sets.split(","), args.steps, args.seed)
     elif args.what == "validate":
         if not args.weights:
-            sys.exit("error: validate needs --weights W.pt [...]")
-        res = bench_validate(args.out, args.weights,
-                             args.data or SHARED / "ir_vis" / "msrs_seg", args.device)
+            res = bench_hot(args.data or SHARED / "ir_vis" / "msrs_seg")
+            print(json.dumps(res))
+        else:
+            res = bench_validate(args.out, args.weights,
+                                 args.data or SHARED / "ir_vis" / "msrs_seg", args.device,
+                                 args.label_cache)
     else:
         if len(args.weights) != 1:
             sys.exit("error: matching needs exactly one --weights W.pt")

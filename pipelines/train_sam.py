@@ -2,11 +2,12 @@
 
 Pseudo-labels from the human boxes (``datasets/msrs_seg.py``: hot region inside each box in
 infrared, GrabCut inside each box in visible, background elsewhere; cached next to the
-output), one grey input channel, both modalities, the train half of the name split
+output), one grey input channel, both modalities, the training part of the name split
 (validation: ``python pipelines/bench_sam.py validate --weights W``). Random crops at the
-native resolution (70 % centred on a labelled pixel) with scale 0.8-1.25, horizontal flips
-and gamma 0.7-1.4; targets are the labels averaged over each 8 x 8 cell; weighted BCE
-(w = 0.7), Adam (lr 1e-3, as in the paper) with cosine decay. Checkpoints every
+native resolution of the standardised image (half of them centred on a labelled pixel)
+with scale 0.8-1.25, horizontal flips and contrast 0.8-1.25 / brightness +-0.1; targets
+are the labels averaged over each 8 x 8 cell; weighted BCE (w = 0.7), Adam with cosine
+decay. Checkpoints every
 ``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` continues from it), the loss
 every ``--log-every`` steps to ``OUT.log.jsonl``.
 
@@ -39,7 +40,7 @@ from datasets.msrs_seg import (  # noqa: E402
     parse_classes,
     split_names,
 )
-from sadnet_sfm.models.sam import SAM, SamConfig, save_sam, weighted_bce  # noqa: E402
+from sadnet_sfm.models.sam import SAM, SamConfig, save_sam, standardise, weighted_bce  # noqa: E402
 
 
 def sample(grey: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
@@ -48,22 +49,23 @@ def sample(grey: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
     s = rng.uniform(0.8, 1.25)
     h0, w0 = grey.shape
     hs, ws = max(crop[0], round(h0 * s)), max(crop[1], round(w0 * s))
-    img = cv2.resize(grey, (ws, hs), interpolation=cv2.INTER_LINEAR)
+    img = cv2.resize(standardise(grey.astype(np.float32) / 255.0), (ws, hs),
+                     interpolation=cv2.INTER_LINEAR)
     lab_s = np.stack([cv2.resize(c.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
                       for c in lab])
     ch, cw = crop
     pos = np.argwhere(lab_s.max(axis=0) > 0.5)
-    if len(pos) and rng.random() < 0.7:
+    if len(pos) and rng.random() < 0.5:
         cy, cx = pos[rng.integers(len(pos))] + rng.integers(-cw // 3, cw // 3 + 1, 2)
         y0 = int(np.clip(cy - ch // 2, 0, hs - ch))
         x0 = int(np.clip(cx - cw // 2, 0, ws - cw))
     else:
         y0, x0 = int(rng.integers(0, hs - ch + 1)), int(rng.integers(0, ws - cw + 1))
-    img = img[y0:y0 + ch, x0:x0 + cw].astype(np.float32) / 255.0
+    img = img[y0:y0 + ch, x0:x0 + cw]
     lab_s = lab_s[:, y0:y0 + ch, x0:x0 + cw]
     if rng.random() < 0.5:
         img, lab_s = img[:, ::-1], lab_s[:, :, ::-1]
-    img = np.clip(img, 0, 1) ** rng.uniform(0.7, 1.4)
+    img = (img - 0.5) * rng.uniform(0.8, 1.25) + 0.5 + rng.uniform(-0.1, 0.1)
     cells = lab_s.reshape(lab_s.shape[0], ch // 8, 8, cw // 8, 8).mean(axis=(2, 4))
     return np.ascontiguousarray(img[None]), np.ascontiguousarray(cells)
 

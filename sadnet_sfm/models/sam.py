@@ -27,13 +27,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from sadnet_sfm.models.checkpoint import load_checkpoint, save_checkpoint
 
-__all__ = ["SamConfig", "SAM", "window_attention", "strip_means", "weighted_bce",
+__all__ = ["SamConfig", "SAM", "window_attention", "strip_means", "weighted_bce", "standardise",
            "save_sam", "load_sam", "ATTENTION_MODES", "CHECKPOINT_FORMAT",
            "DECISION_THRESHOLD"]
 
@@ -213,7 +214,8 @@ class AttentionStripPool(nn.Module):
 
 
 class SAM(nn.Module):
-    """Image (B, in_channels, H, W) in [0, 1] -> sROI logits (B, K, ceil(H/8), ceil(W/8)),
+    """Image (B, in_channels, H, W), standardised (:func:`standardise`) -> sROI logits
+    (B, K, ceil(H/8), ceil(W/8)),
     K = len(conf.classes); R = sigmoid(logits) (eqs. 7-8). Any H, W >= 8."""
 
     def __init__(self, conf: SamConfig = SamConfig()) -> None:
@@ -235,11 +237,9 @@ class SAM(nn.Module):
 
     @staticmethod
     def normalise(x: torch.Tensor) -> torch.Tensor:
-        """Per-image zero mean, unit variance over all channels (modalities and exposures
-        differ)."""
-        mu = x.mean(dim=(1, 2, 3), keepdim=True)
-        sd = x.std(dim=(1, 2, 3), keepdim=True).clamp(min=1e-3)
-        return (x - mu) / sd
+        """Fixed affine map of [0, 1] inputs to ~zero mean, unit variance (the per-image
+        standardisation is :func:`standardise`, done on the whole image before any crop)."""
+        return (x - 0.5) / 0.25
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 4 or x.shape[1] != self.conf.in_channels or min(x.shape[2:]) < STRIDE:
@@ -255,6 +255,14 @@ class SAM(nn.Module):
         logits = self(x)
         up = F.interpolate(logits, scale_factor=STRIDE, mode="bilinear", align_corners=False)
         return torch.sigmoid(up[:, :, : x.shape[2], : x.shape[3]])
+
+
+def standardise(img: np.ndarray) -> np.ndarray:
+    """float32 image (H, W) or (H, W, C) in [0, 1] -> per-image standardised
+    0.5 + 0.25 (x - mean) / std (over all pixels and channels): SAM's input, computed on the
+    whole image (training crops are cut from it afterwards)."""
+    x = np.asarray(img, dtype=np.float32)
+    return (0.5 + 0.25 * (x - x.mean()) / max(float(x.std()), 1e-3)).astype(np.float32)
 
 
 def weighted_bce(logits: torch.Tensor, target: torch.Tensor, w: float = 0.7,

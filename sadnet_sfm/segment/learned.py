@@ -3,9 +3,9 @@
 - :func:`segment_sam`: a trained SAM (``pipelines/train_sam.py``) run on each image alone.
 - :func:`segment_from_examples`: on-demand selection: a SAM network fitted (from a fixed
   seed, no pretrained weights exist) to the 1-3 masks the user drew, with augmentation
-  (scale, crop, flip, small rotation, brightness / contrast / hue), at a reduced working
-  resolution, then run on every view; the 1/8 prediction is upsampled bilinearly and
-  optionally refined with GrabCut.
+  (random crops, scale, flip, small rotation, brightness / contrast / colour), at a reduced
+  working resolution, then run on every view; the 1/8 prediction is upsampled bilinearly
+  and optionally refined with GrabCut.
 """
 
 from __future__ import annotations
@@ -21,7 +21,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from sadnet_sfm.models.sam import DECISION_THRESHOLD, SAM, SamConfig, load_sam, weighted_bce
+from sadnet_sfm.models.sam import (
+    DECISION_THRESHOLD,
+    SAM,
+    SamConfig,
+    load_sam,
+    standardise,
+    weighted_bce,
+)
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -38,14 +45,15 @@ def _check_image(name: str, img: np.ndarray) -> None:
 
 
 def image_tensor(img: np.ndarray, in_channels: int) -> torch.Tensor:
-    """uint8 (H, W) or (H, W, 3) RGB -> float (1, in_channels, H, W) in [0, 1]."""
+    """uint8 (H, W) or (H, W, 3) RGB -> standardised float (1, in_channels, H, W)
+    (:func:`sadnet_sfm.models.sam.standardise`)."""
     if in_channels == 1:
         grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
         arr = grey[None]
     else:
         rgb = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2)
         arr = np.ascontiguousarray(rgb.transpose(2, 0, 1))
-    return torch.from_numpy(arr.astype(np.float32) / 255.0)[None]
+    return torch.from_numpy(standardise(arr.astype(np.float32) / 255.0))[None]
 
 
 @torch.no_grad()
@@ -107,6 +115,7 @@ class ExamplesConfig:
 
     Attributes:
         max_side: working resolution (longest side, px) of training and prediction.
+        crop: side of the training crops (working px).
         steps, batch, lr: Adam with cosine decay (``models.checkpoint.fit``).
         w: positive weight of the weighted BCE (paper: 0.7).
         grabcut: refine each upsampled mask with GrabCut (at ``grabcut_side`` px) inside a
@@ -115,8 +124,9 @@ class ExamplesConfig:
     """
 
     max_side: int = 256
+    crop: int = 128
     steps: int = 300
-    batch: int = 4
+    batch: int = 8
     lr: float = 3e-3
     w: float = 0.7
     grabcut: bool = True
@@ -135,26 +145,32 @@ def _resize_to(img: np.ndarray, side: int, interp: int) -> np.ndarray:
     return cv2.resize(img, (max(8, round(w * s)), max(8, round(h * s))), interpolation=interp)
 
 
-def _augment(rgb: np.ndarray, mask: np.ndarray, size: tuple[int, int],
-             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Random similarity (scale 0.7-1.4, rotation +-15 deg, shift) into an ``size`` (h, w)
-    frame, flip, photometric jitter; float32 (3, h, w) and float32 (h, w)."""
-    h, w = size
-    ih, iw = rgb.shape[:2]
-    s = rng.uniform(0.7, 1.4) * min(h / ih, w / iw)
-    a = rng.uniform(-15, 15)
-    m = cv2.getRotationMatrix2D((iw / 2, ih / 2), a, s)
-    m[:, 2] += np.array([w / 2 - iw / 2, h / 2 - ih / 2]) + rng.uniform(-0.25, 0.25, 2) * (w, h)
-    img = cv2.warpAffine(rgb, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    lab = cv2.warpAffine(mask.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR,
+def _augment(img: np.ndarray, mask: np.ndarray, crop: int, rng: np.random.Generator
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """A ``crop`` x ``crop`` window of the standardised float image (H, W, 3) around a random
+    point (half of the time on the object) under a random similarity (scale 0.6-1.5,
+    rotation +-20 deg), flip, contrast / brightness / colour jitter; float32 (3, crop, crop)
+    and float32 (crop, crop). Crops (not whole frames) keep the network from learning where
+    the object sits in the example frames."""
+    ih, iw = img.shape[:2]
+    pos = np.argwhere(mask > 0.5)
+    if len(pos) and rng.random() < 0.5:
+        cy, cx = pos[rng.integers(len(pos))]
+    else:
+        cy, cx = rng.uniform(0, ih), rng.uniform(0, iw)
+    m = cv2.getRotationMatrix2D((float(cx), float(cy)), rng.uniform(-20, 20),
+                                rng.uniform(0.6, 1.5))
+    m[:, 2] += np.array([crop / 2 - cx, crop / 2 - cy])
+    out = cv2.warpAffine(img, m, (crop, crop), flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REFLECT)
+    lab = cv2.warpAffine(mask.astype(np.float32), m, (crop, crop), flags=cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REFLECT)
     if rng.random() < 0.5:
-        img, lab = img[:, ::-1], lab[:, ::-1]
-    x = img.astype(np.float32) / 255.0
-    x = x * rng.uniform(0.7, 1.3) + rng.uniform(-0.1, 0.1)  # contrast, brightness
-    x = x * rng.uniform(0.9, 1.1, 3)  # colour balance
-    x = (np.clip(x, 0, 1) ** rng.uniform(0.8, 1.25)).astype(np.float32)
-    return np.ascontiguousarray(x.transpose(2, 0, 1)), np.ascontiguousarray(lab, np.float32)
+        out, lab = out[:, ::-1], lab[:, ::-1]
+    x = (out - 0.5) * rng.uniform(0.75, 1.33) + 0.5 + rng.uniform(-0.1, 0.1)
+    x = (x - 0.5) * rng.uniform(0.9, 1.1, 3) + 0.5  # colour balance
+    return (np.ascontiguousarray(x.transpose(2, 0, 1), np.float32),
+            np.ascontiguousarray(lab, np.float32))
 
 
 def _grabcut_refine(rgb: np.ndarray, prob: np.ndarray, band: int, threshold: float
@@ -224,21 +240,20 @@ def segment_from_examples(images: Mapping[str, np.ndarray], examples: Mapping[st
         work = rgb_work[name]
         m = cv2.resize(mask.astype(np.uint8), (work.shape[1], work.shape[0]),
                        interpolation=cv2.INTER_NEAREST).astype(np.float32)
-        train.append((work, m))
+        train.append((standardise(work.astype(np.float32) / 255.0), m))
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     old_threads = torch.get_num_threads()
     if conf.threads is not None:
         torch.set_num_threads(conf.threads)
     model = SAM(SamConfig(in_channels=3, classes=("object",)))
-    hh, ww = train[0][0].shape[:2]
-    size = (max(8, hh // 8 * 8), max(8, ww // 8 * 8))
+    crop = max(32, min(conf.crop, *train[0][0].shape[:2]) // 8 * 8)
 
     def batch_loss(step: int) -> torch.Tensor:
         xs, ys = [], []
         for _ in range(conf.batch):
             img, lab = train[rng.integers(len(train))]
-            x, y = _augment(img, lab, size, rng)
+            x, y = _augment(img, lab, crop, rng)
             xs.append(x)
             ys.append(y)
         x = torch.from_numpy(np.stack(xs))
