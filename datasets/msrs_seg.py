@@ -3,9 +3,14 @@
 Layout under ``root``: ``ir/NAME.png`` (grey), ``vi/NAME.png`` (RGB), ``boxes_ir/NAME.txt``,
 ``boxes_vi/NAME.txt`` (YOLO boxes annotated separately on each image; ``classes.txt``:
 0 person, 1 bicycle, 2 car). No per-pixel labels exist, so :func:`pseudo_label` derives
-them from the boxes: inside a box the hot region of the infrared image (Otsu threshold of
-the box, largest component, holes filled: ``sroi.sources.tighten_box(mode="hot")``) or the
-GrabCut region of the visible image (``mode="grabcut"``); outside every box, background.
+them from the boxes: inside a box the hot region of the infrared image (:func:`hot_region`:
+pixels above the midpoint of the box's Otsu threshold and the median of the surrounding
+background, closed, components >= 10 % of the largest, holes filled) or the GrabCut region
+of the visible image (``sroi.sources.tighten_box(mode="grabcut")``); outside every box,
+background. (The largest Otsu component alone, ``tighten_box(mode="hot")``, keeps only the
+hottest part of a person: its bounding box reached IoU >= 0.5 with 40 % of the validation
+infrared person boxes, against 98 % for :func:`hot_region`, which fills a median 59 % of
+the box.)
 
 Split by name (:func:`split_names`): a name goes to validation when crc32(name) % 5 == 0
 (deterministic, ~20 %). Names that also occur in ``msrs_flow`` (the matching benchmark) are
@@ -30,7 +35,8 @@ from sadnet_sfm.io.boxes import YoloBox, boxes_to_xyxy, read_yolo_boxes
 logger = logging.getLogger("sadnet_sfm")
 
 __all__ = ["CLASS_IDS", "SegImage", "list_names", "split_names", "load_images",
-           "pseudo_label", "component_boxes", "box_iou", "box_scores", "parse_classes"]
+           "pseudo_label", "component_boxes", "box_iou", "box_scores", "parse_classes",
+           "cached_labels", "evaluate_split", "hot_region"]
 
 CLASS_IDS = {"person": 0, "bicycle": 1, "car": 2}
 MODALITIES = ("ir", "vi")
@@ -121,6 +127,42 @@ def load_images(root: str | Path, names: Sequence[str],
     return out
 
 
+LABEL_VERSION = "v2"  # hot_region; part of the label cache key
+
+
+def hot_region(grey: np.ndarray, box_xyxy: Sequence[float]) -> np.ndarray:
+    """bool (H, W): the warm object inside one box (x0, y0, x1, y1 pixel corners) of a uint8
+    white-hot infrared image (module docstring); the filled box when nothing stands out."""
+    from sadnet_sfm.io.boxes import boxes_to_mask
+
+    h, w = grey.shape
+    box = boxes_to_mask(np.asarray([box_xyxy], np.float32), grey.shape)
+    if not box.any():
+        return box
+    rows, cols = np.nonzero(box)
+    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    crop = np.ascontiguousarray(grey[r0:r1, c0:c1])
+    bh, bw = r1 - r0, c1 - c0
+    R0, R1, C0, C1 = max(0, r0 - bh // 2), min(h, r1 + bh // 2), max(0, c0 - bw), min(w, c1 + bw)
+    ring = np.ones((R1 - R0, C1 - C0), bool)
+    ring[r0 - R0:r1 - R0, c0 - C0:c1 - C0] = False
+    bg = grey[R0:R1, C0:C1][ring]
+    if crop.size < 4 or int(crop.max()) == int(crop.min()) or bg.size == 0:
+        return box
+    otsu, _ = cv2.threshold(crop, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    fg = crop > 0.5 * (otsu + float(np.median(bg)))
+    fg = cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
+    labels, n = ndimage.label(fg)
+    if n == 0:
+        return box
+    sizes = np.bincount(labels.ravel())[1:]
+    keep = np.zeros(n + 1, bool)
+    keep[1:] = sizes >= 0.1 * sizes.max()
+    out = np.zeros(grey.shape, bool)
+    out[r0:r1, c0:c1] = ndimage.binary_fill_holes(keep[labels])
+    return out
+
+
 def pseudo_label(img: SegImage, classes: Sequence[str]) -> np.ndarray:
     """bool (K, H, W) labels, one per class of ``classes``, from the image's boxes (module
     docstring: hot region in infrared, GrabCut in visible, background outside boxes)."""
@@ -128,12 +170,11 @@ def pseudo_label(img: SegImage, classes: Sequence[str]) -> np.ndarray:
 
     h, w = img.grey.shape
     out = np.zeros((len(classes), h, w), dtype=bool)
-    mode = "hot" if img.modality == "ir" else "grabcut"
-    source = img.grey if mode == "hot" else img.rgb
     for k, cls in enumerate(classes):
         boxes = [b for b in img.boxes if b.cls == CLASS_IDS[cls]]
         for box in boxes_to_xyxy(boxes, (h, w)):
-            out[k] |= tighten_box(source, box, mode)
+            out[k] |= (hot_region(img.grey, box) if img.modality == "ir"
+                       else tighten_box(img.rgb, box, "grabcut"))
     return out
 
 
@@ -189,7 +230,7 @@ def cached_labels(root: str | Path, images: Sequence[SegImage], classes: Sequenc
                   cache: str | Path | None) -> list[np.ndarray]:
     """:func:`pseudo_label` of every image, read from / written to the ``.npz`` ``cache``
     (keyed by data folder, classes and image names; GrabCut takes ~1 s per visible image)."""
-    key = f"{Path(root).resolve()}|{','.join(classes)}"
+    key = f"{Path(root).resolve()}|{','.join(classes)}|{LABEL_VERSION}"
     ids = [f"{im.modality}/{im.name}" for im in images]
     store: dict[str, np.ndarray] = {}
     if cache is not None and Path(cache).is_file():
