@@ -78,11 +78,11 @@ def _edges(phi: np.ndarray, logs: np.ndarray, pairs, rng, noise_deg=3.0, outlier
 def test_averaging_rotated_third_on_known_graph() -> None:
     rng = np.random.default_rng(0)
     n = 15
-    # a third of the views rotated (canonical angle = minus the rotation), one rescaled 2x
+    # a third of the views rotated (canonical angle = minus the rotation), one 2x smaller
     phi = np.zeros(n)
     phi[[1, 4, 7, 10, 13]] = [-90.0, -180.0, -270.0, -57.0, 90.0]
     logs = np.zeros(n)
-    logs[6] = math.log(0.5)  # object 2x larger in view 6: canonical scale 0.5
+    logs[6] = math.log(2.0)  # object 2x smaller in view 6: enlarged 2x (never reduced)
     ring = [(i, (i + k) % n) for i in range(n) for k in (1, 2, 3)]
     pairs = [(min(a, b), max(a, b)) for a, b in ring]
     edges = _edges(phi, logs, pairs, rng, outliers={pairs[5], pairs[17]})
@@ -116,9 +116,12 @@ def test_averaging_with_roll_over_360() -> None:
     pairs = [(i, j) for i in range(n) for j in range(i + 1, min(n, i + 4))]
     canon = average_similarities(n, _edges(phi, np.zeros(n), pairs, rng), CanonicalConfig())
     got = np.array([c.angle_deg for c in canon])
-    for i, j in pairs:
-        res = (got[i] - got[j] - (phi[i] - phi[j]) + 180) % 360 - 180
-        assert abs(res) < 20.0 + 1e-9, (i, j, res)  # what the grid matcher tolerates
+    res = np.array([(got[i] - got[j] - (phi[i] - phi[j]) + 180) % 360 - 180 for i, j in pairs])
+    # tolerance_deg (20) is what the grid matcher tolerates; snapping to multiples of 90 deg
+    # (snap_deg 20 per view, so up to 40 between two views) leaves a few pairs above it
+    assert (np.abs(res) < 20.0).mean() >= 0.9, res
+    assert np.abs(res).max() < 40.0, res
+    assert sum(c.is_identity for c in canon) < n // 2  # no upright majority to keep
 
 
 def test_no_edges_identity() -> None:

@@ -32,6 +32,8 @@ import cv2
 import numpy as np
 import torch
 
+from sadnet_sfm.utils import torch_threads
+
 __all__ = [
     "CanonicalConfig",
     "CoarseFeatures",
@@ -63,11 +65,15 @@ class CanonicalConfig:
         snap_deg: a canonical angle within this of a multiple of 90 deg is set to it (0 deg:
             no warp; 90, 180, 270: an exact pixel permutation). The upright grid matcher
             tolerates such a residual rotation.
-        snap_scale: a canonical scale within this factor of 1 is set to 1.
+        snap_scale: a canonical scale within this factor of 1 is set to 1. Canonical scales
+            are never below 1 (a view is enlarged, never reduced).
         tolerance_deg, tolerance_scale: a pair's residual rotation / scale between the two
             canonical frames that the grid matcher tolerates; an image keeps the identity
             while that agrees with more of its pairs than its averaged similarity.
-        max_scale: canonical scales are clipped to [1 / max_scale, max_scale].
+        upright_fraction: a set whose pairs disagree with the identity (beyond the
+            tolerances) for less than this share of their inliers is taken as upright: only
+            single views most of whose pairs disagree are then turned / scaled.
+        max_scale: canonical scales are clipped to [1, max_scale].
         orientation_vote: keep only the matches whose SIFT orientation difference agrees
             (within 20 deg) with the pair's most common one before the RANSAC similarity.
         margin_px: the warped canvas covers the mask's bounding box plus this margin (px of
@@ -79,10 +85,11 @@ class CanonicalConfig:
     ratio: float = 0.85
     ransac_px: float = 20.0
     min_inliers: int = 12
-    snap_deg: float = 15.0
+    snap_deg: float = 20.0
     snap_scale: float = 1.3
     tolerance_deg: float = 20.0
     tolerance_scale: float = 1.3
+    upright_fraction: float = 0.25
     max_scale: float = 3.0
     margin_px: int = 24
     orientation_vote: bool = True
@@ -181,21 +188,23 @@ def coarse_features(grey: np.ndarray, mask: np.ndarray,
     return CoarseFeatures(xy.astype(np.float32), desc.astype(np.float32), long_side, ang)
 
 
-def _mutual_ratio_batch(d0: torch.Tensor, others: torch.Tensor, valid: torch.Tensor,
+def _mutual_ratio_batch(d0: torch.Tensor, others: torch.Tensor, sizes: torch.Tensor,
                         ratio: float) -> torch.Tensor:
-    """Matches of d0 (K, D) against each of others (P, K, D) (rows beyond a set's size are
-    invalid: valid (P, K) bool): mutual NN + ratio; returns (P, K) index into each other set,
-    -1 where no match."""
-    s = torch.einsum("ad,pbd->pab", d0, others)  # (P, K, K)
-    s.masked_fill_(~valid[:, None, :], -4.0)
+    """Matches of d0 (K0, D) against each of others (P, K, D) (zero rows beyond each set's
+    size ``sizes`` (P,)): mutual NN + Lowe ratio on the L2 distance of the unit (RootSIFT,
+    non-negative) descriptors; returns (P, K0) index into each other set, -1 where none."""
+    p, k, dim = others.shape
+    s = (d0 @ others.reshape(p * k, dim).T).view(d0.shape[0], p, k)  # (K0, P, K)
     top = torch.topk(s, 2, dim=2)
-    best, arg = top.values[..., 0], top.indices[..., 0]
-    dist1 = torch.sqrt(torch.clamp(2.0 - 2.0 * best, min=0.0))
-    dist2 = torch.sqrt(torch.clamp(2.0 - 2.0 * top.values[..., 1], min=0.0))
-    back = s.argmax(dim=1)  # (P, K): best row of each column
-    rows = torch.arange(d0.shape[0])[None, :]
-    ok = (dist1 < ratio * dist2) & (back.gather(1, arg) == rows) & (best > -2.0)
-    return torch.where(ok, arg, torch.full_like(arg, -1))
+    best, arg = top.values[..., 0], top.indices[..., 0]  # (K0, P)
+    # padding columns score 0, below any real RootSIFT pair (cosine of >= 0 vectors)
+    second = top.values[..., 1]
+    ok = (best > 0) & (arg < sizes[None, :])
+    ok &= (2.0 - 2.0 * best) < ratio**2 * (2.0 - 2.0 * second)  # d1 < ratio * d2, squared
+    back = s.argmax(dim=0)  # (P, K): best row of each column
+    rows = torch.arange(d0.shape[0])[:, None]
+    ok &= back.gather(1, arg.T).T == rows
+    return torch.where(ok, arg, torch.full_like(arg, -1)).T
 
 
 def pair_similarities(feats: list[CoarseFeatures],
@@ -213,17 +222,16 @@ def pair_similarities(feats: list[CoarseFeatures],
     if n < 2 or k < 2:
         return []
     desc = torch.zeros((n, k, 128))
-    valid = torch.zeros((n, k), dtype=torch.bool)
+    sizes = torch.tensor([len(f.keypoints) for f in feats])
     for a, f in enumerate(feats):
         desc[a, : len(f.keypoints)] = torch.from_numpy(f.descriptors)
-        valid[a, : len(f.keypoints)] = True
     out = []
-    with torch.no_grad():
+    with torch.no_grad(), torch_threads(1):
         for i in range(n - 1):
             fi = feats[i]
             if len(fi.keypoints) < conf.min_inliers:
                 continue
-            nn = _mutual_ratio_batch(desc[i, : len(fi.keypoints)], desc[i + 1:], valid[i + 1:],
+            nn = _mutual_ratio_batch(desc[i, : len(fi.keypoints)], desc[i + 1:], sizes[i + 1:],
                                      conf.ratio).numpy()
             for p, j in enumerate(range(i + 1, n)):
                 sel = np.flatnonzero(nn[p] >= 0)
@@ -318,6 +326,44 @@ def _tree_angles(n: int, edges: list[PairSimilarity]) -> np.ndarray:
     return phi
 
 
+def _greedy_angles(n: int, nbrs: list, comp: np.ndarray, window_deg: float = 15.0
+                   ) -> np.ndarray:
+    """Angles grown like an incremental reconstruction: from the node with the most pair
+    weight, repeatedly place the node whose pairs to the placed ones agree the most (the
+    largest inlier weight within ``window_deg`` of a common prediction phi_b + theta), at
+    the weighted circular mean of the agreeing predictions. One wrong pair cannot place a
+    node on its own."""
+    phi = np.zeros(n)
+    placed = np.zeros(n, bool)
+    total = np.array([sum(e[3] for e in nbrs[a]) for a in range(n)])
+    for root in np.unique(comp):
+        members = np.flatnonzero(comp == root)
+        start = int(members[np.argmax(total[members])])
+        placed[start] = True
+        while True:
+            best = None
+            for a in members[~placed[members]]:
+                preds = [(phi[b] + th, w) for b, th, _, w in nbrs[a] if placed[b]]
+                if not preds:
+                    continue
+                p = np.array([x for x, _ in preds])
+                w = np.array([x for _, x in preds])
+                close = np.abs(_wrap(p[:, None] - p[None, :])) < window_deg  # (k, k)
+                support = close @ w
+                k = int(np.argmax(support))
+                if best is None or support[k] > best[0]:
+                    sel = close[k]
+                    rad = np.radians(_wrap(p[sel] - p[k]))
+                    mean = p[k] + math.degrees(math.atan2((w[sel] * np.sin(rad)).sum(),
+                                                          (w[sel] * np.cos(rad)).sum()))
+                    best = (support[k], int(a), mean)
+            if best is None:
+                break
+            phi[best[1]] = best[2]
+            placed[best[1]] = True
+    return phi
+
+
 def _spectral_angles(n: int, edges: list[PairSimilarity], comp: np.ndarray) -> np.ndarray:
     """Leading eigenvector of the normalised Hermitian matrix w_ij exp(i theta_ij) of each
     connected component (spectral synchronisation)."""
@@ -367,7 +413,8 @@ def average_similarities(n: int, edges: list[PairSimilarity],
     # both initialisations, each refined; keep the one more pairs agree with (the tree
     # follows the strongest pairs, the spectral one is not led astray by one wrong pair)
     best = None
-    for init in (_tree_angles(n, edges), _spectral_angles(n, edges, comp)):
+    for init in (_greedy_angles(n, nbrs, comp), _tree_angles(n, edges),
+                 _spectral_angles(n, edges, comp)):
         cand = _refine(init, nbrs, 1, ((45.0, True), (30.0, True), (15.0, True)), iterations)
         score = _agreeing_weight(cand, edges, conf.tolerance_deg)
         if best is None or score > best[0]:
@@ -387,10 +434,14 @@ def average_similarities(n: int, edges: list[PairSimilarity],
         ang = float(_wrap(phi[a]))
         q = 90.0 * round(ang / 90.0)
         ang_b[a] = float(_wrap(q)) % 360.0 if abs(ang - q) < conf.snap_deg else ang
-        la = float(np.clip(logs[a], -max_l, max_l))
-        log_b[a] = 0.0 if abs(la) < snap_l else la
-    ang_out = _keep_identity(ang_b, nbrs, 1, conf.tolerance_deg, True)
-    log_out = _keep_identity(log_b, nbrs, 2, math.log(conf.tolerance_scale), False)
+        # only ever enlarged: a view showing the object larger than its neighbours keeps
+        # its detail (and its neighbours are enlarged towards it where they need it)
+        la = float(np.clip(logs[a], 0.0, max_l))
+        log_b[a] = 0.0 if la < snap_l else la
+    ang_out = _keep_identity(ang_b, nbrs, edges, 1, conf.tolerance_deg, True,
+                             conf.upright_fraction)
+    log_out = _keep_identity(log_b, nbrs, edges, 2, math.log(conf.tolerance_scale), False,
+                             conf.upright_fraction)
     return [Canonical(float(_wrap(a)) if a % 360.0 else 0.0, math.exp(la) if la else 1.0)
             for a, la in zip(ang_out, log_out, strict=True)]
 
@@ -448,12 +499,29 @@ def _least_squares_logs(n: int, edges: list[PairSimilarity], comp: np.ndarray) -
     return logs
 
 
-def _keep_identity(values: np.ndarray, nbrs: list, col: int, tol: float,
-                   circular: bool, sweeps: int = 50) -> np.ndarray:
-    """Per image, the identity (0) or its averaged value: the identity unless the averaged
-    value agrees (residual < ``tol``) with more of its pair weight, given the neighbours'
-    current choices (iterated conditional modes from all-identity). An upright set thus
-    stays unwarped even where the averaged angles drift along chains of views."""
+def _keep_identity(values: np.ndarray, nbrs: list, edges: list[PairSimilarity], col: int,
+                   tol: float, circular: bool, upright_fraction: float) -> np.ndarray:
+    """Which views keep the identity. When the identity already satisfies all but
+    ``upright_fraction`` of the pair weight (an upright set, perhaps with a few rotated
+    views), only single views most of whose pairs disagree with it are turned
+    (:func:`_keep_identity_images`); otherwise groups of views are
+    (:func:`_keep_identity_groups`)."""
+    if not edges:
+        return np.zeros_like(values)
+    rel = np.array([e.angle_deg if col == 1 else math.log(e.scale) for e in edges])
+    w = np.array([e.num_inliers for e in edges], np.float64)
+    r = np.abs(_wrap(rel)) if circular else np.abs(rel)
+    if w[r >= tol].sum() < upright_fraction * w.sum():
+        return _keep_identity_images(values, nbrs, col, tol, circular)
+    return _keep_identity_groups(values, nbrs, col, tol, circular)
+
+
+def _keep_identity_images(values: np.ndarray, nbrs: list, col: int, tol: float,
+                          circular: bool, sweeps: int = 50) -> np.ndarray:
+    """Per view, the identity (0) or its averaged value: the identity unless most of its
+    pair weight (inliers) disagrees with it (residual >= ``tol``) and the averaged value
+    agrees with more, given the neighbours' current choices (iterated conditional modes
+    from all-identity)."""
     cur = np.zeros_like(values)
     for _ in range(sweeps):
         changed = False
@@ -469,9 +537,71 @@ def _keep_identity(values: np.ndarray, nbrs: list, col: int, tol: float,
                 r = np.abs(_wrap(r)) if circular else np.abs(r)
                 return float(w[r < tol].sum())
 
-            choice = values[a] if agree(values[a]) > agree(0.0) else 0.0
+            keep = agree(0.0)
+            choice = values[a] if keep < 0.5 * w.sum() and agree(values[a]) > keep else 0.0
             if choice != cur[a]:
                 cur[a], changed = choice, True
+        if not changed:
+            break
+    return cur
+
+
+def _keep_identity_groups(values: np.ndarray, nbrs: list, col: int, tol: float,
+                          circular: bool, rounds: int = 2) -> np.ndarray:
+    """The averaged values, with groups of views set back to the identity (0) where that
+    does not cost the majority of their pairs to the other views.
+
+    A group is a connected set of non-identity views (through pairs consistent at their
+    averaged values). It keeps its averaged values only if that makes more than half the
+    inlier weight of its pairs to views outside the group agree (residual < ``tol``) that
+    the identity does not already satisfy. An upright set thus stays unwarped where
+    angles drift along chains of views or a wide-baseline pair shows a large apparent
+    rotation, while a group of views rotated together (even one linked to the rest by a
+    single pair) is turned."""
+    n = len(values)
+    cur = np.array(values, np.float64)
+
+    def residual(x: np.ndarray, a: int, b: int, rel: float) -> float:
+        r = x[b] + rel - x[a]
+        return float(abs(_wrap(r)) if circular else abs(r))
+
+    for _ in range(rounds):
+        moved = [a for a in range(n) if cur[a] != 0.0]
+        group = {a: a for a in moved}
+
+        def find(a: int, group: dict[int, int] = group) -> int:
+            while group[a] != a:
+                group[a] = group[group[a]]
+                a = group[a]
+            return a
+
+        for a in moved:
+            for b, *rest in nbrs[a]:
+                if b in group and residual(cur, a, b, rest[col - 1]) < tol:
+                    group[find(a)] = find(b)
+        members: dict[int, list[int]] = {}
+        for a in moved:
+            members.setdefault(find(a), []).append(a)
+        changed = False
+        for g in members.values():
+            inside = set(g)
+            ident = cur.copy()
+            ident[g] = 0.0
+            gain = boundary = 0.0
+            for a in g:
+                for b, *rest in nbrs[a]:
+                    rel, w = rest[col - 1], rest[2]
+                    if b in inside:
+                        if b > a:  # internal pairs, once
+                            gain += w * ((residual(cur, a, b, rel) < tol)
+                                         - (residual(ident, a, b, rel) < tol))
+                        continue
+                    boundary += w
+                    gain += w * ((residual(cur, a, b, rel) < tol)
+                                 - (residual(ident, a, b, rel) < tol))
+            if gain <= 0.5 * boundary:
+                cur[g] = 0.0
+                changed = True
         if not changed:
             break
     return cur
