@@ -6,13 +6,15 @@ image axes) are neither rotation- nor scale-invariant. This stage makes them so 
 1. :func:`coarse_features`: OpenCV SIFT (scale space + orientation) on the mask's bounding
    box, resized to ``long_side`` px, a few hundred points per image;
 2. :func:`pair_similarities`: mutual nearest neighbours + Lowe ratio for every image pair,
-   then a RANSAC similarity (``cv2.estimateAffinePartial2D``): relative in-plane angle
+   the matches whose SIFT orientation difference agrees with the pair's mode, then a
+   RANSAC similarity (``cv2.estimateAffinePartial2D``): relative in-plane angle
    ``theta_ij`` and scale ``s_ij`` (x_j ~ s_ij R(theta_ij) x_i + t) with its inlier count;
-3. :func:`average_similarities`: rotation and log-scale averaging on the pair graph
-   (maximum spanning tree by inliers, then robust refinement) -> each image's canonical
-   angle ``phi_i`` and scale ``sigma_i``, the gauge chosen so that most images are at
-   (0, 1); angles within ``snap_deg`` of a multiple of 90 deg and scales within
-   ``snap_scale`` of 1 are snapped (an upright set is left exactly as it is);
+3. :func:`average_similarities`: rotation and log-scale averaging on the pair graph ->
+   each image's canonical angle ``phi_i`` and scale ``sigma_i`` >= 1, the gauge chosen so
+   that most images are at (0, 1), angles snapped to multiples of 90 deg within
+   ``snap_deg``, and the identity kept wherever the pairs do not need a turn (views from
+   above on a hemisphere have no globally consistent in-plane angle, so only local
+   agreement is sought; an upright set with nothing to turn is left exactly as it is);
 4. :func:`canonical_warp`: each image whose similarity is not the identity is warped
    (image and mask) into its canonical frame, where the grid, descriptors and HOL are
    computed; :func:`to_source` maps those keypoints back.
@@ -392,14 +394,15 @@ def average_similarities(n: int, edges: list[PairSimilarity],
 
     Warping image i by its canonical similarity A_i = sigma_i R(phi_i) brings every pair to
     A_j M_ij A_i^-1 ~ identity, i.e. phi_i = phi_j + theta_ij and log sigma_i = log sigma_j
-    + log s_ij. Angles: spectral synchronisation (leading eigenvector of the normalised
-    Hermitian matrix w_ij exp(i theta_ij) of each connected component), then inlier-weighted
-    Gauss-Seidel updates that ignore edges whose residual exceeds 45, 30, then 15 deg; log
-    scales: the same robust updates from 0. In each component the gauge puts the largest
-    number of images within ``snap_deg`` of 0 and ``snap_scale`` of 1; angles within
-    ``snap_deg`` of a multiple of 90 deg and scales within ``snap_scale`` of 1 are snapped;
-    finally an image keeps the identity unless its averaged value agrees with more of its
-    pairs (:func:`_keep_identity`). Images without an edge keep the identity.
+    + log s_ij. Angles: three initialisations (greedy growth, maximum spanning tree,
+    spectral synchronisation), each refined by inlier-weighted Gauss-Seidel updates that
+    ignore pairs whose residual exceeds 45, 30, then 15 deg; the one most pair weight
+    agrees with (residual < ``tolerance_deg``) is kept. Log scales: weighted least squares,
+    refined the same way. Per connected component the gauge puts the most images within
+    ``snap_deg`` of 0 and ``snap_scale`` of 1; angles within ``snap_deg`` of a multiple of
+    90 deg are snapped, scales below ``snap_scale`` set to 1 (never below 1); then
+    :func:`_keep_identity` decides which views stay unturned. Images without a pair keep
+    the identity.
 
     Returns:
         n :class:`Canonical`.
