@@ -97,6 +97,10 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--num-views", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--roll", type=float, default=0.0,
+                   help="camera roll about the optical axis spread over [0, ROLL) deg")
+    p.add_argument("--distance-range", type=float, default=1.0,
+                   help="camera distances spread over this factor (e.g. 2)")
     p.add_argument("--masks", choices=["given", "auto"], default="given",
                    help="given: the scene's exact masks; auto: masks the tool makes itself "
                    "(reconstruct --masks auto), evaluated against the exact ones")
@@ -325,7 +329,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
     run_demo(args.out, num_views=args.num_views, seed=args.seed, overwrite=args.overwrite,
-             masks=args.masks)
+             roll_deg=args.roll, distance_range=args.distance_range, masks=args.masks)
     print((Path(args.out) / "comparison.md").read_text())
     return 0
 
@@ -455,3 +459,5 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+    for name, why in (d.get("extra") or {}).get("dropped_views", {}).items():
+        print(f"not registered: {name}: {why}")
