@@ -194,6 +194,12 @@ def _add_mesh(sub: argparse._SubParsersAction) -> None:
     p.add_argument("out", type=Path, help="a reconstruct output folder")
     p.add_argument("--resolution", type=int, default=None,
                    help="voxels along the longest side of the carving box (default 128)")
+    p.add_argument("--max-outside-fraction", type=float, default=None,
+                   help="share of the views whose mask may leave a voxel out (default 0: "
+                   "strict; raise it for masks that miss parts of the object)")
+    p.add_argument("--trim-unseen", type=float, default=None,
+                   help="remove surface no camera sees farther than this share of the "
+                   "object's diagonal from every point (default 0: off)")
     p.add_argument("--images", type=Path, default=None,
                    help="images folder (default: the one recorded in OUT/report.json)")
     p.add_argument("--masks", type=Path, default=None,
@@ -408,9 +414,12 @@ def cmd_viz(args: argparse.Namespace) -> int:
 
 
 def cmd_mesh(args: argparse.Namespace) -> int:
+    from .config import from_dict
     from .handoff.mesh import MeshConfig, mesh_reconstruction, write_mesh_report
 
-    conf = MeshConfig() if args.resolution is None else MeshConfig(resolution=args.resolution)
+    conf = from_dict(MeshConfig, _options(args, {
+        "resolution": "resolution", "max_outside_fraction": "max_outside_fraction",
+        "trim_unseen": "trim_unseen"}))
     res = mesh_reconstruction(args.out, conf, images_dir=args.images, masks_dir=args.masks)
     write_mesh_report(Path(args.out), res)
     print(json.dumps({"ply": str(res.ply), "glb": str(res.glb), "vertices": res.num_vertices,

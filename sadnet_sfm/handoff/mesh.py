@@ -43,15 +43,18 @@ class MeshConfig:
 
     Attributes:
         resolution: voxels along the longest side of the carving box.
-        box_margin: the box is the object points' 1-99 % box grown by this share of its
-            size on every side (doubled once when the hull touches the box).
+        coarse_margin: the coarse pass carves the object points' 1-99 % box grown by this
+            share of its size on every side (the hull may extend past the points: parts no
+            point covers; it is cut by this box where no view bounds it).
         mask_dilation_px: masks are dilated by this many pixels before carving (masks
             that cut into the object).
         max_outside_fraction: a voxel survives while it falls outside the masks of at
             most this share of the views that see it (floor; 0 = strict intersection:
             every tolerated view inflates the hull where few views bound it, so raise it
             only for masks that miss parts of the object in some views).
-        min_views: voxels seen by fewer views are removed.
+        min_views, min_view_fraction: voxels seen by fewer than max(min_views,
+            min_view_fraction x the number of views) views are removed (space near one
+            camera that few others see, e.g. in front of a close-up).
         point_radius_voxels: hull samples within this distance of an object point are
             replaced by the points.
         poisson_depth: octree depth of the Poisson reconstruction.
@@ -61,18 +64,25 @@ class MeshConfig:
         hull_tolerance_voxels: vertices farther than this outside the hull are removed.
         refine_with_points: add the object points to the Poisson samples (False: the
             visual hull alone).
+        trim_unseen: vertices that no camera sees and that are farther than this share of
+            the object points' box diagonal from every object point are removed (the hull
+            is unbounded where no view looks, e.g. behind a wall-mounted object); 0 = off,
+            the default: surfaces no camera faces are often right (the demo's underside:
+            completeness 0.960 untrimmed, 0.899 with 0.05).
     """
 
     resolution: int = 128
-    box_margin: float = 0.25
+    coarse_margin: float = 0.5
     mask_dilation_px: int = 0
     max_outside_fraction: float = 0.0
     min_views: int = 3
+    min_view_fraction: float = 0.2
     point_radius_voxels: float = 1.5
     poisson_depth: int = 8
     density_quantile: float = 0.0
     hull_tolerance_voxels: float = 1.0
     refine_with_points: bool = True
+    trim_unseen: float = 0.0
 
     def __post_init__(self) -> None:
         if not 16 <= self.resolution <= 512:
@@ -176,7 +186,8 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray,
         alive = alive[outside[alive] <= budget]
     # the views that see a voxel decide; allow max_outside_fraction of them
     frac_ok = outside[alive] <= np.floor(conf.max_outside_fraction * seen[alive])
-    alive = alive[frac_ok & (seen[alive] >= conf.min_views)]
+    need = max(conf.min_views, int(np.ceil(conf.min_view_fraction * len(views))))
+    alive = alive[frac_ok & (seen[alive] >= need)]
     occ = np.zeros(n, bool)
     occ[alive] = True
     return Grid(origin, step, occ.reshape(tuple(shape)))
@@ -184,12 +195,12 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray,
 
 def carve(views: list[View], points: np.ndarray, conf: MeshConfig) -> Grid:
     """Two passes: a coarse hull (``resolution / 2``) in the points' box grown by
-    ``4 * box_margin``, then the hull at ``resolution`` in the box of the coarse hull
+    ``coarse_margin``, then the hull at ``resolution`` in the box of the coarse hull
     (grown by 2 coarse voxels): the hull can extend past the points (parts no point
     covers; regions hidden behind the object in every view)."""
-    lo, hi = _box(points, 4 * conf.box_margin)
+    lo, hi = _box(points, conf.coarse_margin)
     coarse_conf = MeshConfig(**{**conf.__dict__, "resolution": max(16, conf.resolution // 2)})
-    coarse = visual_hull(views, lo, hi, coarse_conf)
+    coarse = _object_component(visual_hull(views, lo, hi, coarse_conf), points)
     if not coarse.occupancy.any():
         return coarse
     if _touches_border(coarse.occupancy):
@@ -197,7 +208,25 @@ def carve(views: list[View], points: np.ndarray, conf: MeshConfig) -> Grid:
     idx = np.argwhere(coarse.occupancy)
     lo2 = coarse.centres(idx.min(axis=0) - 2)
     hi2 = coarse.centres(idx.max(axis=0) + 2)
-    return visual_hull(views, np.maximum(lo2, lo), np.minimum(hi2, hi), conf)
+    return _object_component(visual_hull(views, np.maximum(lo2, lo), np.minimum(hi2, hi),
+                                         conf), points)
+
+
+def _object_component(grid: Grid, points: np.ndarray) -> Grid:
+    """The grid with only the connected part of the hull that holds most object points
+    (the largest part when none falls inside)."""
+    from scipy import ndimage
+
+    labels, num = ndimage.label(grid.occupancy)
+    if num <= 1:
+        return grid
+    idx = np.round(grid.to_index(points)).astype(int)
+    ok = np.all((idx >= 0) & (idx < np.array(labels.shape)), axis=1)
+    hits = np.bincount(labels[tuple(idx[ok].T)], minlength=num + 1)[1:] if ok.any() else None
+    if hits is None or hits.max() == 0:
+        hits = ndimage.sum(grid.occupancy, labels, range(1, num + 1))
+    keep = int(np.argmax(hits)) + 1
+    return Grid(grid.origin, grid.step, labels == keep)
 
 
 def _touches_border(occ: np.ndarray) -> bool:
@@ -285,9 +314,11 @@ def poisson_mesh(samples: np.ndarray, normals: np.ndarray, points: np.ndarray, g
     return mesh
 
 
-def vertex_colours(mesh, views: list[View], images: dict[str, np.ndarray]) -> np.ndarray:
+def vertex_colours(mesh, views: list[View],
+                   images: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """float (V, 3) RGB in [0, 1]: for each vertex the mean image colour over the views
-    that see it (ray-cast visibility), weighted by cos^4 of the viewing angle."""
+    that see it (ray-cast visibility), weighted by cos^4 of the viewing angle (grey where
+    none does); and bool (V,): seen by some view."""
     import open3d as o3d
 
     verts = np.asarray(mesh.vertices)
@@ -312,7 +343,7 @@ def vertex_colours(mesh, views: list[View], images: dict[str, np.ndarray]) -> np
         rays = np.concatenate([np.repeat(c[None], cand.sum(), 0), d_unit[cand]], axis=1)
         hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
         visible = np.zeros(len(verts), bool)
-        visible[cand] = np.abs(hit - dist[cand]) < 1e-3 * max(float(dist[cand].mean()), 1e-9)
+        visible[cand] = np.abs(hit - dist[cand]) < 5e-3 * max(float(dist[cand].mean()), 1e-9)
         h, w = img.shape[:2]
         sel = visible
         col = np.clip(cr[sel, 0], 0, w - 1)
@@ -323,7 +354,7 @@ def vertex_colours(mesh, views: list[View], images: dict[str, np.ndarray]) -> np
     out = np.full((len(verts), 3), 0.5)
     seen = wsum > 0
     out[seen] = acc[seen] / wsum[seen, None] / 255.0
-    return out
+    return out, seen
 
 
 @dataclass(frozen=True)
@@ -381,7 +412,18 @@ def mesh_reconstruction(
     mesh = poisson_mesh(samples, normals, points if conf.refine_with_points else points[:0],
                         grid, field, conf)
     imgs = {v.name: read_image(images / v.name) for v in views}
-    mesh.vertex_colors = o3d.utility.Vector3dVector(vertex_colours(mesh, views, imgs))
+    colours, seen = vertex_colours(mesh, views, imgs)
+    mesh.vertex_colors = o3d.utility.Vector3dVector(colours)
+    if conf.trim_unseen > 0 and not seen.all():
+        from scipy.spatial import cKDTree
+
+        lo, hi = _box(points, 0.0)
+        dist, _ = cKDTree(points).query(np.asarray(mesh.vertices))
+        drop = ~seen & (dist > conf.trim_unseen * float(np.linalg.norm(hi - lo)))
+        mesh.remove_vertices_by_mask(drop)
+        mesh.remove_unreferenced_vertices()
+        logger.info("mesh: %d unseen vertices far from the object points removed",
+                    int(drop.sum()))
     ply, glb = out_dir / "mesh.ply", out_dir / "mesh.glb"
     if not o3d.io.write_triangle_mesh(str(ply), mesh):
         raise RuntimeError(f"open3d could not write {ply}")
