@@ -292,3 +292,21 @@ def test_sam_sroi_source_and_command_line_errors(tmp_path: Path, capsys):
     assert code == 2 and "bicycle" in capsys.readouterr().err
     code = main(["eval-matching", "--data", str(tmp_path), "--out", str(out), "--roi", "sam"])
     assert code == 2 and "--sam-weights" in capsys.readouterr().err
+
+
+def test_hot_region_keeps_every_warm_part_of_a_person():
+    from datasets.msrs_seg import box_iou, component_boxes, hot_region
+
+    rng = np.random.default_rng(0)
+    grey = rng.normal(60, 4, (120, 120)).clip(0, 255).astype(np.uint8)
+    grey[20:32, 52:64] = 220  # head, hottest
+    grey[34:70, 48:68] = 150  # torso, warm
+    grey[72:100, 50:56] = 130  # legs, cooler
+    grey[72:100, 60:66] = 130
+    box = np.array([47.5, 19.5, 68.5, 100.5])
+    region = hot_region(grey, box)
+    comps = component_boxes(region, 1)
+    whole = [comps[:, 0].min(), comps[:, 1].min(), comps[:, 2].max(), comps[:, 3].max()]
+    assert box_iou(np.array([whole]), box[None])[0, 0] >= 0.8
+    assert 0.3 < region.sum() / ((box[2] - box[0]) * (box[3] - box[1])) < 0.9
+    assert not region[:15].any() and not region[105:].any()  # nothing outside the box
