@@ -58,7 +58,7 @@ def test_viewer_shows_evaluation_and_baseline(run, tmp_path):
     base = tmp_path / "baseline"
     shutil.copytree(out / "sparse", base / "sparse")
     page = write_viewer(out, baseline_dir=base).read_text()
-    assert "0.457" in page and "baseline registered" in page
+    assert "<td>0.4567</td>" in page and "baseline registered" in page
     assert "baseline cameras" in page
 
 
@@ -104,3 +104,15 @@ def test_reconstruct_viz_flag_writes_the_page(run, monkeypatch, tmp_path):
                      "--out", str(out), "--viz"]) == 0
     assert (out / "viewer.html").is_file()
     assert np.isfinite(len((out / "viewer.html").read_text()))
+
+
+def test_viewer_offers_the_mesh(run, tmp_path):
+    import open3d as o3d
+
+    out = tmp_path / "with_mesh"
+    shutil.copytree(run["out"], out)
+    sphere = o3d.geometry.TriangleMesh.create_sphere(0.5)
+    sphere.vertex_colors = o3d.utility.Vector3dVector(np.full((len(sphere.vertices), 3), 0.5))
+    o3d.io.write_triangle_mesh(str(out / "mesh.ply"), sphere)
+    page = write_viewer(out).read_text()
+    assert f"mesh ({len(sphere.triangles)} triangles)" in page

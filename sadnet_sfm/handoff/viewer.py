@@ -5,8 +5,9 @@ pictures are inlined JPEGs): the object points and the camera frustums in 3D (pl
 ``scatter3d``), the list of images (registered or not, observations, mean reprojection
 error, pose error when ``evaluate`` ran), every image with its mask overlaid and its
 observations, and match plots (inliers / outliers of the verified two-view geometry) for a
-few pairs. With a baseline run folder its model is aligned to ours (Sim(3) of the common
-camera centres) and shown beside it, and its numbers are listed next to ours.
+few pairs; ``OUT/mesh.ply``, when ``mesh`` ran, as a trace to switch on. With a baseline
+run folder its model is aligned to ours (Sim(3) of the common camera centres) and shown
+beside it, and its numbers are listed next to ours.
 
 A ``<div id="viewer-status">`` receives, once plotly has drawn, the number of points and
 cameras in the plot, whether a WebGL scene was created and the page's JavaScript errors
@@ -122,9 +123,27 @@ def _baseline_transform(rec: pycolmap.Reconstruction, base: pycolmap.Reconstruct
     return sim.apply
 
 
+def _mesh_trace(path: Path, max_triangles: int = 40_000) -> Any:
+    """plotly Mesh3d of a vertex-coloured mesh file (decimated to ``max_triangles``)."""
+    import open3d as o3d
+    import plotly.graph_objects as go
+
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    if len(mesh.triangles) > max_triangles:
+        mesh = mesh.simplify_quadric_decimation(max_triangles)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    colours = (np.asarray(mesh.vertex_colors) * 255).round().astype(int) if (
+        mesh.has_vertex_colors()) else np.full((len(v), 3), 180)
+    return go.Mesh3d(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
+                     vertexcolor=[f"rgb({r},{g},{b})" for r, g, b in colours],
+                     name=f"mesh ({len(f)} triangles)", showlegend=True, visible="legendonly",
+                     meta={"kind": "mesh", "model": "ours"}, hoverinfo="skip")
+
+
 def figure_3d(rec: pycolmap.Reconstruction, baseline: pycolmap.Reconstruction | None,
-              max_points: int) -> tuple[Any, int, int]:
-    """The plotly figure; returns (figure, points drawn, cameras drawn) of our model."""
+              max_points: int, mesh_path: Path | None = None) -> tuple[Any, int, int]:
+    """The plotly figure (with ``mesh_path``'s mesh as a trace to switch on); returns
+    (figure, points drawn, cameras drawn) of our model."""
     import plotly.graph_objects as go
 
     size = 0.1 * _scene_size(rec)
@@ -157,6 +176,8 @@ def figure_3d(rec: pycolmap.Reconstruction, baseline: pycolmap.Reconstruction | 
                 line={"color": "#ff7f0e", "width": 2},
                 meta={"kind": "cameras", "model": "baseline", "count": len(bnames)},
                 hoverinfo="skip"))
+    if mesh_path is not None and mesh_path.is_file():
+        traces.append(_mesh_trace(mesh_path))
     fig = go.Figure(traces)
     fig.update_layout(scene={"aspectmode": "data"}, margin={"l": 0, "r": 0, "t": 0, "b": 0},
                       height=600, legend={"x": 0, "y": 1})
@@ -325,7 +346,7 @@ def write_viewer(
         images, masks = None, None
     report = _read_report(out_dir)
     base_report = _read_report(Path(baseline_dir)) if baseline_dir is not None else {}
-    fig, n_points, n_cams = figure_3d(rec, baseline, max_points)
+    fig, n_points, n_cams = figure_3d(rec, baseline, max_points, out_dir / "mesh.ply")
     plot = pio.to_html(fig, full_html=False, include_plotlyjs=True, div_id="scene3d",
                        post_script=_POST_SCRIPT, config={"displaylogo": False})
 
