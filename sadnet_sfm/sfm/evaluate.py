@@ -345,8 +345,8 @@ def relative_pose_errors(
         R_est, R_ref: world-to-camera rotations (N, 3, 3); c_est, c_ref: centres (N, 3).
 
     Returns:
-        (rotation_deg (N, N), translation_deg (N, N)), symmetric-free: only the upper
-        triangle (i < j) is meaningful, the rest is NaN.
+        (rotation_deg (N, N), translation_deg (N, N)): only the upper triangle (i < j)
+        is filled, the rest is NaN.
     """
     R_est, R_ref = np.asarray(R_est, np.float64), np.asarray(R_ref, np.float64)
     c_est, c_ref = np.asarray(c_est, np.float64), np.asarray(c_ref, np.float64)
