@@ -271,9 +271,7 @@ def test_3dgs_pinhole_model_and_initial_cloud(run, tmp_path, background):
     cams = _read_cameras_bin(model / "cameras.bin")
     assert cams and all(m in (0, 1) for m, *_ in cams.values())  # 3DGS: PINHOLE only
     images = _read_images_bin(model / "images.bin")
-    suffix = (lambda n: n.replace(".png", ".png")) if background == "keep" else (lambda n: n)
-    _assert_same_poses(_poses(run["rec"]), {n: (R, t) for n, (R, t, _) in images.items()},
-                       suffix)
+    _assert_same_poses(_poses(run["rec"]), {n: (R, t) for n, (R, t, _) in images.items()})
     for name in images:
         img = cv2.imread(str(res.dest / "images" / Path(name).name), cv2.IMREAD_UNCHANGED)
         assert img is not None
@@ -307,6 +305,15 @@ def test_openmvs_and_colmap_folders(run, tmp_path):
         assert np.array_equal(cv2.imread(str(res.dest / "masks" / f"{name}.png"), 0) > 0, mask)
         img = cv2.imread(str(res.dest / "images" / name))
         assert img[~mask].max() == 0  # background filled with black
+
+
+def test_flat_names_refuse_collisions():
+    from sadnet_sfm.handoff.targets import flat_names
+
+    assert flat_names(["a/b.jpg", "c.png"]) == {"a/b.jpg": "a__b.jpg", "c.png": "c.png"}
+    assert flat_names(["x.jpg"], png=True) == {"x.jpg": "x.png"}
+    with pytest.raises(ValueError, match="both"):
+        flat_names(["x.jpg", "x.png"], png=True)
 
 
 def test_export_refuses_bad_options(run, tmp_path):

@@ -88,6 +88,19 @@ def flat_name(name: str, png: bool = False) -> str:
     return str(PurePosixPath(flat).with_suffix(".png")) if png else flat
 
 
+def flat_names(names: list[str], png: bool = False) -> dict[str, str]:
+    """{name: :func:`flat_name`}; raises ValueError when two images would get one name."""
+    out = {n: flat_name(n, png) for n in names}
+    if len(set(out.values())) != len(out):
+        seen: dict[str, str] = {}
+        for n, f in out.items():
+            if f in seen:
+                raise ValueError(f"images {seen[f]!r} and {n!r} would both be written as {f!r} "
+                                 "(sub-folders are flattened; alpha images are PNG); rename one")
+            seen[f] = n
+    return out
+
+
 def _stem(name: str) -> str:
     return PurePosixPath(name).stem
 
@@ -179,8 +192,9 @@ def _write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, normals: bool = Fal
 def write_nerfstudio(und: Undistorted, dest: Path, background: str,
                      downscale: tuple[int, ...]) -> list[str]:
     frames = []
+    files = flat_names(und.names, png=background == "alpha")
     for name in und.names:
-        file_name = flat_name(name, png=background == "alpha")
+        file_name = files[name]
         mask_name = f"{_stem(file_name)}.png"
         img = _place_image(und, name, dest / "images" / file_name, background)
         mask = und.masks[name]
@@ -215,8 +229,9 @@ def write_instant_ngp(und: Undistorted, dest: Path, background: str) -> list[str
         raise ValueError("the model has no object point: cannot write instant-ngp's aabb "
                          "(the object's bounds)")
     frames = []
+    files = flat_names(und.names, png=background == "alpha")
     for name in und.names:
-        file_name = flat_name(name, png=background == "alpha")
+        file_name = files[name]
         _place_image(und, name, dest / "images" / file_name, background)
         if background != "alpha":
             _write(dest / "images" / f"dynamic_mask_{_stem(file_name)}.png",
@@ -245,10 +260,9 @@ def _rename_images(rec: pycolmap.Reconstruction, mapping: dict[str, str]) -> Non
 
 
 def write_3dgs(und: Undistorted, dest: Path, background: str) -> list[str]:
-    mapping = {}
+    mapping = flat_names(und.names, png=background == "alpha")
     for name in und.names:
-        file_name = flat_name(name, png=background == "alpha")
-        mapping[name] = file_name
+        file_name = mapping[name]
         _place_image(und, name, dest / "images" / file_name, background)
         _write(dest / "masks" / f"{file_name}.png", _mask_u8(und.masks[name]))
     model = dest / "sparse" / "0"
