@@ -131,15 +131,16 @@ def bench_validate(out: Path, weights: list[Path], data: Path, device: str,
     return results
 
 
-MATCHING_ROWS = ("boxes", "sam", "sam_grow0", "nodecay",
-                 *(f"omega{o:.1f}" for o in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)))
+_TABLE1 = ("nodecay", *(f"omega{o:.1f}" for o in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)))
+MATCHING_ROWS = ("boxes", "sam", "sam_grow0", *_TABLE1, *(f"boxes_{r}" for r in _TABLE1))
 
 
 def bench_matching(out: Path, weights: Path, data: Path, rows: list[str], grow: int,
                    device: str) -> dict:
     """eval-matching (HDM) per row: ``boxes`` (the box protocol), ``sam`` (SAM sROIs grown by
     ``grow`` px), ``sam_grow0`` (not grown), ``nodecay`` / ``omegaX`` (Table I on SAM sROIs
-    grown by ``grow``: match counts only)."""
+    grown by ``grow``: match counts only), ``boxes_nodecay`` / ``boxes_omegaX`` (the same on
+    the box sROIs)."""
     from sadnet_sfm.registration.eval_matching import eval_matching
 
     res = {}
@@ -156,9 +157,12 @@ def bench_matching(out: Path, weights: Path, data: Path, rows: list[str], grow: 
             r = eval_matching(data, out / row, sam_options={"grow_px": g, "device": device},
                               **sam, **kw)
         else:
-            opts = {"use_decay": False} if row == "nodecay" else {"omega": float(row[5:])}
-            r = eval_matching(data, out / row, sam_options={"grow_px": grow, "device": device},
-                              stage1_options=opts, score_epe=False, **sam, **kw)
+            t1 = row.removeprefix("boxes_")
+            opts = {"use_decay": False} if t1 == "nodecay" else {"omega": float(t1[5:])}
+            roi = ({"roi": "boxes"} if row.startswith("boxes_") else
+                   {**sam, "sam_options": {"grow_px": grow, "device": device}})
+            r = eval_matching(data, out / row, stage1_options=opts, score_epe=False, **roi,
+                              **kw)
         m = r["methods"]["hdm"]
         res[row] = m | {"grid_points_per_pair": r["grid_points_per_pair"],
                         "grid_points_vi_per_pair": r["grid_points_vi_per_pair"],
