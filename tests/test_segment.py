@@ -101,9 +101,15 @@ def test_grabcut_refine_recovers_a_disc_from_a_rough_prior() -> None:
     cv2.circle(truth, (100, 80), 40, 1, -1)
     truth = truth > 0
     img[truth] = rng.integers(150, 255, (truth.sum(), 3))
-    prior = np.zeros((h, w), np.uint8)
-    cv2.circle(prior, (108, 84), 44, 1, -1)  # shifted and too large
-    out = grabcut_refine(img, prior > 0)
+    def disc(cx: int, cy: int, r: int) -> np.ndarray:
+        m = np.zeros((h, w), np.uint8)
+        cv2.circle(m, (cx, cy), r, 1, -1)
+        return m > 0
+
+    # a first guess a few px off (its core is still inside the object)
+    assert _iou(grabcut_refine(img, disc(101, 81, 42)), truth) > 0.97
+    # a first guess that misses most of the object, inside a loose hull
+    out = grabcut_refine(img, disc(95, 80, 20), hull=disc(104, 84, 52))
     assert _iou(out, truth) > 0.97
 
 
@@ -212,3 +218,19 @@ def test_config_rejects_bad_options() -> None:
         SegmentConfig(method="sam")
     with pytest.raises(ValueError, match="--examples"):
         SegmentConfig(method="examples")
+
+
+@pytest.mark.skipif(salient_available() is not None, reason="needs the segment extra")
+def test_demo_on_automatic_masks(tmp_path: Path) -> None:
+    """``demo --masks auto``: the object-only run on masks the tool made itself, evaluated
+    against the scene's exact masks (tests/test_demo.py runs it on the exact masks)."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--masks", "auto"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    obj, n = report["object"], report["scene"]["num_views"]
+    assert report["masks"]["source"] == "auto" and obj["extra"]["masks_source"] == "auto"
+    assert (out / "object" / "masks" / "overlays.jpg").is_file()
+    assert report["masks"]["iou_median"] >= 0.9, report["masks"]
+    assert obj["num_registered"] == obj["num_images"] == n
+    assert obj["surface_error_rel_median"] <= 0.005
+    assert obj["object_fraction"] >= 0.9  # against the exact masks

@@ -38,7 +38,12 @@ from sadnet_sfm.segment.multiview import (
     project_hull,
     visual_hull,
 )
-from sadnet_sfm.segment.refine import RefineConfig, grabcut_refine, keep_components
+from sadnet_sfm.segment.refine import (
+    RefineConfig,
+    grabcut_refine,
+    hull_support,
+    keep_components,
+)
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -71,6 +76,10 @@ class SegmentConfig:
             eigenvalue of mean(I - d d^T)); all-parallel axes (a static camera, a
             turntable reconstructed on its background) give 0.
         min_coverage: a mask covering less of its image than this is reported empty.
+        min_hull_support: a view keeps its own refined first guess (and leaves the
+            hull: its camera is suspect) when GrabCut keeps less than this share of the
+            re-projected hull
+            (:func:`sadnet_sfm.segment.refine.hull_support`).
         sam_weights, classes, device: ``method="sam"``.
         examples_dir: ``method="examples"``: masks the user drew for some of the images.
     """
@@ -87,6 +96,7 @@ class SegmentConfig:
     min_registered: float = 0.5
     min_conditioning: float = 0.02
     min_coverage: float = 0.002
+    min_hull_support: float = 0.65
     cameras: CameraConfig = field(default_factory=CameraConfig)
     hull: HullConfig = field(default_factory=lambda: HullConfig(resolution=96,
                                                                 coarse_resolution=32))
@@ -243,37 +253,40 @@ def _carve_seeds(model: QuickModel, fix: Fixation, rgbs: dict[str, np.ndarray],
 
 def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
                model: QuickModel, fix: Fixation, guesses: dict[str, np.ndarray],
-               conf: SegmentConfig, info: dict[str, Any]) -> dict[str, ViewResult]:
+               conf: SegmentConfig, info: dict[str, Any],
+               salient: bool = True) -> dict[str, ViewResult]:
     """The hull + refinement loop on the registered views (``guesses``: first guesses
-    at work size, None where there is none)."""
+    at work size). A view whose first guess disagrees with the hull gets the refined
+    re-projection; a view whose re-projection does not fit the image (a suspect camera)
+    keeps its own refined first guess and leaves the hull."""
     cams: dict[str, ViewCamera] = model.cameras
     names = [n for n in rgbs if n in cams]
+    active = list(names)
     current = {n: guesses[n] for n in names}
     results: dict[str, ViewResult] = {}
     for rnd in range(conf.rounds):
         tol = conf.hull_tolerance[min(rnd, len(conf.hull_tolerance) - 1)]
         t = time.perf_counter()
         small = {}
-        for n in names:
+        for n in active:
             h, w = current[n].shape
             s = conf.hull_size / max(h, w)
             small[n] = cv2.resize(current[n].astype(np.uint8),
                                   (max(1, round(w * s)), max(1, round(h * s))),
                                   interpolation=cv2.INTER_AREA) > 0
-        hull = visual_hull({n: cams[n] for n in names}, small, fix,
+        hull = visual_hull({n: cams[n] for n in active}, small, fix,
                            _replace(conf.hull, tolerance=tol), sizes)
         info.setdefault("hull_voxels", []).append(hull.num_occupied)
         if hull.num_occupied == 0:
             raise ValueError("no object found: the masks of the views have no common 3D "
                              "region around the point the cameras look at")
         silhouettes = {}
-        for n in names:
+        for n in active:
             h, w = rgbs[n].shape[:2]
-            sil = project_hull(hull, cams[n], (h, w), w / float(sizes[n][0]))
-            silhouettes[n] = sil
+            silhouettes[n] = project_hull(hull, cams[n], (h, w), w / float(sizes[n][0]))
         info.setdefault("hull_s", []).append(time.perf_counter() - t)
         priors = {}
-        for n in names:
+        for n in active:
             sil, g = silhouettes[n], current[n]
             grown = _grow(sil, max(2, round(0.01 * max(sil.shape))))
             cov = float((g & sil).sum() / max(sil.sum(), 1))
@@ -284,10 +297,29 @@ def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
                 results[n] = ViewResult(g, "", cov, outside, replaced)
             elif replaced:
                 results[n].replaced = True
-        current = _refine_all(rgbs, priors, silhouettes, conf.refine)
+        refined = _refine_all(rgbs, priors, silhouettes, conf.refine)
+        if rnd == 0:
+            # is the re-projection on the object, or partly on the background (a wrong
+            # camera, e.g. mirrored)? Such a view keeps its own guess and leaves the hull
+            support = {n: hull_support(rgbs[n], silhouettes[n], conf.refine) for n in active}
+            suspect = [n for n in active if support[n] < conf.min_hull_support
+                       and guesses[n].any()]
+            alone = _per_image(rgbs, {n: guesses[n] for n in suspect}, conf, "")
+            for n in suspect:
+                refined[n] = alone[n].mask
+                results[n].replaced = False
+                results[n].source = ("salient" if salient else "carve") + \
+                    " (camera disagrees)"
+                active.remove(n)
+            info["hull_support"] = support
+            info["camera_suspect"] = suspect
+        for n in active:
+            current[n] = refined[n]
+            results[n].mask = refined[n]
+            results[n].hull_iou = _iou(refined[n], silhouettes[n])
         for n in names:
-            results[n].mask = current[n]
-            results[n].hull_iou = _iou(current[n], silhouettes[n])
+            if n not in active and rnd == 0:
+                results[n].mask = refined[n]
     return results
 
 
@@ -432,10 +464,12 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
                 t = time.perf_counter()
                 if method == "carve":
                     guesses.update(_carve_seeds(model, fix, rgbs, sizes))
-                results = _multiview(rgbs, sizes, model, fix, guesses, conf, info)
+                results = _multiview(rgbs, sizes, model, fix, guesses, conf, info,
+                                     salient=method == "auto")
                 for r in results.values():
-                    r.source = "hull" if r.replaced else (
-                        "salient+hull" if method == "auto" else "carve")
+                    if not r.source:
+                        r.source = "hull" if r.replaced else (
+                            "salient+hull" if method == "auto" else "carve")
                 timings["multiview"] = time.perf_counter() - t
         rest = [n for n in names if n not in results]
         if rest:

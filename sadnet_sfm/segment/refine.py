@@ -22,14 +22,26 @@ class RefineConfig:
         band: width of the undecided band as a share of the prior's equivalent diameter
             (sqrt of its area), at least ``min_band_px``.
         iterations: GrabCut iterations.
+        max_side: GrabCut runs on the region's crop scaled to at most this long side
+            (px); the result is scaled back.
         min_component: connected components smaller than this share of the largest
             are dropped.
+        undecided: what starts as probable object: "hull" (all of the hull, GrabCut's
+            colour models carve it; the prior only anchors the sure object) or "prior"
+            (the prior; the rest of the hull starts as probable background).
     """
 
     band: float = 0.04
     min_band_px: int = 3
-    iterations: int = 4
+    iterations: int = 3
+    max_side: int = 480
     min_component: float = 0.02
+    undecided: str = "hull"
+
+    def __post_init__(self) -> None:
+        if self.undecided not in ("hull", "prior"):
+            raise ValueError(f"RefineConfig.undecided must be 'hull' or 'prior', got "
+                             f"{self.undecided!r}")
 
 
 def _disk(r: int) -> np.ndarray:
@@ -74,8 +86,11 @@ def grabcut_refine(rgb: np.ndarray, prior: np.ndarray, hull: np.ndarray | None =
     b = band_px(prior, conf)
     region = prior | hull
     sure_fg = cv2.erode((prior & hull).astype(np.uint8), _disk(b)).astype(bool)
-    maybe_fg = cv2.dilate(prior.astype(np.uint8), _disk(b // 2)).astype(bool) & \
-        cv2.dilate(hull.astype(np.uint8), _disk(b)).astype(bool)
+    if conf.undecided == "hull":
+        maybe_fg = hull | cv2.dilate(prior.astype(np.uint8), _disk(b // 2)).astype(bool)
+    else:
+        maybe_fg = cv2.dilate(prior.astype(np.uint8), _disk(b // 2)).astype(bool) & \
+            cv2.dilate(hull.astype(np.uint8), _disk(b)).astype(bool)
     maybe_bg = cv2.dilate(region.astype(np.uint8), _disk(2 * b)).astype(bool)
     trimap = np.full(prior.shape, cv2.GC_BGD, np.uint8)
     trimap[maybe_bg] = cv2.GC_PR_BGD
@@ -92,12 +107,58 @@ def grabcut_refine(rgb: np.ndarray, prior: np.ndarray, hull: np.ndarray | None =
     if not (crop == cv2.GC_BGD).any() and not (crop == cv2.GC_PR_BGD).any():
         return prior.copy()  # the object fills the image: nothing to learn the background from
     img = np.ascontiguousarray(cv2.cvtColor(rgb[r0:r1, c0:c1], cv2.COLOR_RGB2BGR))
+    ch, cw = crop.shape
+    s = min(1.0, conf.max_side / max(ch, cw))
+    if s < 1.0:  # GrabCut's cost grows with the pixels: run it on a smaller crop
+        size = (max(1, round(cw * s)), max(1, round(ch * s)))
+        img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        crop = cv2.resize(crop, size, interpolation=cv2.INTER_NEAREST)
     bgd = np.zeros((1, 65), np.float64)
     fgd = np.zeros((1, 65), np.float64)
     try:
         cv2.grabCut(img, crop, None, bgd, fgd, conf.iterations, cv2.GC_INIT_WITH_MASK)
     except cv2.error:
         return prior.copy()  # a degenerate colour model (e.g. one colour): keep the prior
+    fg = ((crop == cv2.GC_FGD) | (crop == cv2.GC_PR_FGD)).astype(np.float32)
+    if s < 1.0:
+        fg = cv2.resize(fg, (cw, ch), interpolation=cv2.INTER_LINEAR)
     out = np.zeros(prior.shape, bool)
-    out[r0:r1, c0:c1] = (crop == cv2.GC_FGD) | (crop == cv2.GC_PR_FGD)
+    out[r0:r1, c0:c1] = fg > 0.5
     return keep_components(out, conf.min_component)
+
+
+def hull_support(rgb: np.ndarray, silhouette: np.ndarray,
+                 conf: RefineConfig | None = None) -> float:
+    """Share of a re-projected silhouette that GrabCut keeps as object when it starts from
+    the silhouette alone (all of it probable object, a ring of probable background): a
+    silhouette projected with a wrong camera lies partly on the background, which the
+    colour models give away."""
+    conf = conf or RefineConfig()
+    if not silhouette.any():
+        return 0.0
+    b = band_px(silhouette, conf)
+    trimap = np.full(silhouette.shape, cv2.GC_BGD, np.uint8)
+    trimap[cv2.dilate(silhouette.astype(np.uint8), _disk(2 * b)) > 0] = cv2.GC_PR_BGD
+    trimap[silhouette] = cv2.GC_PR_FGD
+    rows, cols = np.nonzero(trimap != cv2.GC_BGD)
+    m = 4 * b
+    r0, r1 = max(rows.min() - m, 0), min(rows.max() + m + 1, trimap.shape[0])
+    c0, c1 = max(cols.min() - m, 0), min(cols.max() + m + 1, trimap.shape[1])
+    crop = trimap[r0:r1, c0:c1]
+    img = cv2.cvtColor(rgb[r0:r1, c0:c1], cv2.COLOR_RGB2BGR)
+    s = min(1.0, conf.max_side / max(crop.shape))
+    if s < 1.0:
+        size = (max(1, round(crop.shape[1] * s)), max(1, round(crop.shape[0] * s)))
+        img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        crop = cv2.resize(crop, size, interpolation=cv2.INTER_NEAREST)
+    crop = np.ascontiguousarray(crop)
+    sil = crop == cv2.GC_PR_FGD
+    if not (crop != cv2.GC_PR_FGD).any():
+        return 1.0
+    try:
+        cv2.grabCut(np.ascontiguousarray(img), crop, None, np.zeros((1, 65)),
+                    np.zeros((1, 65)), conf.iterations, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return 1.0
+    kept = (crop == cv2.GC_FGD) | (crop == cv2.GC_PR_FGD)
+    return float((kept & sil).sum() / max(sil.sum(), 1))
