@@ -7,7 +7,8 @@ output), one grey input channel, both modalities, the training part of the name 
 native resolution of the standardised image (half of them centred on a labelled pixel)
 with scale 0.8-1.25, horizontal flips and contrast 0.8-1.25 / brightness +-0.1; targets
 are the labels averaged over each 8 x 8 cell; weighted BCE (w = 0.7), Adam with cosine
-decay. Checkpoints every
+decay. The defaults (width 8, d 24, 700 steps of 6 crops of 160 px) are sized for a shared
+2-core CPU. Checkpoints every
 ``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` continues from it), the loss
 every ``--log-every`` steps to ``OUT.log.jsonl``.
 
@@ -76,12 +77,12 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True, help="weights file to write")
     ap.add_argument("--classes", default="person", help="comma separated: person,bicycle,car")
     ap.add_argument("--attention", choices=["both", "lws", "aesp"], default="both")
-    ap.add_argument("--width", type=int, default=SamConfig.width, help="backbone width")
-    ap.add_argument("--dim", type=int, default=SamConfig.dim, help="attention width d")
-    ap.add_argument("--steps", type=int, default=1200)
-    ap.add_argument("--batch", type=int, default=4)
-    ap.add_argument("--crop", default="240,320", help="crop height,width (multiples of 8)")
-    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--width", type=int, default=8, help="backbone width")
+    ap.add_argument("--dim", type=int, default=24, help="attention width d")
+    ap.add_argument("--steps", type=int, default=700)
+    ap.add_argument("--batch", type=int, default=6)
+    ap.add_argument("--crop", default="160,160", help="crop height,width (multiples of 8)")
+    ap.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (paper: 1e-3)")
     ap.add_argument("--w", type=float, default=0.7, help="positive weight of the BCE")
     ap.add_argument("--modalities", default="ir,vi")
     ap.add_argument("--seed", type=int, default=0)
