@@ -455,14 +455,14 @@ def _refine(values: np.ndarray, nbrs: list, col: int, windows: tuple, iterations
     moves to the weighted mean of its neighbours' predictions whose residual is inside
     the window, for each window in turn."""
     x = np.array(values, np.float64)
+    arrays = [(np.array([e[0] for e in lst], int), np.array([e[col] for e in lst]),
+               np.array([e[3] for e in lst])) if lst else None for lst in nbrs]
     for window, circular in windows:
         for _ in range(iterations):
             for a in range(len(x)):
-                if not nbrs[a]:
+                if arrays[a] is None:
                     continue
-                b = np.array([e[0] for e in nbrs[a]], int)
-                rel = np.array([e[col] for e in nbrs[a]])
-                w = np.array([e[3] for e in nbrs[a]])
+                b, rel, w = arrays[a]
                 r = x[b] + rel - x[a]
                 if circular:
                     r = _wrap(r)
