@@ -310,3 +310,45 @@ def test_hot_region_keeps_every_warm_part_of_a_person():
     assert box_iou(np.array([whole]), box[None])[0, 0] >= 0.8
     assert 0.3 < region.sum() / ((box[2] - box[0]) * (box[3] - box[1])) < 0.9
     assert not region[:15].any() and not region[105:].any()  # nothing outside the box
+
+
+def test_train_sam_script_checkpoints_resumes_and_logs(tmp_path: Path):
+    import json
+    import subprocess
+    import sys
+
+    import cv2
+
+    root = tmp_path / "seg"
+    rng = np.random.default_rng(0)
+    for sub in ("ir", "vi", "boxes_ir", "boxes_vi"):
+        (root / sub).mkdir(parents=True)
+    for i in range(6):
+        img = rng.integers(20, 60, (96, 96), dtype=np.uint8)
+        img[30:70, 40:56] = 200
+        cv2.imwrite(str(root / "ir" / f"{i:05d}D.png"), img)
+        cv2.imwrite(str(root / "vi" / f"{i:05d}D.png"), np.dstack([img] * 3))
+        for sub in ("boxes_ir", "boxes_vi"):
+            (root / sub / f"{i:05d}D.txt").write_text("0 0.5 0.52 0.2 0.45\n")
+    out = tmp_path / "w.pt"
+    base = [sys.executable, str(Path(__file__).resolve().parents[1] / "pipelines" / "train_sam.py"),
+            "--data", str(root), "--out", str(out), "--crop", "64,64", "--batch", "2",
+            "--steps", "4", "--checkpoint-every", "2", "--log-every", "1"]
+    run = subprocess.run(base, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert load_sam(out).conf.classes == ("person",)
+    log = [json.loads(line) for line in (tmp_path / "w.pt.log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3, 4]
+    again = subprocess.run(base, capture_output=True, text=True, timeout=300)
+    assert again.returncode != 0 and "--overwrite" in again.stderr
+    resumed = subprocess.run(base + ["--resume"], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0 and "resumed" in resumed.stdout
+    wrong = subprocess.run(base[:-6] + ["--steps", "9", "--resume"], capture_output=True,
+                           text=True, timeout=300)
+    assert wrong.returncode != 0 and "--steps" in wrong.stderr
+    from datasets.msrs_seg import list_names
+
+    (tmp_path / "msrs_flow" / "vi").mkdir(parents=True)
+    (tmp_path / "msrs_flow" / "vi" / "00003D.png").write_bytes(b"")
+    with pytest.raises(ValueError, match="never trained on"):
+        list_names(root)
