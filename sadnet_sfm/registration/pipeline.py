@@ -615,7 +615,8 @@ def cli_sroi_specs(
     required), ``"full"``, ``"hot"`` (infrared: its warmest objects, from its own pixels;
     visible: inferred as below), ``"sam"`` (both from the SAM network ``sam_weights`` run on
     each image alone, ``sam_classes`` = class names, None = all), or None = inferred per
-    image: its mask if given, else its boxes, else the whole image (giving both a mask and boxes for one image is ambiguous).
+    image: its mask if given, else its boxes, else the whole image (giving both a mask and
+    boxes for one image is ambiguous).
 
     Raises:
         ValueError: a required file is missing, or the choice is ambiguous.
