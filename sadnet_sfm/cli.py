@@ -116,10 +116,15 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vis-mask", type=Path, default=None)
     p.add_argument("--ir-boxes", type=Path, default=None, help="YOLO boxes on the infrared image")
     p.add_argument("--vis-boxes", type=Path, default=None, help="YOLO boxes on the visible image")
-    p.add_argument("--classes", default="0", help="YOLO classes to keep, comma separated")
-    p.add_argument("--roi", choices=["masks", "boxes", "full", "hot"], default=None,
+    p.add_argument("--classes", default=None,
+                   help="YOLO classes to keep, comma separated (default 0 = person); with "
+                   "--roi sam: SAM class names, e.g. person,car (default: all of the weights)")
+    p.add_argument("--roi", choices=["masks", "boxes", "full", "hot", "sam"], default=None,
                    help="sROI source (default: inferred from the given files, else full; "
-                   "hot: the infrared image's warmest objects)")
+                   "hot: the infrared image's warmest objects; sam: the SAM network on each "
+                   "image alone, needs --sam-weights)")
+    p.add_argument("--sam-weights", type=Path, default=None,
+                   help="SAM checkpoint written by pipelines/train_sam.py (--roi sam)")
     p.add_argument("--ir-tighten", choices=["none", "hot", "cold"], default="none",
                    help="boxes -> infrared sROI: the box, or its hot / cold region")
     p.add_argument("--vis-tighten", choices=["none", "grabcut"], default="none",
@@ -147,7 +152,13 @@ def _add_eval_matching(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval-matching", help="Table II protocol on an msrs_flow-like folder")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--roi", choices=["boxes", "full"], default="boxes")
+    p.add_argument("--roi", choices=["boxes", "full", "sam"], default="boxes",
+                   help="sam: the SAM network on ir_warp and vi alone (--sam-weights), on the "
+                   "pairs with person boxes on both sides")
+    p.add_argument("--sam-weights", type=Path, default=None,
+                   help="SAM checkpoint written by pipelines/train_sam.py (--roi sam)")
+    p.add_argument("--classes", default=None,
+                   help="with --roi sam: SAM class names, comma separated (default: all)")
     p.add_argument("--window-px", type=float, default=None,
                    help="optional search-window prior for HDM (max misalignment, px)")
     p.add_argument("--descriptor", default=None,
@@ -260,6 +271,23 @@ def _camera(args: argparse.Namespace) -> tuple[str | None, list[float] | None]:
     return args.camera_model, params
 
 
+def _sam_classes(text: str | None) -> tuple[str, ...] | None:
+    """--classes for SAM: names (``person,car``) or YOLO ids (0 person, 1 bicycle, 2 car)."""
+    if text is None:
+        return None
+    yolo = ("person", "bicycle", "car")
+    out = []
+    for c in (c.strip() for c in text.split(",")):
+        if c.isdigit():
+            if int(c) >= len(yolo):
+                raise ValueError(f"--classes {text!r}: YOLO id {c} is not one of 0 person, "
+                                 "1 bicycle, 2 car; give SAM class names instead")
+            c = yolo[int(c)]
+        if c:
+            out.append(c)
+    return tuple(out) or None
+
+
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     from .sfm.pipeline import reconstruct, reconstruct_config_from_dict
 
@@ -364,10 +392,15 @@ def cmd_register(args: argparse.Namespace) -> int:
             raise ValueError(f"--dense-stride must be >= 0, got {args.dense_stride}")
         values["dense"] = {"stride": args.dense_stride}
     conf = from_dict(RegisterConfig, values)
-    classes = tuple(int(c) for c in args.classes.split(",") if c.strip())
+    if args.roi == "sam":
+        classes: tuple = (0,)
+        sam = {"sam_weights": args.sam_weights, "sam_classes": _sam_classes(args.classes)}
+    else:
+        classes = tuple(int(c) for c in (args.classes or "0").split(",") if c.strip())
+        sam = {"sam_weights": args.sam_weights} if args.sam_weights is not None else {}
     report = register(args.ir, args.vis, args.out, ir_mask=args.ir_mask, vis_mask=args.vis_mask,
                       ir_boxes=args.ir_boxes, vis_boxes=args.vis_boxes, roi=args.roi,
-                      classes=classes, conf=conf, overwrite=args.overwrite)
+                      classes=classes, conf=conf, overwrite=args.overwrite, **sam)
     print(json.dumps(report, indent=2, default=float))
     return 0
 
@@ -380,6 +413,13 @@ def cmd_eval_matching(args: argparse.Namespace) -> int:
         extra["descriptor"] = args.descriptor
     if args.descriptor_weights is not None:
         extra["descriptor_options"] = {"weights": args.descriptor_weights}
+    if args.sam_weights is not None or args.roi == "sam":
+        if args.roi != "sam" or args.sam_weights is None:
+            raise ValueError("--roi sam and --sam-weights W go together")
+        extra["sam_weights"] = args.sam_weights
+        extra["sam_options"] = {"classes": _sam_classes(args.classes)}
+    elif args.classes is not None:
+        raise ValueError("--classes is for --roi sam (the box protocol uses person boxes)")
     results = eval_matching(args.data, args.out, roi=args.roi, window_px=args.window_px,
                             overwrite=args.overwrite, **extra)
     print((Path(args.out) / "results.md").read_text())
