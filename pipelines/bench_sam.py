@@ -61,7 +61,7 @@ def load_multiview(name: str, root: Path = SHARED / "multiview"
     return images, masks
 
 
-def bench_examples(out: Path, sets: list[str], steps: int | None, seed: int) -> dict:
+def bench_examples(out: Path, sets: list[str], seed: int, **overrides: int | None) -> dict:
     from sadnet_sfm.segment.learned import ExamplesConfig, segment_from_examples
 
     results = {}
@@ -69,7 +69,7 @@ def bench_examples(out: Path, sets: list[str], steps: int | None, seed: int) -> 
         images, masks = load_multiview(name)
         names = sorted(images)
         ex = [names[0], names[len(names) // 2]]
-        conf = ExamplesConfig() if steps is None else ExamplesConfig(steps=steps)
+        conf = ExamplesConfig(**{k: v for k, v in overrides.items() if v is not None})
         t0 = time.perf_counter()
         pred = segment_from_examples(images, {n: masks[n] for n in ex}, seed=seed, conf=conf)
         secs = time.perf_counter() - t0
@@ -180,7 +180,9 @@ def main() -> None:
     ap.add_argument("--weights", type=Path, nargs="*", default=[])
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--sets", default="lego,fox")
-    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--steps", type=int, default=None, help="examples: fine-tune steps")
+    ap.add_argument("--max-side", type=int, default=None, help="examples: working side (px)")
+    ap.add_argument("--crop", type=int, default=None, help="examples: training crop (px)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rows", default="boxes,sam,sam_grow0",
                     help=f"matching rows, comma separated, of {MATCHING_ROWS}")
@@ -191,7 +193,8 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     if args.what == "examples":
-        res = bench_examples(args.out, args.sets.split(","), args.steps, args.seed)
+        res = bench_examples(args.out, args.sets.split(","), args.seed, steps=args.steps,
+                             max_side=args.max_side, crop=args.crop)
     elif args.what == "validate":
         if not args.weights:
             res = bench_hot(args.data or SHARED / "ir_vis" / "msrs_seg")
