@@ -217,3 +217,28 @@ def test_scene_roll_and_distance_ground_truth() -> None:
         assert np.allclose(R1[i][2], R0[i][2], atol=1e-9)  # same optical axis
         roll = np.degrees(np.arctan2(R0[i][0] @ R1[i][1], R0[i][0] @ R1[i][0]))
         assert abs((roll - 360.0 * ((0.618034 * i) % 1.0) + 180) % 360 - 180) < 1e-6
+
+
+def test_pipeline_features_in_canonical_frame_map_back_to_original_pixels() -> None:
+    """Features of a view described in its 90-deg canonical frame: each keypoint, mapped
+    back to original pixels and then into the 90-deg-rotated image, has there exactly the
+    descriptor computed in the canonical frame (the warp is a pixel permutation)."""
+    from pathlib import Path
+
+    from sadnet_sfm.features.base import get_descriptor
+    from sadnet_sfm.sfm.pipeline import ReconstructConfig, _hdm_features
+
+    img, mask = _textured(4, 160)
+    img = np.rint(img * 255.0).astype(np.float32) / 255.0
+    conf = ReconstructConfig()
+    desc = get_descriptor("rootsift")
+    f, kps, d = _hdm_features(Path("."), "x.png", img, 1.0, mask, mask, desc, 128, conf,
+                              Canonical(90.0, 1.0))
+    assert len(kps) > 100 and np.isfinite(kps).all()
+    rows = np.clip(np.rint(kps[:, 1]).astype(int), 0, 159)
+    cols = np.clip(np.rint(kps[:, 0]).astype(int), 0, 159)
+    assert mask[rows, cols].all()
+    rotated = rotate_image(img, 90.0)
+    # pixel centres: u' = Rot90 (u + 0.5 - c) + c - 0.5 (square image: c' = c = 80)
+    kps2 = (kps + 0.5 - 80.0) @ np.array([[0.0, -1.0], [1.0, 0.0]]).T + 80.0 - 0.5
+    assert np.abs(desc(rotated, kps2.astype(np.float32)) - d).max() < 1e-4
