@@ -20,8 +20,9 @@ registered under a name:
 - ``"full"``: the whole image.
 - ``"sam"``: the learned SAM network (``sadnet_sfm.models.sam``, paper Sec. III-A) run on
   this image alone (``weights=`` a ``pipelines/train_sam.py`` checkpoint, ``classes=``
-  class names, default every class of the weights, ``grow_px=`` 0, ``device=``); the
-  loaded network is kept per weights file.
+  class names, default every class of the weights, ``grow_px=`` 8: one sROI grid cell, so
+  that the grid cells on the object's boundary stay in, ``device=``); the loaded network is
+  kept per weights file.
 
 Use :func:`get_sroi` to build a mask by name; :func:`register_sroi_source` adds a source.
 """
@@ -114,7 +115,7 @@ _SAM_CACHE: dict[tuple[str, float, str], Any] = {}
 
 @register_sroi_source("sam")
 def sam_sroi(image: np.ndarray, weights: str | Path | None = None,
-             classes: Sequence[str] | None = None, grow_px: int = 0,
+             classes: Sequence[str] | None = None, grow_px: int = 8,
              device: str = "cpu") -> np.ndarray:
     """sROI predicted by a trained SAM network from ``image`` alone, grown by ``grow_px``."""
     if weights is None:
