@@ -75,7 +75,9 @@ def test_sroi_sources(tmp_path):
     m = get_sroi("mask", img, path=tmp_path / "m.png")
     assert m.shape == (60, 80) and m.sum() == 100
     with pytest.raises(ValueError, match="unknown sROI source"):
-        get_sroi("sam", img)
+        get_sroi("segformer", img)
+    with pytest.raises(ValueError, match="needs weights"):
+        get_sroi("sam", img)  # the learned SAM source exists, and needs its weights
     with pytest.raises(ValueError, match="tightening"):
         get_sroi("boxes", img, boxes=box, tighten="tight")
     with pytest.raises(ValueError, match="exactly one"):
