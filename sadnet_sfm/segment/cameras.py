@@ -89,9 +89,6 @@ def _mapper_options(num_threads: int) -> pycolmap.IncrementalPipelineOptions:
     o.ba_global_max_refinements = 1
     o.ba_global_function_tolerance = 1e-3
     o.ba_refine_principal_point = False
-    # register the views of few matches too: a wrong camera is caught by the hull check
-    o.min_num_matches = 10
-    o.mapper.abs_pose_min_num_inliers = 15
     o.mapper.num_threads = num_threads
     o.mapper.random_seed = 0
     return o
