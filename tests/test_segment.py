@@ -234,3 +234,32 @@ def test_demo_on_automatic_masks(tmp_path: Path) -> None:
     assert obj["num_registered"] == obj["num_images"] == n
     assert obj["surface_error_rel_median"] <= 0.005
     assert obj["object_fraction"] >= 0.9  # against the exact masks
+
+
+def test_examples_method_dispatches_to_the_sam_fine_tuning(scene: Path, tmp_path: Path,
+                                                            monkeypatch) -> None:
+    """``--method examples`` hands every image and the user's masks to
+    ``learned.segment_from_examples`` and keeps the user's masks for their own views."""
+    import sadnet_sfm.segment.learned as learned
+
+    seen = {}
+
+    def fake(images, examples, seed=0):
+        seen["images"], seen["examples"] = sorted(images), sorted(examples)
+        return {n: np.ones(img.shape[:2], bool) for n, img in images.items()}
+
+    monkeypatch.setattr(learned, "segment_from_examples", fake)
+    ex = tmp_path / "ex"
+    ex.mkdir()
+    drawn = np.zeros((300, 400), np.uint8)
+    drawn[100:200, 150:250] = 255
+    Image.fromarray(drawn).save(ex / "0002.png.png")
+    out = tmp_path / "out"
+    assert main(["segment", str(scene / "images"), "--out", str(out), "--method", "examples",
+                 "--examples", str(ex)]) == 0
+    assert seen["examples"] == ["0002.png"] and len(seen["images"]) == 16
+    report = json.loads((out / "segment_report.json").read_text())
+    assert report["images"]["0002.png"]["source"] == "example"
+    assert report["images"]["0005.png"]["source"] == "examples"
+    assert np.array_equal(np.asarray(Image.open(out / "0002.png.png")) > 0, drawn > 0)
+    assert (np.asarray(Image.open(out / "0005.png.png")) > 0).all()
