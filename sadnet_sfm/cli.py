@@ -48,8 +48,9 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                    default=None, help="image pair selection (auto: exhaustive for small sets)")
     p.add_argument("--num-neighbors", type=int, default=None, help="pairs per image (retrieval)")
     p.add_argument("--orientation", choices=["auto", "upright"], default=None,
-                   help="auto (default): bring rotated / rescaled views to a canonical in-plane "
-                   "rotation and scale before describing them; upright: skip that stage")
+                   help="auto: bring rotated / rescaled views to a canonical in-plane "
+                   "rotation and scale before describing them; upright (default): skip that "
+                   "stage")
     p.add_argument("--screen", action=argparse.BooleanOptionalAction, default=None,
                    help="screen the pairs by a coarse HDM match on 1/4 of the grid points and "
                    "match in full only those with enough coarse inliers")
@@ -474,6 +475,8 @@ def _print_summary(report) -> None:
             "mean_track_length", "object_fraction")
     print(json.dumps({k: d.get(k) for k in keys} | {"total_s": d["timings_s"].get("total")},
                      indent=2, default=float))
+    for name, why in (d.get("extra") or {}).get("dropped_views", {}).items():
+        print(f"not registered: {name}: {why}")
 
 
 COMMANDS = {
@@ -508,5 +511,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-    for name, why in (d.get("extra") or {}).get("dropped_views", {}).items():
-        print(f"not registered: {name}: {why}")

@@ -30,7 +30,8 @@ def rolled_demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
     tmp = tmp_path_factory.mktemp("rolled_demo")
     scene = write_scene(render_scene(scene_config(roll_deg=360.0, distance_range=2.0)),
                         tmp / "scene")
-    return _run(scene / "images", scene / "masks", scene / "reference.json", tmp / "ours")
+    return _run(scene / "images", scene / "masks", scene / "reference.json", tmp / "ours",
+                ReconstructConfig(orientation="auto"))
 
 
 def test_demo_scene_with_roll_and_distance_registers_every_view(rolled_demo: dict) -> None:
@@ -60,7 +61,8 @@ def test_lego_with_a_third_rotated(tmp_path_factory: pytest.TempPathFactory) -> 
     angles = rotate_set(up.images_dir, up.masks_dir, up.reference, tmp / "rot", fill=128)
     assert len(angles) == 17
     rep = _run(tmp / "rot" / "images", tmp / "rot" / "masks", tmp / "rot" / "reference.json",
-               tmp / "ours", ReconstructConfig(mapping=MappingConfig(num_threads=1)))
+               tmp / "ours", ReconstructConfig(orientation="auto",
+                                 mapping=MappingConfig(num_threads=1)))
     assert rep["num_registered"] == 50, rep["extra"].get("dropped_views")
     assert rep["pose_error"]["num_compared"] == 50
     assert rep["pose_error"]["rotation_deg_max"] <= 1.0

@@ -124,11 +124,13 @@ class ReconstructConfig:
             grid keypoint to the nearest fixed-scale |DoG| maximum of the original image
             (same physical scale) before it is written to the database
             (:func:`sadnet_sfm.sroi.grid.refine_keypoints`).
-        orientation: HDM matcher: "auto" (default) brings each view to a canonical in-plane
+        orientation: HDM matcher: "auto" brings each view to a canonical in-plane
             rotation and scale before its sROI grid, descriptors and HOL are computed
             (:mod:`sadnet_sfm.sroi.canonical`: a coarse SIFT pass, pair similarities,
             rotation / scale averaging); views left at the identity are described exactly
-            as with "upright", which skips the stage. ``timings["canonical"]`` (also counted
+            as with "upright" (the default), which skips the stage. Not the default yet:
+            on upright lego it turns six views from above and the model then loses twelve
+            views (BENCHMARKS.md). ``timings["canonical"]`` (also counted
             in ``timings["features"]``) is its cost; ``extra["canonical"]`` lists the
             warped views. The search window ``hdm.window_px`` assumes "upright".
         canonical: options of that stage.
@@ -177,7 +179,7 @@ class ReconstructConfig:
     min_coverage: float = 0.5
     refine_original: bool = False
     keypoint_fraction: float = 1.0
-    orientation: str = "auto"
+    orientation: str = "upright"
     canonical: CanonicalConfig = field(default_factory=CanonicalConfig)
     hdm: HDMConfig = field(default_factory=lambda: SFM_HDM)
     sift_max_features: int = 4096
