@@ -170,6 +170,14 @@ def _add_eval_matching(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true")
 
 
+def _add_recorded_inputs(p: argparse.ArgumentParser) -> None:
+    """--images / --masks of the commands that read a reconstruct output folder."""
+    p.add_argument("--images", type=Path, default=None,
+                   help="images folder (default: the one recorded in OUT/report.json)")
+    p.add_argument("--masks", type=Path, default=None,
+                   help="masks folder (default: the one recorded in OUT/report.json)")
+
+
 def _add_export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="hand the object-only model to nerfstudio, instant-ngp, "
                        "3DGS, OpenMVS or COLMAP (undistorted images + masks)")
@@ -181,10 +189,7 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
                    help="nerfstudio image pyramid, comma separated (default 1,2,4,8)")
     p.add_argument("--background", choices=["keep", "black", "white", "alpha"],
                    default="keep", help="pixels outside the mask: kept, filled, or alpha")
-    p.add_argument("--images", type=Path, default=None,
-                   help="images folder (default: the one recorded in OUT/report.json)")
-    p.add_argument("--masks", type=Path, default=None,
-                   help="masks folder (default: the one recorded in OUT/report.json)")
+    _add_recorded_inputs(p)
     p.add_argument("--overwrite", action="store_true", help="replace a previous export")
 
 
@@ -194,10 +199,7 @@ def _add_viz(sub: argparse._SubParsersAction) -> None:
     p.add_argument("out", type=Path, help="a reconstruct output folder")
     p.add_argument("--baseline", type=Path, default=None,
                    help="a baseline output folder to compare with (e.g. OUT_DEMO/baseline)")
-    p.add_argument("--images", type=Path, default=None,
-                   help="images folder (default: the one recorded in OUT/report.json)")
-    p.add_argument("--masks", type=Path, default=None,
-                   help="masks folder (default: the one recorded in OUT/report.json)")
+    _add_recorded_inputs(p)
 
 
 def _add_mesh(sub: argparse._SubParsersAction) -> None:
@@ -212,10 +214,7 @@ def _add_mesh(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trim-unseen", type=float, default=None,
                    help="remove surface no camera sees farther than this share of the "
                    "object's diagonal from every point (default 0: off)")
-    p.add_argument("--images", type=Path, default=None,
-                   help="images folder (default: the one recorded in OUT/report.json)")
-    p.add_argument("--masks", type=Path, default=None,
-                   help="masks folder (default: the one recorded in OUT/report.json)")
+    _add_recorded_inputs(p)
 
 
 def _add_segment(sub: argparse._SubParsersAction) -> None:
