@@ -73,8 +73,9 @@ class CanonicalConfig:
             canonical frames that the grid matcher tolerates; an image keeps the identity
             while that agrees with more of its pairs than its averaged similarity.
         upright_fraction: a set whose pairs disagree with the identity (beyond the
-            tolerances) for less than this share of their inliers is taken as upright: only
-            single views most of whose pairs disagree are then turned / scaled.
+            tolerances) for less than this share of their inliers is taken as upright: no
+            view is then turned, and only single views most of whose pairs disagree are
+            rescaled. A set with fewer rotated views than that is thus left as it is.
         max_scale: canonical scales are clipped to [1, max_scale].
         orientation_vote: keep only the matches whose SIFT orientation difference agrees
             (within 20 deg) with the pair's most common one before the RANSAC similarity.
@@ -505,16 +506,19 @@ def _least_squares_logs(n: int, edges: list[PairSimilarity], comp: np.ndarray) -
 def _keep_identity(values: np.ndarray, nbrs: list, edges: list[PairSimilarity], col: int,
                    tol: float, circular: bool, upright_fraction: float) -> np.ndarray:
     """Which views keep the identity. When the identity already satisfies all but
-    ``upright_fraction`` of the pair weight (an upright set, perhaps with a few rotated
-    views), only single views most of whose pairs disagree with it are turned
-    (:func:`_keep_identity_images`); otherwise groups of views are
-    (:func:`_keep_identity_groups`)."""
+    ``upright_fraction`` of the pair weight, the set is upright: no view is turned (views
+    from above on a hemisphere, whose apparent angles disagree, keep the features of
+    ``orientation="upright"``), and only single views most of whose pairs disagree with
+    the identity are rescaled (:func:`_keep_identity_images`); otherwise groups of views
+    are turned / rescaled (:func:`_keep_identity_groups`)."""
     if not edges:
         return np.zeros_like(values)
     rel = np.array([e.angle_deg if col == 1 else math.log(e.scale) for e in edges])
     w = np.array([e.num_inliers for e in edges], np.float64)
     r = np.abs(_wrap(rel)) if circular else np.abs(rel)
     if w[r >= tol].sum() < upright_fraction * w.sum():
+        if circular:  # an upright set: no view is turned (features as with "upright")
+            return np.zeros_like(values)
         return _keep_identity_images(values, nbrs, col, tol, circular)
     return _keep_identity_groups(values, nbrs, col, tol, circular)
 
