@@ -128,9 +128,9 @@ class ReconstructConfig:
             rotation and scale before its sROI grid, descriptors and HOL are computed
             (:mod:`sadnet_sfm.sroi.canonical`: a coarse SIFT pass, pair similarities,
             rotation / scale averaging); views left at the identity are described exactly
-            as with "upright" (the default), which skips the stage. Not the default yet:
-            on upright lego it turns six views from above and the model then loses twelve
-            views (BENCHMARKS.md). ``timings["canonical"]`` (also counted
+            as with "upright" (the default), which skips the stage; a set most of whose
+            pairs agree with no rotation is left unturned. Not the default yet: its cost
+            on fox has not been measured on a quiet machine (BENCHMARKS.md). ``timings["canonical"]`` (also counted
             in ``timings["features"]``) is its cost; ``extra["canonical"]`` lists the
             warped views. The search window ``hdm.window_px`` assumes "upright".
         canonical: options of that stage.
