@@ -278,8 +278,8 @@ def _fit_similarity(src: np.ndarray, dst: np.ndarray,
     return math.degrees(math.atan2(M[1, 0], M[0, 0])), scale, int(inl.sum())
 
 
-def _components(n: int, edges: list[PairSimilarity]) -> np.ndarray:
-    """Connected-component label (the smallest member) of each of n nodes."""
+def _union_find(n: int):
+    """(parent list, find) of a disjoint-set forest over n nodes (path halving)."""
     parent = list(range(n))
 
     def find(a: int) -> int:
@@ -287,6 +287,13 @@ def _components(n: int, edges: list[PairSimilarity]) -> np.ndarray:
             parent[a] = parent[parent[a]]
             a = parent[a]
         return a
+
+    return parent, find
+
+
+def _components(n: int, edges: list[PairSimilarity]) -> np.ndarray:
+    """Connected-component label (the smallest member) of each of n nodes."""
+    parent, find = _union_find(n)
 
     for e in edges:
         ri, rj = find(e.i), find(e.j)
@@ -297,13 +304,7 @@ def _components(n: int, edges: list[PairSimilarity]) -> np.ndarray:
 
 def _tree_angles(n: int, edges: list[PairSimilarity]) -> np.ndarray:
     """Angles propagated along the maximum spanning forest by inliers (Kruskal)."""
-    parent = list(range(n))
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
+    parent, find = _union_find(n)
 
     adj: list[list[tuple[int, float]]] = [[] for _ in range(n)]
     for e in sorted(edges, key=lambda e: -e.num_inliers):
