@@ -18,6 +18,7 @@ from sadnet_sfm.sroi.canonical import (
     average_similarities,
     canonical_warp,
     coarse_features,
+    pair_frames,
     pair_similarities,
     to_source,
 )
@@ -97,6 +98,48 @@ def test_averaging_rotated_third_on_known_graph() -> None:
     assert all(canon[i].scale == 1.0 for i in range(n) if i != 6)
 
 
+def test_few_rotated_views_in_an_upright_set_get_pair_frames() -> None:
+    """Two views of 40 rotated (90 deg, 2x smaller at -130 deg): the set stays upright
+    (no view turned, the small one enlarged), and every pair of a rotated view with an
+    upright one is matched again with the rotated view (not its neighbour) in the frame
+    that undoes it."""
+    rng = np.random.default_rng(2)
+    n = 40
+    phi = np.zeros(n)
+    logs = np.zeros(n)
+    phi[[3, 11]] = [-90.0, 130.0]
+    logs[11] = math.log(2.0)
+    pairs = [(i, i + k) for i in range(n) for k in (1, 2, 3) if i + k < n]
+    edges = _edges(phi, logs, pairs, rng)
+    canon = average_similarities(n, edges)
+    assert all(c.angle_deg == 0.0 for c in canon), canon
+    assert abs(math.log(canon[11].scale) - logs[11]) < 0.05
+    assert all(c.is_identity for k, c in enumerate(canon) if k != 11), canon
+    frames = pair_frames(edges, canon)
+    odd = {p for p in pairs if 3 in p or 11 in p}
+    assert {(f.i, f.j) for f in frames} == odd
+    for f in frames:
+        want = 3 if 3 in (f.i, f.j) else 11
+        assert f.image == want
+        assert abs((f.frame.angle_deg - phi[want] + 180) % 360 - 180) <= 7.5 + 1e-9
+        assert f.frame.angle_deg % CanonicalConfig().pair_step_deg == 0.0
+        assert abs(math.log(f.frame.scale) - logs[want]) < 0.1
+    assert pair_frames(edges, canon, CanonicalConfig(pair_frames=False)) == []
+
+
+def test_consistent_canonical_frames_need_no_pair_frames() -> None:
+    """Where the averaged frames already make every pair consistent (a third rotated,
+    turned by the averaging), no pair is matched again."""
+    rng = np.random.default_rng(3)
+    n = 12
+    phi = np.where(np.arange(n) % 3 == 1, -90.0, 0.0)
+    pairs = [(i, i + k) for i in range(n) for k in (1, 2) if i + k < n]
+    edges = _edges(phi, np.zeros(n), pairs, rng)
+    canon = average_similarities(n, edges)
+    assert [c.angle_deg % 360.0 for c in canon] == [p % 360.0 for p in phi]
+    assert pair_frames(edges, canon) == []
+
+
 def test_upright_set_stays_identity_despite_drift() -> None:
     """Small relative rotations that drift along a chain (up to 60 deg end to end) leave
     every view unwarped: the matcher tolerates each pair's residual."""
@@ -111,7 +154,7 @@ def test_upright_set_stays_identity_despite_drift() -> None:
 def test_averaging_with_roll_over_360() -> None:
     """Every view rolled differently (no upright majority): relative angles recovered."""
     rng = np.random.default_rng(2)
-    n = 20
+    n = 40
     phi = rng.uniform(-180, 180, n)
     pairs = [(i, j) for i in range(n) for j in range(i + 1, min(n, i + 4))]
     canon = average_similarities(n, _edges(phi, np.zeros(n), pairs, rng), CanonicalConfig())

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from datasets.synthetic import render_scene, scene_config, write_scene
 from sadnet_sfm.sfm.evaluate import evaluate_output
 from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct
+from sadnet_sfm.sroi.canonical import CanonicalConfig
 
 pytestmark = pytest.mark.slow
 
@@ -67,3 +69,27 @@ def test_lego_with_a_third_rotated(tmp_path_factory: pytest.TempPathFactory) -> 
     assert rep["pose_error"]["num_compared"] == 50
     assert rep["pose_error"]["rotation_deg_max"] <= 1.0
     assert rep["pose_error"]["rotation_deg_median"] <= 0.3
+
+
+def test_demo_views_rotated_among_upright_ones(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """Three of 24 demo views turned by 90 / 180 / 270 deg, the set kept upright (no view
+    turned, as when few views are rotated): only the pair frames can register the three.
+    Without them (``pair_frames=False``) they are lost."""
+    tmp = tmp_path_factory.mktemp("demo_few_rotated")
+    scene = write_scene(render_scene(scene_config()), tmp / "scene")
+    angles = rotate_set(scene / "images", scene / "masks", scene / "reference.json",
+                        tmp / "rot", every=8)
+    assert sorted(angles.values()) == [90.0, 180.0, 270.0]
+    upright = CanonicalConfig(upright_fraction=1.0)
+    rot = tmp / "rot"
+    rep = _run(rot / "images", rot / "masks", rot / "reference.json", tmp / "ours",
+               ReconstructConfig(orientation="auto", canonical=upright))
+    assert rep["extra"]["canonical"]["warped"] == {}
+    assert rep["extra"]["canonical"]["num_pair_frames"] >= 6
+    assert rep["num_registered"] == 24, rep["extra"].get("dropped_views")
+    assert rep["pose_error"]["rotation_deg_max"] <= 1.0
+    assert rep["pose_error"]["rotation_deg_median"] <= 0.25  # measured 0.15
+    off = dataclasses.replace(upright, pair_frames=False)
+    rep = _run(rot / "images", rot / "masks", rot / "reference.json", tmp / "off",
+               ReconstructConfig(orientation="auto", canonical=off))
+    assert rep["num_registered"] <= 22

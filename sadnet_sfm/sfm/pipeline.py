@@ -69,6 +69,7 @@ from sadnet_sfm.sroi.canonical import (
     average_similarities,
     canonical_warp,
     coarse_features,
+    pair_frames,
     pair_similarities,
     to_source,
 )
@@ -378,9 +379,10 @@ def _hdm_features(images_dir: Path, name: str, grey: np.ndarray, scale: float,
 
 
 def _canonical_frames(images_dir: Path, names: list[str], masks: dict[str, np.ndarray],
-                      conf: ReconstructConfig) -> tuple[list, dict[str, Canonical], dict]:
-    """Working images (uint8 grey, scale, mask) of every image and the canonical
-    similarity of each (:mod:`sadnet_sfm.sroi.canonical`), with a summary for the report."""
+                      conf: ReconstructConfig) -> tuple[list, dict[str, Canonical], list, dict]:
+    """Working images (uint8 grey, scale, mask) of every image, the canonical similarity of
+    each and the extra frames of the pairs they leave apart (:mod:`sadnet_sfm.sroi.
+    canonical`), with a summary for the report."""
 
     def load(n: str) -> tuple[np.ndarray, float, np.ndarray, CoarseFeatures]:
         grey, scale, mask = _read_working(images_dir, n, masks[n], conf.max_image_size)
@@ -391,44 +393,70 @@ def _canonical_frames(images_dir: Path, names: list[str], masks: dict[str, np.nd
     loaded = parallel_map(load, names, conf.num_workers, "coarse", "img")
     edges = pair_similarities([x[3] for x in loaded], conf.canonical)
     canon = average_similarities(len(names), edges, conf.canonical)
+    extra_frames = pair_frames(edges, canon, conf.canonical)
     frames = {n: c for n, c in zip(names, canon, strict=True)}
     moved = {n: [round(c.angle_deg, 2), round(c.scale, 4)] for n, c in frames.items()
              if not c.is_identity}
-    logger.info("canonical frames: %d pair similarities, %d of %d images rotated / scaled%s",
+    logger.info("canonical frames: %d pair similarities, %d of %d images rotated / scaled%s; "
+                "%d pairs matched again in a frame of their own",
                 len(edges), len(moved), len(names),
                 (": " + ", ".join(f"{n} {a:g} deg x{s:g}" for n, (a, s) in moved.items()))
-                if moved else "")
-    summary = {"num_pair_similarities": len(edges), "warped": moved}
-    return [x[:3] for x in loaded], frames, summary
+                if moved else "", len(extra_frames))
+    summary = {"num_pair_similarities": len(edges), "warped": moved,
+               "num_pair_frames": len(extra_frames),
+               "pair_frames": sorted({f"{names[p.image]} {p.frame.angle_deg:g} deg "
+                                      f"x{p.frame.scale:.3g}" for p in extra_frames})}
+    return [x[:3] for x in loaded], frames, extra_frames, summary
+
+
+FrameKey = tuple[str, Canonical | None]  # (image, extra frame); None = its canonical frame
+
+
+@dataclass
+class _Features:
+    """Output of the feature stage."""
+
+    feats: dict[FrameKey, ImageFeatures]  # HDM features of every image / extra frame
+    offsets: dict[FrameKey, int]  # where each one's keypoints start in ``keypoints``
+    pair_frames: dict[tuple[str, str], list[tuple[FrameKey, FrameKey]]]  # extra matchings
+    sift: dict[str, tuple[np.ndarray, np.ndarray]]
+    keypoints: dict[str, np.ndarray]  # float32 (N, 2), original pixels, all frames
+    local_descs: list[np.ndarray]  # per image, its own frame's descriptors (retrieval)
+    canonical: dict[str, Any] | None  # summary for the report
 
 
 def _image_features(images_dir: Path, names: list[str], masks: dict[str, np.ndarray],
-                    conf: ReconstructConfig, timings: dict[str, float]) -> tuple[
-        dict[str, ImageFeatures], dict[str, tuple[np.ndarray, np.ndarray]],
-        dict[str, np.ndarray], list[np.ndarray], dict[str, Any] | None]:
-    """Feature stage: (HDM features, SIFT features, keypoints in original pixels, local
-    descriptors for retrieval, canonical-frame summary or None)."""
-    feats: dict[str, ImageFeatures] = {}
-    sift: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    keypoints: dict[str, np.ndarray] = {}
-    local_descs: list[np.ndarray] = []
+                    conf: ReconstructConfig, timings: dict[str, float]) -> _Features:
+    """Feature stage: HDM (or SIFT) features of every image in its canonical frame, and
+    of the extra frames of pairs (orientation "auto"); keypoints in original pixels."""
+    out = _Features({}, {}, {}, {}, {}, [], None)
     descriptor = get_descriptor(conf.descriptor) if conf.matcher == "hdm" else None
     dim = int(descriptor.dim) if descriptor is not None else 128
+    extra_frames: list = []
     if conf.matcher == "hdm" and conf.orientation == "auto":
         t = time.perf_counter()
-        loaded, frames, summary = _canonical_frames(images_dir, names, masks, conf)
+        loaded, frames, extra_frames, out.canonical = _canonical_frames(
+            images_dir, names, masks, conf)
         timings["canonical"] = time.perf_counter() - t
+        items: list[Any] = [(k, None) for k in range(len(names))]
+        items += sorted({(p.image, p.frame) for p in extra_frames},
+                        key=lambda x: (x[0], x[1].angle_deg, x[1].scale))
+        uses = np.bincount([k for k, _ in items], minlength=len(names))
 
-        def image_features(k: int) -> tuple[Any, np.ndarray, np.ndarray]:
+        def image_features(item: tuple[int, Canonical | None]) -> tuple[Any, np.ndarray,
+                                                                         np.ndarray]:
+            k, frame = item
             g8, scale, mask = loaded[k]
-            loaded[k] = None  # free the working image once described
+            uses[k] -= 1
+            if uses[k] == 0:
+                loaded[k] = None  # free the working image once described in every frame
             n = names[k]
             return _hdm_features(images_dir, n, g8.astype(np.float32) / 255.0, scale, mask,
-                                 masks[n], descriptor, dim, conf, frames[n])
+                                 masks[n], descriptor, dim, conf,
+                                 frames[n] if frame is None else frame)
 
-        items: list[Any] = list(range(len(names)))
+        keys: list[FrameKey] = [(names[k], frame) for k, frame in items]
     else:
-        summary = None
 
         def image_features(n: str) -> tuple[Any, np.ndarray, np.ndarray]:
             grey, scale, mask = _read_working(images_dir, n, masks[n], conf.max_image_size)
@@ -441,18 +469,30 @@ def _image_features(images_dir: Path, names: list[str], masks: dict[str, np.ndar
             return (xy[inside], desc[inside]), xy_orig[inside], desc[inside]
 
         items = list(names)
+        keys = [(n, None) for n in names]
 
-    for n, (f, kps, desc) in zip(
-        names, parallel_map(image_features, items, conf.num_workers, "features", "img"),
+    kps_parts: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    for key, (f, kps, desc) in zip(
+        keys, parallel_map(image_features, items, conf.num_workers, "features", "img"),
         strict=True,
     ):
+        n, frame = key
         if conf.matcher == "hdm":
-            feats[n] = f
+            out.feats[key] = f
         else:
-            sift[n] = f
-        keypoints[n] = kps
-        local_descs.append(desc)
-    return feats, sift, keypoints, local_descs, summary
+            out.sift[n] = f
+        out.offsets[key] = sum(len(x) for x in kps_parts[n])
+        kps_parts[n].append(kps)
+        if frame is None:
+            out.local_descs.append(desc)
+    out.keypoints = {n: parts[0] if len(parts) == 1 else np.concatenate(parts)
+                     for n, parts in kps_parts.items()}
+    for p in extra_frames:
+        a, b = names[p.i], names[p.j]
+        ka: FrameKey = (a, p.frame if p.image == p.i else None)
+        kb: FrameKey = (b, p.frame if p.image == p.j else None)
+        out.pair_frames.setdefault((a, b), []).append((ka, kb))
+    return out
 
 
 def reconstruct(
@@ -507,8 +547,8 @@ def reconstruct(
 
     # features (working resolution, canonical frame) -> keypoints in original pixels
     t = time.perf_counter()
-    feats, sift, keypoints, local_descs, canonical = _image_features(
-        images_dir, names, masks, conf, timings)
+    fs = _image_features(images_dir, names, masks, conf, timings)
+    keypoints, local_descs = fs.keypoints, fs.local_descs
     timings["features"] = time.perf_counter() - t
     num_kps = {n: len(k) for n, k in keypoints.items()}
     logger.info("features: mean %.0f keypoints per image", np.mean(list(num_kps.values())))
@@ -519,15 +559,27 @@ def reconstruct(
     local_descs.clear()
     num_candidate_pairs = len(pairs)
     if conf.screen and conf.matcher == "hdm" and pairs:
-        pairs, _ = screen_pairs(pairs, feats, keypoints, cameras, conf.hdm, conf.screening,
+        base = {n: fs.feats[(n, None)] for n in names}
+        pairs, _ = screen_pairs(pairs, base, keypoints, cameras, conf.hdm, conf.screening,
                                 conf.verify, conf.num_workers)
         timings["screen"] = time.perf_counter() - t
+    # pairs whose similarity asked for an extra frame overlap: match them even if the
+    # retrieval or the screening left them out
+    selected = set(pairs)
+    pairs += [p for p in fs.pair_frames if p not in selected and p[::-1] not in selected]
     pairs_txt = write_pairs_txt(pairs, out_dir / "pairs.txt")
     def match_pair(pair: tuple[str, str]) -> np.ndarray:
         a, b = pair
-        if conf.matcher == "hdm":
-            return hdm_match(feats[a], feats[b], conf.hdm)[0]
-        return match_mutual_ratio(sift[a][1], sift[b][1], conf.sift_ratio)
+        if conf.matcher != "hdm":
+            return match_mutual_ratio(fs.sift[a][1], fs.sift[b][1], conf.sift_ratio)
+        found = [hdm_match(fs.feats[(a, None)], fs.feats[(b, None)], conf.hdm)[0]]
+        # the pair again in its own frame; its keypoints are other rows of the same images
+        extra = fs.pair_frames.get(pair, []) + [
+            (kb, ka) for ka, kb in fs.pair_frames.get((b, a), [])]
+        for ka, kb in extra:
+            m = hdm_match(fs.feats[ka], fs.feats[kb], conf.hdm)[0]
+            found.append(m + np.array([fs.offsets[ka], fs.offsets[kb]], m.dtype))
+        return found[0] if len(found) == 1 else np.concatenate(found)
 
     matches: dict[tuple[str, str], np.ndarray] = {}
     results = parallel_map(match_pair, pairs, conf.num_workers, "matching")
@@ -535,8 +587,8 @@ def reconstruct(
         if len(m):
             matches[pair] = m
     timings["matching"] = time.perf_counter() - t
-    feats.clear()
-    sift.clear()
+    fs.feats.clear()
+    fs.sift.clear()
 
     t = time.perf_counter()
     database = out_dir / "database.db"
@@ -578,8 +630,8 @@ def reconstruct(
         else 0.0,
         "shared_camera": bool(shared),
     }
-    if canonical is not None:
-        extra["canonical"] = canonical
+    if fs.canonical is not None:
+        extra["canonical"] = fs.canonical
     t = time.perf_counter()
     recs = []
     mapping = _mapping_options(conf)

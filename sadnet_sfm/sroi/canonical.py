@@ -17,7 +17,12 @@ image axes) are neither rotation- nor scale-invariant. This stage makes them so 
    agreement is sought; an upright set with nothing to turn is left exactly as it is);
 4. :func:`canonical_warp`: each image whose similarity is not the identity is warped
    (image and mask) into its canonical frame, where the grid, descriptors and HOL are
-   computed; :func:`to_source` maps those keypoints back.
+   computed; :func:`to_source` maps those keypoints back;
+5. :func:`pair_frames`: a pair whose two canonical frames still differ by more than the
+   matcher tolerates (a view turned among upright ones in a set left upright, views from
+   above whose apparent angles disagree) is matched once more with one of its images
+   described in the frame that pair's own similarity asks for; that image's keypoints
+   in that frame are added to its keypoints, so every pair keeps today's matches.
 
 Conventions: pixel centres at integer coordinates (OpenCV's, ours); angles in degrees,
 positive = clockwise on screen (image y points down), as ``cv2.getRotationMatrix2D`` with a
@@ -47,6 +52,8 @@ __all__ = [
     "canonical_warp",
     "to_source",
     "similarity_matrix",
+    "PairFrame",
+    "pair_frames",
 ]
 
 logger = logging.getLogger("sadnet_sfm")
@@ -81,6 +88,11 @@ class CanonicalConfig:
             (within 20 deg) with the pair's most common one before the RANSAC similarity.
         margin_px: the warped canvas covers the mask's bounding box plus this margin (px of
             the warped image; the descriptor patch is 32 px).
+        pair_frames: match the pairs whose canonical frames disagree beyond the tolerances
+            once more in the frame their own similarity gives (:func:`pair_frames`).
+        pair_step_deg, pair_step_scale: those frames' angles are rounded to multiples of
+            ``pair_step_deg`` and their scales to powers of ``pair_step_scale``, so that
+            the pairs of one view share its extra frames.
     """
 
     long_side: int = 256
@@ -96,6 +108,9 @@ class CanonicalConfig:
     max_scale: float = 3.0
     margin_px: int = 24
     orientation_vote: bool = True
+    pair_frames: bool = True
+    pair_step_deg: float = 15.0
+    pair_step_scale: float = 2.0**0.25
 
     def __post_init__(self) -> None:
         if self.long_side < 64 or self.max_features < 8:
@@ -110,6 +125,10 @@ class CanonicalConfig:
                              f"{self.snap_scale}, {self.max_scale}")
         if self.min_inliers < 3:
             raise ValueError(f"CanonicalConfig.min_inliers must be >= 3, got {self.min_inliers}")
+        if not 0.0 < self.pair_step_deg <= 2.0 * self.tolerance_deg or self.pair_step_scale <= 1.0:
+            raise ValueError("CanonicalConfig: pair_step_deg must be in (0, 2 tolerance_deg] and "
+                             f"pair_step_scale > 1, got {self.pair_step_deg}, "
+                             f"{self.pair_step_scale}")
 
 
 @dataclass
@@ -692,3 +711,72 @@ def to_source(keypoints: np.ndarray, M: np.ndarray) -> np.ndarray:
     lin, t = M[:, :2], M[:, 2]
     src = (np.asarray(keypoints, np.float64) - t) @ np.linalg.inv(lin).T
     return src.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class PairFrame:
+    """Pair (i, j) is matched once more with image ``image`` (i or j) in ``frame``."""
+
+    i: int
+    j: int
+    image: int
+    frame: Canonical
+
+
+def pair_frames(edges: list[PairSimilarity], canon: list[Canonical],
+                conf: CanonicalConfig = CanonicalConfig()) -> list[PairFrame]:
+    """Extra frames for the pairs the canonical frames leave apart.
+
+    For a pair whose residual between the two canonical frames (angle
+    ``phi_j + theta_ij - phi_i``, log scale likewise) exceeds ``tolerance_deg`` or
+    ``tolerance_scale``, one image is described again in the frame that makes the pair
+    consistent with the other's canonical frame: the image more of whose pair weight
+    (inliers) disagrees with its canonical frame (ties: j). So a view turned among upright
+    neighbours is the one described again, and its extra keypoints meet the neighbours'
+    own, which the tracks of the model are made of. Angles are rounded to
+    ``pair_step_deg``, scales to powers of ``pair_step_scale`` in [1 / ``max_scale``,
+    ``max_scale``] (an extra frame may reduce: the view keeps its own keypoints).
+
+    Args:
+        edges: pair similarities of the images; canon: their canonical frames.
+
+    Returns:
+        one :class:`PairFrame` per pair that needs one (none when ``conf.pair_frames`` is off).
+    """
+    if not conf.pair_frames or not edges:
+        return []
+    n = len(canon)
+    step_l = math.log(conf.pair_step_scale)
+    max_l = math.log(conf.max_scale)
+    tol_l = math.log(conf.tolerance_scale)
+    apart = []
+    total = np.zeros(n)
+    odd = np.zeros(n)
+    for e in edges:
+        ci, cj = canon[e.i], canon[e.j]
+        r = float(_wrap(cj.angle_deg + e.angle_deg - ci.angle_deg))
+        rl = math.log(cj.scale) + math.log(e.scale) - math.log(ci.scale)
+        total[[e.i, e.j]] += e.num_inliers
+        if abs(r) >= conf.tolerance_deg or abs(rl) >= tol_l:
+            odd[[e.i, e.j]] += e.num_inliers
+            apart.append(e)
+    share = odd / np.maximum(total, 1.0)
+    out = []
+    for e in apart:
+        ci, cj = canon[e.i], canon[e.j]
+        ls = math.log(e.scale)
+        if share[e.i] > share[e.j]:  # image i in the frame consistent with j's
+            image, ang, la = e.i, cj.angle_deg + e.angle_deg, math.log(cj.scale) + ls
+        else:  # image j in the frame consistent with i's
+            image, ang, la = e.j, ci.angle_deg - e.angle_deg, math.log(ci.scale) - ls
+        ang = float(_wrap(conf.pair_step_deg * round(ang / conf.pair_step_deg)))
+        la = step_l * round(min(max(la, -max_l), max_l) / step_l)
+        if abs(la) < math.log(conf.snap_scale):
+            la = 0.0
+        frame = Canonical(ang if ang % 360.0 else 0.0, math.exp(la) if la else 1.0)
+        own = canon[image]
+        if (abs(_wrap(frame.angle_deg - own.angle_deg)) < 0.5 * conf.pair_step_deg
+                and abs(la - math.log(own.scale)) < 0.5 * step_l):
+            continue  # its own frame is as close as a new one would be
+        out.append(PairFrame(e.i, e.j, image, frame))
+    return out
