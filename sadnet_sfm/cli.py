@@ -48,9 +48,9 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                    default=None, help="image pair selection (auto: exhaustive for small sets)")
     p.add_argument("--num-neighbors", type=int, default=None, help="pairs per image (retrieval)")
     p.add_argument("--orientation", choices=["auto", "upright"], default=None,
-                   help="auto: bring rotated / rescaled views to a canonical in-plane "
-                   "rotation and scale before describing them; upright (default): skip that "
-                   "stage")
+                   help="auto (default): bring rotated / rescaled views to a canonical "
+                   "in-plane rotation and scale before describing them, and match pairs left "
+                   "apart once more in a frame of their own; upright: skip that stage")
     p.add_argument("--screen", action=argparse.BooleanOptionalAction, default=None,
                    help="screen the pairs by a coarse HDM match on 1/4 of the grid points and "
                    "match in full only those with enough coarse inliers")

@@ -130,8 +130,7 @@ def run_demo(
     sections: dict[str, dict[str, Any]] = {}
     logger.info("object-only SfM (HDM), %s masks", "automatic" if masks == "auto" else "exact")
     reconstruct(images, "auto" if masks == "auto" else exact, out_dir / "object",
-                ReconstructConfig(orientation="auto" if roll_deg or distance_range != 1.0
-                                  else "upright"), overwrite=True)
+                ReconstructConfig(), overwrite=True)
     masks_info = {"source": masks}
     if masks == "auto":
         masks_info.update(_mask_ious(images, out_dir / "object" / "masks", exact))

@@ -75,10 +75,9 @@ def test_lego_every_camera_right(lego: dict) -> None:
     # Without the silhouette model check (sfm/silhouette.py) 23 of 50 cameras were placed
     # on the mirrored side (rotation errors ~180 deg). With it and the robust final BA,
     # three full runs: median 0.170-0.190 deg, max 0.546-0.674 deg (before the robust BA the
-    # max was 0.84-1.18 over 7 runs; multi-threaded BA is not bit-repeatable). The figures
-    # are after the rotation-aware alignment since issue 15: one bench run (--orientation
-    # upright) 0.138 / 0.339 deg (centre-only alignment 0.132 / 0.325), relative rotation
-    # 0.200 deg, AUC@2deg 0.884.
+    # max was 0.84-1.18 over 7 runs; multi-threaded BA is not bit-repeatable). After the
+    # rotation-aware alignment: --orientation upright 0.138 / 0.339 deg, relative rotation
+    # 0.200 deg; the default (auto, with pair frames) 0.102 / 0.230, relative 0.153.
     assert lego["extra"]["silhouette_check"]["misplaced"] == []
     assert lego["pose_error"]["num_compared"] == 50
     assert lego["pose_error"]["rotation_deg_max"] <= 1.0

@@ -42,15 +42,15 @@ def test_demo_scene_with_roll_and_distance_registers_every_view(rolled_demo: dic
     assert len(rep["extra"]["canonical"]["warped"]) >= 12  # the stage did turn views
     assert rep["pose_error"]["num_compared"] == 24
     assert rep["pose_error"]["rotation_deg_max"] <= 2.0
-    assert rep["pose_error"]["rotation_deg_median"] <= 0.5  # measured 0.33 (BENCHMARKS)
+    assert rep["pose_error"]["rotation_deg_median"] <= 0.5
     assert rep["object_fraction"] >= 0.98
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14: rotation median 0.33 deg on the rolled, "
-                   "2x-distance demo scene vs 0.16 on the upright one (target 1.2x); the "
-                   "far views carry half the upright scene's grid points and 1,154 points "
-                   "are triangulated instead of ~1,880")
 def test_demo_scene_with_roll_and_distance_rotation_target(rolled_demo: dict) -> None:
+    """Within 1.2x of the upright demo's rotation median (0.164 deg, default options; the
+    rolled scene measured 0.131: its pairs of near and far views are matched again at
+    the scale their similarity gives)."""
+    assert rolled_demo["extra"]["canonical"]["num_pair_frames"] > 0
     assert rolled_demo["pose_error"]["rotation_deg_median"] <= 1.2 * 0.165
 
 

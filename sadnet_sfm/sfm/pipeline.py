@@ -125,15 +125,15 @@ class ReconstructConfig:
             grid keypoint to the nearest fixed-scale |DoG| maximum of the original image
             (same physical scale) before it is written to the database
             (:func:`sadnet_sfm.sroi.grid.refine_keypoints`).
-        orientation: HDM matcher: "auto" brings each view to a canonical in-plane
-            rotation and scale before its sROI grid, descriptors and HOL are computed
-            (:mod:`sadnet_sfm.sroi.canonical`: a coarse SIFT pass, pair similarities,
-            rotation / scale averaging); views left at the identity are described exactly
-            as with "upright" (the default), which skips the stage; a set most of whose
-            pairs agree with no rotation is left unturned. Not the default yet: its cost
-            on fox has not been measured on a quiet machine (BENCHMARKS.md). ``timings["canonical"]`` (also counted
-            in ``timings["features"]``) is its cost; ``extra["canonical"]`` lists the
-            warped views. The search window ``hdm.window_px`` assumes "upright".
+        orientation: HDM matcher: "auto" (the default) brings each view to a canonical
+            in-plane rotation and scale before its sROI grid, descriptors and HOL are
+            computed, and matches the pairs those frames leave apart once more in a frame
+            of their own (:mod:`sadnet_sfm.sroi.canonical`: a coarse SIFT pass, pair
+            similarities, rotation / scale averaging, pair frames); a set most of whose
+            pairs agree with no rotation is left unturned. "upright" skips the stage.
+            ``timings["canonical"]`` (also counted in ``timings["features"]``) is its cost;
+            ``extra["canonical"]`` lists the warped views and the pair frames. The search
+            window ``hdm.window_px`` assumes "upright".
         canonical: options of that stage.
         hdm: HOL-Deep matching options (eqs. 13-16).
         sift_max_features, sift_ratio: SIFT matcher options.
@@ -180,7 +180,7 @@ class ReconstructConfig:
     min_coverage: float = 0.5
     refine_original: bool = False
     keypoint_fraction: float = 1.0
-    orientation: str = "upright"
+    orientation: str = "auto"
     canonical: CanonicalConfig = field(default_factory=CanonicalConfig)
     hdm: HDMConfig = field(default_factory=lambda: SFM_HDM)
     sift_max_features: int = 4096
