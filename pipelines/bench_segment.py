@@ -2,6 +2,7 @@
 
     python pipelines/bench_segment.py --dataset lego --out outputs/bench_segment_lego
     python pipelines/bench_segment.py --dataset fox --out outputs/bench_segment_fox [--reconstruct]
+        [--cache DIR] [--config '{"tolerance_candidates": [0.2]}']
 
 Writes the masks (``OUT/masks``), ``OUT/iou.json`` (per-view IoU against the set's masks:
 lego's alpha, fox's GrabCut masks) and prints median / min / views below the targets.
@@ -45,6 +46,18 @@ def summary(ious: dict[str, float], low: float) -> dict[str, float]:
             f"below_{low}": int((v < low).sum()), "num": len(v)}
 
 
+def segment_config(values: dict) -> SegmentConfig:
+    """SegmentConfig from a JSON dict (nested ``cameras`` / ``hull`` / ``refine`` dicts,
+    lists for tuples)."""
+    from sadnet_sfm.segment import CameraConfig, HullConfig, RefineConfig
+
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    for key, cls in (("cameras", CameraConfig), ("hull", HullConfig), ("refine", RefineConfig)):
+        if isinstance(values.get(key), dict):
+            values[key] = from_dict(cls, values[key])
+    return from_dict(SegmentConfig, values)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--dataset", choices=["lego", "fox"], required=True)
@@ -52,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--method", default="auto")
     ap.add_argument("--config", default=None, help="JSON dict of SegmentConfig options")
     ap.add_argument("--reconstruct", action="store_true")
+    ap.add_argument("--cache", default=None,
+                    help="keep/reuse the salient maps and quick cameras here")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s")
     root = multiview_root(args.dataset)
@@ -63,7 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     names = list_images(prep.images_dir)
     values = json.loads(args.config) if args.config else {}
     values["method"] = args.method
-    conf = from_dict(SegmentConfig, values)
+    if args.cache:
+        values["cache_dir"] = args.cache
+    conf = segment_config(values)
     t = time.perf_counter()
     report = segment_images(prep.images_dir, args.out / "masks", conf, overwrite=True)
     seg_s = time.perf_counter() - t

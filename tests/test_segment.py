@@ -18,6 +18,7 @@ from sadnet_sfm.segment.cameras import ViewCamera
 from sadnet_sfm.segment.multiview import (
     HullConfig,
     fixation_point,
+    free_space,
     project_hull,
     visual_hull,
 )
@@ -91,6 +92,63 @@ def test_hull_reprojects_the_silhouettes_and_resists_a_wrong_mask() -> None:
             sil = project_hull(hull, cams[n], masks[n].shape, 1.0)
             assert _iou(sil, masks[n]) > least, (n, tol, _iou(sil, masks[n]))
             assert (sil & masks[n]).sum() / masks[n].sum() > 0.98  # nothing cut off
+
+
+def test_free_space_counts_the_rays_that_cross_a_voxel() -> None:
+    cam = pycolmap.Camera(model="PINHOLE", width=64, height=64, params=[50, 50, 32, 32])
+    cams = {"a.png": ViewCamera(np.eye(3), np.zeros(3), cam)}
+    points = np.array([[0.0, 0.0, 10.0], [0.0, 0.0, 10.0], [2.0, 0.0, 10.0]])
+    observed = {"a.png": np.array([0, 2])}  # point 1 is not observed by the view
+    shape = (5, 5, 12)
+    counts = free_space(points, observed, cams, np.array([-2.0, -2.0, 0.5]), 1.0, shape,
+                        margin=2.0)
+    # voxel (i, j, k) spans x in [i - 2.5, i - 1.5), z in [k, k + 1): the ray to (0, 0, 10)
+    # crosses the column i = j = 2 up to z = 8
+    expected = np.zeros(shape, np.int32)
+    expected[2, 2, :9] = 1
+    # the ray to (2, 0, 10) runs along x = z / 5 (the margin: 2 voxel sides before it)
+    z = np.linspace(0.0, np.sqrt(104) - 2.0, 4000) / np.sqrt(104) * 10.0
+    cells = {(int(np.floor(x + 2.5)), 2, int(np.floor(zz))) for x, zz in zip(z / 5, z, strict=True)}
+    for c in cells:
+        expected[c] += 1
+    assert (counts == expected).all(), np.argwhere(counts != expected)
+
+
+def test_free_space_carves_the_background_a_loose_vote_keeps() -> None:
+    centre, axes = np.array([0.3, -0.2, 0.5]), np.array([0.8, 0.5, 0.6])
+    cams = _ring(12, centre)
+    exact = _ellipsoid_masks(cams, centre, axes)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (41, 41))
+    loose = {n: cv2.dilate(m.astype(np.uint8), k) > 0 for n, m in exact.items()}
+    # textured background: points on a sphere around the object, each observed by the
+    # views that see it (in the image, not hidden by the ellipsoid)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(20000, 3))
+    points = centre + 2.5 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    observed = {}
+    for n, cam in cams.items():
+        uv, depth = cam.project(points)
+        inside = np.isfinite(uv).all(1) & (uv >= 0).all(1) & (uv < 320).all(1) & (depth > 0)
+        c = cam.center
+        ray = points - c
+        # ray-ellipsoid intersection in the ellipsoid's unit-sphere coordinates
+        o, r = (c - centre) / axes, ray / axes
+        a, b, cc = (r * r).sum(1), 2 * (o * r).sum(1), (o * o).sum() - 1.0
+        disc = b * b - 4 * a * cc
+        t0 = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+        hidden = (disc > 0) & (t0 > 0) & (t0 < 1)
+        observed[n] = np.flatnonzero(inside & ~hidden)
+    fix = fixation_point(cams)
+    conf = HullConfig(resolution=64, tolerance=0.0)
+    plain = visual_hull(cams, loose, fix, conf)
+    carved = visual_hull(cams, loose, fix, conf, points=points, observed=observed)
+    assert carved.num_occupied < plain.num_occupied
+    for n in ("00.png", "03.png", "07.png"):
+        before = _iou(project_hull(plain, cams[n], exact[n].shape, 1.0), exact[n])
+        sil = project_hull(carved, cams[n], exact[n].shape, 1.0)
+        after = _iou(sil, exact[n])
+        assert after > before + 0.05, (n, before, after)
+        assert (sil & exact[n]).sum() / exact[n].sum() > 0.97  # the object stays
 
 
 def test_grabcut_refine_recovers_a_disc_from_a_rough_prior() -> None:
@@ -218,6 +276,36 @@ def test_config_rejects_bad_options() -> None:
         SegmentConfig(method="sam")
     with pytest.raises(ValueError, match="--examples"):
         SegmentConfig(method="examples")
+    with pytest.raises(ValueError, match="tolerances"):
+        SegmentConfig(tolerance_candidates=(0.2, 1.0))
+    with pytest.raises(ValueError, match="max_free_rays"):
+        HullConfig(max_free_rays=-1)
+
+
+def test_cache_round_trip(tmp_path: Path) -> None:
+    from sadnet_sfm.segment import cache
+    from sadnet_sfm.segment.cameras import QuickModel
+
+    cams = _ring(3, np.zeros(3))
+    model = QuickModel(cams, np.arange(12.0).reshape(4, 3), 1.5,
+                       observed={"00.png": np.array([0, 2]), "02.png": np.array([3])})
+    cache.save_model(tmp_path / "c.npz", model)
+    back = cache.load_model(tmp_path / "c.npz")
+    assert back is not None and list(back.cameras) == list(cams) and back.error is None
+    for n, c in cams.items():
+        assert np.allclose(back.cameras[n].R, c.R) and np.allclose(back.cameras[n].t, c.t)
+        assert np.allclose(back.cameras[n].camera.params, c.camera.params)
+    assert np.array_equal(back.points, model.points) and set(back.observed) == {"00.png",
+                                                                                "02.png"}
+    maps = {"a.png": np.full((4, 5), 0.25, np.float32), "b.png": np.zeros((3, 2), np.float32)}
+    cache.save_salient(tmp_path / "s.npz", maps)
+    got = cache.load_salient(tmp_path / "s.npz", ["a.png", "b.png"])
+    assert got is not None and np.allclose(got["a.png"], 0.25) and got["b.png"].shape == (3, 2)
+    assert cache.load_salient(tmp_path / "s.npz", ["a.png"]) is None  # other images
+    (tmp_path / "img").mkdir()
+    (tmp_path / "img" / "a.png").write_bytes(b"x")
+    k1 = cache.cache_key(tmp_path / "img", ["a.png"], {"w": 1})
+    assert k1 != cache.cache_key(tmp_path / "img", ["a.png"], {"w": 2})
 
 
 @pytest.mark.skipif(salient_available() is not None, reason="needs the segment extra")

@@ -69,7 +69,13 @@ class SegmentConfig:
             covers less than this share of the hull's silhouette, or when more than
             ``outside_above`` of it lies outside the (slightly grown) silhouette.
         rounds: hull + refinement rounds.
-        hull_tolerance: per round, the share of views whose masks may leave a voxel out.
+        tolerance_candidates: round 1 carves one hull per candidate tolerance (the share
+            of the views whose masks may leave a voxel out) and keeps the one whose
+            silhouettes agree best with the first guesses (median IoU over the views):
+            a small tolerance when most guesses are right, a larger one when many miss a
+            part of the object (the free-space carving of :mod:`.multiview` removes the
+            background a larger tolerance lets in).
+        hull_tolerance: the tolerance of rounds 2, 3, ... (the last entry repeats).
         min_registered: the multi-view loop needs at least this share of the views
             registered by the quick reconstruction (else: per-image fallback).
         min_conditioning: the optical axes must pin the fixation point down (smallest
@@ -82,6 +88,10 @@ class SegmentConfig:
             (:func:`sadnet_sfm.segment.refine.hull_support`).
         sam_weights, classes, device: ``method="sam"``.
         examples_dir: ``method="examples"``: masks the user drew for some of the images.
+        keep_guess_above: a view keeps its salient first guess as its mask when the
+            multi-view result agrees with it at least this much (IoU); 1 = never.
+        cache_dir: keep the salient maps and the quick cameras here and reuse them on
+            the same images and options (:mod:`.cache`); None = no cache.
     """
 
     method: str = "auto"
@@ -91,8 +101,9 @@ class SegmentConfig:
     min_saliency: float = 0.3
     replace_below: float = 0.5
     outside_above: float = 0.25
-    rounds: int = 2
-    hull_tolerance: tuple[float, ...] = (0.2, 0.1)
+    rounds: int = 1
+    tolerance_candidates: tuple[float, ...] = (0.2, 0.3, 0.4)
+    hull_tolerance: tuple[float, ...] = (0.1,)
     min_registered: float = 0.5
     min_conditioning: float = 0.02
     min_coverage: float = 0.002
@@ -106,12 +117,18 @@ class SegmentConfig:
     device: str = "cpu"
     examples_dir: str | None = None
     num_threads: int = 0
+    keep_guess_above: float = 0.9
+    cache_dir: str | None = None
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        if self.rounds < 1 or len(self.hull_tolerance) < 1:
-            raise ValueError(f"rounds must be >= 1 and hull_tolerance non-empty: {self}")
+        if self.rounds < 1 or len(self.hull_tolerance) < 1 or \
+                len(self.tolerance_candidates) < 1:
+            raise ValueError(f"rounds must be >= 1, hull_tolerance and tolerance_candidates "
+                             f"non-empty: {self}")
+        if not all(0.0 <= t < 1.0 for t in self.tolerance_candidates + self.hull_tolerance):
+            raise ValueError(f"tolerances must be in [0, 1): {self}")
         if self.work_size < 32 or self.hull_size < 32:
             raise ValueError(f"work_size and hull_size must be >= 32, got {self}")
         if self.method == "sam" and not self.sam_weights:
@@ -162,21 +179,57 @@ def _grow(mask: np.ndarray, r: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
 
 
-def _salient_guesses(rgbs: dict[str, np.ndarray], conf: SegmentConfig) -> dict[str, np.ndarray]:
+def _salient_guesses(rgbs: dict[str, np.ndarray], conf: SegmentConfig,
+                     cache: Path | None = None) -> dict[str, np.ndarray]:
     from tqdm import tqdm
 
+    from sadnet_sfm.segment import cache as cache_mod
     from sadnet_sfm.segment.salient import SalientNet
 
-    net = SalientNet(num_threads=conf.num_threads)
+    maps = cache_mod.load_salient(cache, list(rgbs)) if cache is not None else None
+    if maps is None:
+        net = SalientNet(num_threads=conf.num_threads)
+        maps = {name: net.predict(rgbs[name], normalise=False)
+                for name in tqdm(rgbs, desc="salient", unit="img")}
+        if cache is not None:
+            cache_mod.save_salient(cache, maps)
+    else:
+        logger.info("salient maps from the cache %s", cache)
     out = {}
-    for name in tqdm(rgbs, desc="salient", unit="img"):
-        raw = net.predict(rgbs[name], normalise=False)
+    for name in rgbs:
+        raw = maps[name]
         peak = float(raw.max())
         if peak < conf.min_saliency:
             out[name] = np.zeros(raw.shape, bool)  # nothing stands out in this image
         else:
             out[name] = raw > conf.salient_threshold * peak
     return out
+
+
+def _cache_file(conf: SegmentConfig, images_dir: Path, names: list[str], kind: str,
+                options: dict[str, Any]) -> Path | None:
+    if not conf.cache_dir:
+        return None
+    from sadnet_sfm.segment.cache import cache_key
+
+    return Path(conf.cache_dir) / f"{kind}_{cache_key(images_dir, names, options)}.npz"
+
+
+def _quick_model(images_dir: Path, names: list[str], conf: SegmentConfig,
+                 out_dir: Path) -> QuickModel:
+    """:func:`quick_cameras`, through the cache when ``conf.cache_dir`` is set."""
+    from sadnet_sfm.segment import cache as cache_mod
+
+    path = _cache_file(conf, images_dir, names, "cameras", to_dict(conf.cameras))
+    model = cache_mod.load_model(path) if path is not None else None
+    if model is not None:
+        logger.info("quick cameras from the cache %s", path)
+        return model
+    model = quick_cameras(images_dir, names, conf.cameras,
+                          work_dir=out_dir.parent if out_dir.parent.is_dir() else None)
+    if path is not None:
+        cache_mod.save_model(path, model)
+    return model
 
 
 def _usable_cameras(model: QuickModel, names: list[str],
@@ -265,7 +318,6 @@ def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
     current = {n: guesses[n] for n in names}
     results: dict[str, ViewResult] = {}
     for rnd in range(conf.rounds):
-        tol = conf.hull_tolerance[min(rnd, len(conf.hull_tolerance) - 1)]
         t = time.perf_counter()
         small = {}
         for n in active:
@@ -274,17 +326,33 @@ def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
             small[n] = cv2.resize(current[n].astype(np.uint8),
                                   (max(1, round(w * s)), max(1, round(h * s))),
                                   interpolation=cv2.INTER_AREA) > 0
-        hull = visual_hull({n: cams[n] for n in active}, small, fix,
-                           _replace(conf.hull, tolerance=tol), sizes)
-        info.setdefault("hull_voxels", []).append(hull.num_occupied)
-        if hull.num_occupied == 0:
+        tols = conf.tolerance_candidates if rnd == 0 else \
+            (conf.hull_tolerance[min(rnd - 1, len(conf.hull_tolerance) - 1)],)
+        best = None
+        for tol in tols:
+            hull = visual_hull({n: cams[n] for n in active}, small, fix,
+                               _replace(conf.hull, tolerance=tol), sizes,
+                               points=model.points, observed=model.observed)
+            if hull.num_occupied == 0:
+                continue
+            sils = {}
+            for n in active:
+                h, w = rgbs[n].shape[:2]
+                sils[n] = project_hull(hull, cams[n], (h, w), w / float(sizes[n][0]))
+            agree = [_iou(current[n], sils[n]) for n in active if current[n].any()]
+            score = float(np.median(agree)) if agree else 0.0
+            info.setdefault("tolerance_agreement", {})[f"{rnd}:{tol}"] = score
+            if best is None or score > best[0]:
+                best = (score, tol, hull, sils)
+        if best is None:
             raise ValueError("no object found: the masks of the views have no common 3D "
                              "region around the point the cameras look at")
-        silhouettes = {}
-        for n in active:
-            h, w = rgbs[n].shape[:2]
-            silhouettes[n] = project_hull(hull, cams[n], (h, w), w / float(sizes[n][0]))
+        _, tol, hull, silhouettes = best
+        info.setdefault("hull_tolerance", []).append(tol)
+        info.setdefault("hull_voxels", []).append(hull.num_occupied)
         info.setdefault("hull_s", []).append(time.perf_counter() - t)
+        logger.info("hull round %d: tolerance %.2f, %d voxels", rnd + 1, tol,
+                    hull.num_occupied)
         priors = {}
         for n in active:
             sil, g = silhouettes[n], current[n]
@@ -320,6 +388,14 @@ def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
         for n in names:
             if n not in active and rnd == 0:
                 results[n].mask = refined[n]
+    if salient and conf.keep_guess_above < 1.0:
+        # the hull confirms the first guess: keep the guess, sharper than the hull's
+        # refinement (the hull is loose in concavities and where few views see it)
+        for n in active:
+            if guesses[n].any() and _iou(guesses[n], results[n].mask) >= conf.keep_guess_above:
+                results[n].mask = guesses[n]
+                results[n].replaced = False
+                results[n].source = "salient (confirmed by the hull)"
     return results
 
 
@@ -444,14 +520,14 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
         guesses: dict[str, np.ndarray] = {}
         if method in ("auto", "salient"):
             t = time.perf_counter()
-            guesses = _salient_guesses(rgbs, conf)
+            guesses = _salient_guesses(rgbs, conf, _cache_file(
+                conf, images_dir, names, "salient", {"work_size": conf.work_size}))
             timings["salient"] = time.perf_counter() - t
         results = {}
         fix = None
         if method in ("auto", "carve"):
             t = time.perf_counter()
-            model = quick_cameras(images_dir, names, conf.cameras,
-                                  work_dir=out_dir.parent if out_dir.parent.is_dir() else None)
+            model = _quick_model(images_dir, names, conf, out_dir)
             timings["cameras"] = time.perf_counter() - t
             fix, why = _usable_cameras(model, names, conf)
             info["registered"] = len(model.cameras)

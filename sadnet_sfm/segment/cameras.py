@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -72,12 +72,14 @@ class CameraConfig:
 @dataclass
 class QuickModel:
     """What the quick reconstruction gave: cameras of the registered views, the sparse
-    points (P, 3) and the seconds it took."""
+    points (P, 3), which points each view observes (indices into ``points``) and the
+    seconds it took."""
 
     cameras: dict[str, ViewCamera]
     points: np.ndarray
     seconds: float
     error: str | None = None
+    observed: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def _mapper_options(num_threads: int) -> pycolmap.IncrementalPipelineOptions:
@@ -154,7 +156,19 @@ def quick_cameras(images_dir: Path, names: list[str], conf: CameraConfig | None 
                           "the whole-image SIFT reconstruction built no model")
     rec = recs[0]
     pts = np.array([p.xyz for p in rec.points3D.values()], np.float64).reshape(-1, 3)
+    observed = _observations(rec)
     logger.info("quick reconstruction: %d/%d views registered, %d points, %.1f s "
                 "(features + matching %.1f s)", rec.num_reg_images(), len(names), len(pts),
                 seconds, t_match)
-    return QuickModel(model_cameras(rec), pts, seconds)
+    return QuickModel(model_cameras(rec), pts, seconds, observed=observed)
+
+
+def _observations(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
+    """Per registered image name: int64 indices (into the points in ``rec.points3D``
+    order) of the points it observes."""
+    by_image: dict[int, list[int]] = {}
+    for k, p in enumerate(rec.points3D.values()):
+        for el in p.track.elements:
+            by_image.setdefault(el.image_id, []).append(k)
+    return {rec.images[i].name: np.unique(np.asarray(v, np.int64))
+            for i, v in by_image.items() if i in rec.images}

@@ -5,8 +5,11 @@ the object of an object-centric capture is where the cameras look, the point nea
 every optical axis (the "center of attention" of instant-ngp's ``colmap2nerf.py``). A
 voxel grid around it is carved by the per-view masks with a vote (a voxel stays when the
 masks of at least 1 - ``tolerance`` of the views that see it contain it, so a minority of wrong
-masks cannot remove the object nor add the background), and the hull is projected back
-into every view as the prior of the refinement.
+masks cannot remove the object nor add the background). The sparse points of the quick
+reconstruction carve free space: the ray from a camera to a point it observes crosses
+empty space, so voxels crossed by several such rays are removed (the background left
+around the object by the vote's tolerance, where the background has texture). The hull is
+projected back into every view as the prior of the refinement.
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ class HullConfig:
             background voxels next to the object).
         min_views: a voxel seen by fewer views is empty.
         padding: the fine grid is the coarse hull's box grown by this share per side.
+        max_free_rays: a fine voxel crossed by this many camera-to-point rays (of the
+            sparse points, :func:`free_space`) is empty; 0 = no free-space carving.
+        free_margin: the rays stop this many voxels before their point.
     """
 
     resolution: int = 128
@@ -43,10 +49,15 @@ class HullConfig:
     tolerance: float = 0.25
     min_views: int = 3
     padding: float = 0.1
+    max_free_rays: int = 2
+    free_margin: float = 2.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.tolerance < 1.0:
             raise ValueError(f"HullConfig.tolerance must be in [0, 1), got {self.tolerance}")
+        if self.max_free_rays < 0 or self.free_margin < 0:
+            raise ValueError(f"HullConfig: max_free_rays and free_margin must be >= 0, "
+                             f"got {self}")
         if self.resolution < 8 or self.coarse_resolution < 8 or self.min_views < 1:
             raise ValueError(f"HullConfig: resolutions must be >= 8 and min_views >= 1, "
                              f"got {self}")
@@ -175,14 +186,59 @@ def _points(origin: np.ndarray, size: float, shape: tuple) -> np.ndarray:
     return origin + idx * size
 
 
+def free_space(points: np.ndarray, observed: dict[str, np.ndarray],
+               cameras: dict[str, ViewCamera], origin: np.ndarray, size: float,
+               shape: tuple[int, ...], margin: float = 2.0) -> np.ndarray:
+    """int32 ``shape``: per voxel of the grid (centre of voxel (i, j, k) at ``origin + (i,
+    j, k) * size``), how many rays from a camera centre to a point it observes
+    (``points`` (P, 3), ``observed``: per view the indices of its points) cross it; each
+    ray stops ``margin`` voxels before its point and counts once per voxel."""
+    counts = np.zeros(int(np.prod(shape)), np.int64)
+    lo = np.asarray(origin, np.float64) - 0.5 * size
+    hi = lo + np.asarray(shape) * size
+    step = 0.5 * size
+    for name, cam in cameras.items():
+        idx = observed.get(name)
+        if idx is None or len(idx) == 0:
+            continue
+        c = cam.center
+        d = points[idx] - c
+        length = np.linalg.norm(d, axis=1)
+        d = d / np.maximum(length, 1e-12)[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (lo - c) / d, (hi - c) / d
+            t_in = np.nanmax(np.minimum(t1, t2), axis=1)
+            t_out = np.nanmin(np.maximum(t1, t2), axis=1)
+        t_in = np.maximum(t_in, 0.0)
+        t_out = np.minimum(t_out, length - margin * size)
+        ok = t_out > t_in
+        if not ok.any():
+            continue
+        d, t_in, t_out = d[ok], t_in[ok], t_out[ok]
+        steps = np.ceil((t_out - t_in) / step).astype(np.int64) + 1
+        ray = np.repeat(np.arange(len(steps)), steps)
+        k = np.arange(int(steps.sum())) - np.repeat(np.cumsum(steps) - steps, steps)
+        t = np.minimum(t_in[ray] + k * step, t_out[ray])
+        vox = np.floor((c + d[ray] * t[:, None] - lo) / size).astype(np.int64)
+        good = np.all((vox >= 0) & (vox < np.asarray(shape)), axis=1)
+        flat = np.ravel_multi_index(tuple(vox[good].T), shape)
+        key = np.unique(ray[good] * counts.size + flat)
+        counts += np.bincount(key % counts.size, minlength=counts.size)
+    return counts.reshape(shape).astype(np.int32)
+
+
 def visual_hull(cameras: dict[str, ViewCamera], masks: dict[str, np.ndarray],
                 fixation: Fixation, conf: HullConfig | None = None,
-                image_sizes: dict[str, tuple[int, int]] | None = None) -> VoxelHull:
+                image_sizes: dict[str, tuple[int, int]] | None = None,
+                points: np.ndarray | None = None,
+                observed: dict[str, np.ndarray] | None = None) -> VoxelHull:
     """Voxel visual hull of ``masks`` (bool, any size: each is scaled to its image's
     (W, H) in ``image_sizes``, default the camera's) with the tolerance of ``conf``.
 
     The coarse grid is the cube around the fixation point of half side the nearest
-    camera's distance; the fine grid covers the coarse hull's bounding box.
+    camera's distance; the fine grid covers the coarse hull's bounding box. With the
+    sparse ``points`` (P, 3) and which views observe them (``observed``), the fine voxels
+    crossed by ``conf.max_free_rays`` camera-to-point rays are empty (:func:`free_space`).
     """
     conf = conf or HullConfig()
     names = [n for n in cameras if n in masks]
@@ -228,6 +284,9 @@ def visual_hull(cameras: dict[str, ViewCamera], masks: dict[str, np.ndarray],
     keep = np.zeros(len(pts), bool)
     keep[cand] = _carve(pts[cand], 0.5 * size, cams, dist, scales, conf)
     occ = keep.reshape(shape)
+    if conf.max_free_rays > 0 and points is not None and observed and len(points):
+        rays = free_space(points, observed, cams, origin, size, shape, conf.free_margin)
+        occ &= rays < conf.max_free_rays
     labels, num = ndimage.label(occ)
     if num > 1:
         sizes = ndimage.sum(occ, labels, range(1, num + 1))
@@ -252,7 +311,10 @@ def project_hull(hull: VoxelHull, cam: ViewCamera, shape: tuple[int, int],
     half = 0.5 * hull.voxel_size * float(cam.camera.mean_focal_length()) * scale / depth[ok]
     k = int(np.clip(np.ceil(2.0 / max(float(np.median(half)), 1e-6)), 1, 4))
     uv = (uv[ok] + 0.5) * scale * k
-    r_px = np.maximum(np.round(half * k), 1).astype(np.int64)
+    # disc radii in classes ~9% apart (one dilation per class), at most the image's side
+    r = np.clip(half * k, 1.0, float(k * max(shape)))
+    r_px = np.where(r > 8, np.exp(np.round(np.log(r) * 8) / 8), np.round(r))
+    r_px = np.maximum(np.round(r_px), 1).astype(np.int64)
     pad = int(min(r_px.max(), k * max(shape)))
     h, w = shape[0] * k, shape[1] * k
     col = np.floor(uv[:, 0]).astype(np.int64) + pad
