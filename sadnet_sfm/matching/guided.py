@@ -67,6 +67,7 @@ __all__ = [
     "GuidedConfig",
     "FineConfig",
     "local_consistency",
+    "whole_image_sroi",
     "interpolate_displacement",
     "guided_hdm_match",
     "refine_points",
@@ -91,6 +92,12 @@ class GuidedConfig:
         sigma_px: Gaussian width of the displacement interpolation.
         max_dist_px: points farther than this from every consistent match get no prediction.
         enabled: False = stage 1 only (the paper's one-shot HDM).
+        full_roi_fraction: when both sROIs cover at least this fraction of their cell grids
+            (the whole image or most of it), both stages run without the HOL term unless
+            ``full_roi_hol``: a point's HOL histogram in a rectangle that fills the image
+            encodes only its position, so the term favours the identity displacement
+            (BENCHMARKS.md, IR/visible). A value > 1 = never.
+        full_roi_hol: keep the HOL term on whole-image sROIs.
     """
 
     stage1: HDMConfig = HDMConfig(delta=0.001, theta=None, mutual=True)
@@ -102,6 +109,8 @@ class GuidedConfig:
     sigma_px: float = 24.0
     max_dist_px: float = 64.0
     enabled: bool = True
+    full_roi_fraction: float = 0.5
+    full_roi_hol: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.stage1, dict):  # from JSON / from_dict
@@ -114,6 +123,18 @@ class GuidedConfig:
                 raise ValueError(f"GuidedConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.delta2 < 0:
             raise ValueError(f"GuidedConfig.delta2 must be >= 0, got {self.delta2}")
+        if not self.full_roi_fraction > 0:
+            raise ValueError(f"GuidedConfig.full_roi_fraction must be > 0, got "
+                             f"{self.full_roi_fraction}")
+
+
+def whole_image_sroi(f0: ImageFeatures, f1: ImageFeatures, fraction: float) -> bool:
+    """True when both sROIs cover at least ``fraction`` of their cell grids."""
+    def cover(f: ImageFeatures) -> float:
+        m = np.asarray(f.cell_mask, bool)
+        return float(m.mean()) if m.size else 0.0
+
+    return cover(f0) >= fraction and cover(f1) >= fraction
 
 
 FINE_METHODS = ("orientation", "descriptor")
@@ -232,10 +253,17 @@ def guided_hdm_match(
 
     Returns:
         matches int64 (K, 2) into f0 / f1 (both ends on the sROI grids) and counts
-        ``{"stage1", "consistent", "guided"}`` (guided = -1 when stage 2 did not run).
+        ``{"stage1", "consistent", "guided", "hol"}`` (guided = -1 when stage 2 did not
+        run; hol = 0 when the whole-image rule dropped the HOL term, see
+        :class:`GuidedConfig`).
     """
-    m1, _ = hdm_match(f0, f1, conf.stage1)
-    stats = {"stage1": int(len(m1)), "consistent": 0, "guided": -1}
+    stage1 = conf.stage1
+    hol = stage1.use_hol
+    if hol and not conf.full_roi_hol and whole_image_sroi(f0, f1, conf.full_roi_fraction):
+        stage1 = replace(stage1, use_hol=False)
+        hol = False
+    m1, _ = hdm_match(f0, f1, stage1)
+    stats = {"stage1": int(len(m1)), "consistent": 0, "guided": -1, "hol": int(hol)}
     if not conf.enabled or len(m1) < 3:
         return m1, stats
     x0, x1 = f0.keypoints[m1[:, 0]], f1.keypoints[m1[:, 1]]
@@ -249,7 +277,7 @@ def guided_hdm_match(
     pred = f0.keypoints.astype(np.float64) + disp
     pred[~ok] = -1e7  # no candidate within the radius -> unmatched
     moved = replace(f0, keypoints=pred.astype(np.float32))
-    conf2 = replace(conf.stage1, delta=conf.delta2, window_px=conf.radius_px)
+    conf2 = replace(stage1, delta=conf.delta2, window_px=conf.radius_px)
     m2, _ = hdm_match(moved, f1, conf2)
     stats["guided"] = int(len(m2))
     return m2, stats

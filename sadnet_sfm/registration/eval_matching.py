@@ -23,7 +23,11 @@ correspondence (the paper's rule). Per method we report
   match noise) / least-squares homography on the control points of the dense coarse-to-fine
   stage started from the fine-level inliers (``registration/dense.py``, what
   ``sadnet-sfm register`` fits by default; settings chosen on the synthetic-warp TNO / LLVIP
-  development set of ``datasets/ir_vis_dev.py``, not on msrs_flow); ``num_dense`` per pair.
+  development set of ``datasets/ir_vis_dev.py``, not on msrs_flow); ``num_dense`` per pair;
+  ``epe_registered_median_px``: the transform ``register`` fits by default on those control
+  points (``RegisterConfig.transform``, or with ``roi="full"`` the whole-image configuration:
+  no HOL, dense samples near the grid inliers, TPS or homography chosen by blocked
+  cross-validation, ``registration/select.py``).
   A pair with too few inliers (< ``RegisterConfig.min_inliers``, where ``register`` fails)
   is scored as unregistered (identity map) and counted in ``epe_fallback_pairs``.
 
@@ -89,8 +93,9 @@ from sadnet_sfm.matching.guided import (
 )
 from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
 from sadnet_sfm.registration.dense import dense_control_points
-from sadnet_sfm.registration.pipeline import RegisterConfig
+from sadnet_sfm.registration.pipeline import RegisterConfig, is_whole_image
 from sadnet_sfm.registration.ransac import ransac_inliers
+from sadnet_sfm.registration.select import fit_control_transform, subsample_controls
 from sadnet_sfm.registration.warp import homography_backward_map, tps_backward_map
 
 logger = logging.getLogger("sadnet_sfm")
@@ -191,22 +196,27 @@ def _in_mask(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
 def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
                inv_gt: np.ndarray, vi_mask: np.ndarray, none_epe: float,
                fine: FineConfig, dense: DenseConfig | None = None,
-               min_inliers: int = RegisterConfig.min_inliers) -> dict:
+               min_inliers: int = RegisterConfig.min_inliers, whole: bool = False,
+               reg_conf: RegisterConfig | None = None) -> dict:
     """Median EPE inside the visible sROI of transforms fitted on the RANSAC inliers of the
     matches (p0 in ir_warp, p1 in vi): TPS (reg by UBRE with the grid quantisation noise
     8 / sqrt(12) px), TPS (fixed reg 0.05, the former setting), least-squares
     homography, each on the grid positions and after the fine level (the infrared end of
-    every inlier refined, :func:`sadnet_sfm.matching.guided.refine_matches`)."""
+    every inlier refined, :func:`sadnet_sfm.matching.guided.refine_matches`); with the dense
+    stage also ``epe_registered``: the transform ``register`` fits by default
+    (``whole``: the whole-image configuration). TPS fits use at most
+    ``reg_conf.tps_max_points`` controls, as ``register``."""
     from sadnet_sfm.fusion.metrics import epe
 
+    reg_conf = RegisterConfig() if reg_conf is None else reg_conf
     keys = ("epe_tps", "epe_tps_fixed", "epe_hom", "epe_tps_fine", "epe_tps_fixed_fine",
-            "epe_hom_fine", "epe_tps_dense", "epe_hom_dense")
+            "epe_hom_fine", "epe_tps_dense", "epe_hom_dense", "epe_registered")
     out = dict.fromkeys(keys, none_epe)
     out["epe_fallback"] = True
     out["num_dense"] = 0
     dense = DenseConfig(stride=0) if dense is None else dense
     if dense.stride <= 0:  # not run for this method
-        out["epe_tps_dense"] = out["epe_hom_dense"] = None
+        out["epe_tps_dense"] = out["epe_hom_dense"] = out["epe_registered"] = None
     # min_inliers: what `register` accepts (else it fails); below it, scored unregistered
     if len(p0) < min_inliers:
         return out
@@ -217,7 +227,9 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     vis = p1[inl].astype(np.float64)
     grid_ir = p0[inl].astype(np.float64)
     fine_ir = refine_matches(ir, vi, p0[inl], p1[inl], fine).astype(np.float64)
-    d_vis, d_ir, used = dense_control_points(ir, vi, vi_mask, vis, fine_ir, dense, QUANT_STD)
+    d_vis, d_ir, used = dense_control_points(
+        ir, vi, vi_mask, vis, fine_ir, dense, QUANT_STD, reg_conf.tps_max_points,
+        reg_conf.whole_image_dense_max_dist_px if whole else 0.0)
     out["num_dense"] = int(len(d_vis)) if used else 0
     sets = [("", vis, grid_ir, QUANT_STD), ("_fine", vis, fine_ir, QUANT_STD)]
     if dense.stride > 0:
@@ -228,8 +240,9 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
             if key + suffix not in out:
                 continue
             try:
-                bmap, _ = tps_backward_map(vis_pts, irp, vi_mask.shape, reg=reg,
-                                           noise_std=noise)
+                bmap, _ = tps_backward_map(*subsample_controls(vis_pts, irp,
+                                                               reg_conf.tps_max_points),
+                                           vi_mask.shape, reg=reg, noise_std=noise)
                 out[key + suffix] = float(epe(bmap, inv_gt, vi_mask)["median"])
             except ValueError as exc:
                 logger.info("TPS fit failed (%s); scored as unregistered", exc)
@@ -237,12 +250,24 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
         if hom is not None:
             out["epe_hom" + suffix] = float(
                 epe(homography_backward_map(hom, vi_mask.shape), inv_gt, vi_mask)["median"])
+        if suffix == "_dense":
+            try:
+                bmap, name, _, _ = fit_control_transform(
+                    vis_pts, irp, vi_mask.shape,
+                    reg_conf.whole_image_transform if whole else reg_conf.transform, noise,
+                    reg_conf.tps_reg, reg_conf.tps_step, reg_conf.tps_max_points,
+                    reg_conf.homography_threshold, reg_conf.auto_gate_px)
+                out["epe_registered"] = float(epe(bmap, inv_gt, vi_mask)["median"])
+                out["registered_transform"] = name
+            except ValueError as exc:
+                logger.info("registration fit failed (%s); scored as unregistered", exc)
     return out
 
 
 _NO_EPE = {k: None for k in ("epe_tps", "epe_tps_fixed", "epe_hom", "epe_tps_fine",
                               "epe_tps_fixed_fine", "epe_hom_fine", "epe_tps_dense",
-                              "epe_hom_dense")} | {"epe_fallback": False, "num_dense": 0}
+                              "epe_hom_dense", "epe_registered")} | {"epe_fallback": False,
+                                                                    "num_dense": 0}
 
 
 def _summarise(rows: list[dict]) -> dict:
@@ -269,6 +294,7 @@ def _summarise(rows: list[dict]) -> dict:
         "epe_fine_tps_fixed_reg_median_px": med("epe_tps_fixed_fine"),
         "epe_dense_median_px": med("epe_tps_dense"),
         "epe_dense_homography_median_px": med("epe_hom_dense"),
+        "epe_registered_median_px": med("epe_registered"),
         "epe_dense_tps_per_pair_px": [r["epe_tps_dense"] for r in rows],
         "num_dense_per_pair": float(np.mean([r["num_dense"] for r in rows])) if n else 0.0,
         "epe_fallback_pairs": int(sum(1 for r in rows if r["epe_fallback"])),
@@ -309,8 +335,9 @@ def _markdown(res: dict) -> str:
         f"the grid matches); no registration: {_fmt(res['epe_none_median_px'])} px.",
         "",
         "| method | matches | correct | accuracy | pairs w/o matches | EPE TPS px | EPE hom. px "
-        "| EPE TPS fine px | EPE hom. fine px | EPE TPS dense px | EPE hom. dense px |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| EPE TPS fine px | EPE hom. fine px | EPE TPS dense px | EPE hom. dense px "
+        "| EPE register px |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in res["methods"].items():
         lines.append(
@@ -319,7 +346,8 @@ def _markdown(res: dict) -> str:
             f"{_fmt(r['epe_median_px'])} | {_fmt(r['epe_homography_median_px'])} | "
             f"{_fmt(r['epe_fine_median_px'])} | {_fmt(r['epe_fine_homography_median_px'])} | "
             f"{_fmt(r['epe_dense_median_px'], 2)} | "
-            f"{_fmt(r['epe_dense_homography_median_px'], 2)} |")
+            f"{_fmt(r['epe_dense_homography_median_px'], 2)} | "
+            f"{_fmt(r['epe_registered_median_px'], 2)} |")
     lines += ["", "Paper, Table II (38 registered MSRS pairs, learned sROI, not this data):", "",
               "| method | matches | correct | accuracy |", "|---|---:|---:|---:|"]
     for name, (m, c, a) in PAPER_ROWS.items():
@@ -480,6 +508,7 @@ def eval_matching(
         grid0.append(len(base0))
         grid1.append(len(base1))
         inv_gt = invert_map(pair.gt)
+        whole = is_whole_image(mask0, mask1, reg_conf)
         ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
         ident = np.stack([xs, ys], axis=-1)
         from sadnet_sfm.fusion.metrics import epe
@@ -519,7 +548,8 @@ def eval_matching(
             ok = is_correct(p0, p1, pair.gt, CORRECT_PX) if len(p0) else np.zeros(0, bool)
             scores = (_epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, fine_conf,
                                  dense_conf if meth.startswith("hdm") else DenseConfig(stride=0),
-                                 reg_conf.min_inliers) if score_epe else _NO_EPE)
+                                 reg_conf.min_inliers, whole, reg_conf)
+                      if score_epe else _NO_EPE)
             rows[meth].append({"name": name, "matches": int(len(p0)), "correct": int(ok.sum()),
                                **scores, "seconds": secs})
         logger.info("eval-matching %s: %s", name, {m: (rows[m][-1]["matches"],

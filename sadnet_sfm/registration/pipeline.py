@@ -58,20 +58,16 @@ from sadnet_sfm.matching.guided import (
 )
 from sadnet_sfm.registration.dense import dense_control_points
 from sadnet_sfm.registration.ransac import ransac_inliers
-from sadnet_sfm.registration.warp import (
-    fit_homography,
-    homography_backward_map,
-    tps_backward_map,
-    valid_region,
-    warp_image,
-)
+from sadnet_sfm.registration.select import fit_control_transform, sroi_coverage
+from sadnet_sfm.registration.warp import valid_region, warp_image
 
 logger = logging.getLogger("sadnet_sfm")
 
 __all__ = ["RegisterConfig", "SroiSpec", "RegistrationResult", "register_images", "register",
-           "resolve_sroi", "cli_sroi_specs", "draw_matches", "inlier_scale_ratio"]
+           "resolve_sroi", "cli_sroi_specs", "draw_matches", "inlier_scale_ratio",
+           "is_whole_image"]
 
-TRANSFORMS = ("tps", "homography")
+TRANSFORMS = ("tps", "homography", "auto")
 RESIZE_POLICIES = ("height", "roi", "none")
 
 
@@ -90,7 +86,19 @@ class RegisterConfig:
     """Options of :func:`register`.
 
     Attributes:
-        transform: ``"tps"`` (paper) or ``"homography"`` (ablation (ii)).
+        transform: ``"tps"`` (paper), ``"homography"`` (ablation (ii)) or ``"auto"`` (chosen
+            per pair, ``registration.select.fit_control_transform``), for sROIs that are not
+            the whole image.
+        whole_image_transform: the transform when both sROIs cover at least
+            ``guided.full_roi_fraction`` of their images (the whole-image configuration, in
+            which the guided matcher also drops HOL): default ``"auto"``: the dense controls
+            gated by a ``auto_gate_px`` homography, then TPS or homography by blocked
+            cross-validation (a TPS on the whole image bends where it has no control
+            points and follows clusters of wrong dense matches).
+        whole_image_dense_max_dist_px: whole-image configuration: dense samples only
+            within this distance (working px) of a grid inlier (``registration.dense``); 0 =
+            everywhere.
+        auto_gate_px: gate of ``"auto"`` (original px).
         tps_reg: TPS regularisation lambda (K + lambda I, eq. 21) in normalised units
             (scale-invariant, see ``registration.tps``); 0 interpolates every inlier;
             ``"ubre"`` (default) chooses it per pair by the unbiased risk estimate with the
@@ -155,6 +163,9 @@ class RegisterConfig:
     """
 
     transform: str = "tps"
+    whole_image_transform: str = "auto"
+    whole_image_dense_max_dist_px: float = 40.0
+    auto_gate_px: float = 5.0
     tps_reg: float | str = "ubre"
     tps_step: int = 4
     tps_max_points: int = 1000
@@ -183,8 +194,13 @@ class RegisterConfig:
     rescale_min_inliers: int = 20
 
     def __post_init__(self) -> None:
-        if self.transform not in TRANSFORMS:
-            raise ValueError(f"transform must be one of {TRANSFORMS}, got {self.transform!r}")
+        for name in ("transform", "whole_image_transform"):
+            if getattr(self, name) not in TRANSFORMS:
+                raise ValueError(f"{name} must be one of {TRANSFORMS}, got "
+                                 f"{getattr(self, name)!r}")
+        if self.whole_image_dense_max_dist_px < 0 or not self.auto_gate_px > 0:
+            raise ValueError(f"whole_image_dense_max_dist_px must be >= 0 and auto_gate_px > 0, "
+                             f"got {self.whole_image_dense_max_dist_px}, {self.auto_gate_px}")
         if self.resize not in RESIZE_POLICIES:
             raise ValueError(f"resize must be one of {RESIZE_POLICIES}, got {self.resize!r}")
         if self.working_height < 16:
@@ -309,6 +325,13 @@ def _working_sizes(ir_shape, vis_shape, ir_mask, vis_mask, conf: RegisterConfig,
             raise ValueError("resize='roi' needs non-empty sROIs on both images")
         s_ir = s_vis * np.sqrt(a_vis / a_ir)
     return by_scale(ir_shape, s_ir * ir_factor), by_scale(vis_shape, s_vis * vis_factor)
+
+
+def is_whole_image(ir_mask: np.ndarray, vis_mask: np.ndarray, conf: RegisterConfig) -> bool:
+    """True when both sROIs (bool (H, W)) cover at least ``conf.guided.full_roi_fraction``
+    of their images: the whole-image configuration (:class:`RegisterConfig`)."""
+    frac = conf.guided.full_roi_fraction
+    return sroi_coverage(ir_mask) >= frac and sroi_coverage(vis_mask) >= frac
 
 
 def inlier_scale_ratio(pts_ir: np.ndarray, pts_vis: np.ndarray, min_dist: float = 16.0,
@@ -488,9 +511,11 @@ def register_images(
     s_ir = float(np.sqrt(np.prod(scales["ir"])))
     noise = conf.stride / np.sqrt(12.0) / s_ir
 
+    whole = is_whole_image(ir_mask, vis_mask, conf)
     t0 = time.perf_counter()
     c_vis, c_ir, dense_used = dense_control_points(
-        g_ir, g_vis, m_vis, w_vis[inl], w_ir[inl], conf.dense, conf.stride / np.sqrt(12.0))
+        g_ir, g_vis, m_vis, w_vis[inl], w_ir[inl], conf.dense, conf.stride / np.sqrt(12.0),
+        conf.tps_max_points, conf.whole_image_dense_max_dist_px if whole else 0.0)
     num_dense = len(c_vis) if dense_used else 0
     if dense_used:
         c_vis, c_ir = _to_original(c_vis, scales["vis"]), _to_original(c_ir, scales["ir"])
@@ -500,26 +525,10 @@ def register_images(
     t["dense"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    transform = conf.transform
-    bmap = None
-    tps_used = None
-    if transform == "tps":
-        try:
-            sel = np.arange(len(c_vis))
-            if sel.size > conf.tps_max_points:
-                rng = np.random.default_rng(0)
-                sel = np.sort(rng.choice(sel, conf.tps_max_points, replace=False))
-            bmap, tps = tps_backward_map(c_vis[sel], c_ir[sel], vis.shape, reg=conf.tps_reg,
-                                         step=conf.tps_step, noise_std=noise)
-            tps_used = tps.reg
-        except ValueError as exc:
-            if not conf.tps_fallback:
-                raise
-            logger.warning("TPS fit failed (%s); falling back to a homography", exc)
-            transform = "homography (tps fallback)"
-    if bmap is None:
-        hom, _ = fit_homography(c_vis, c_ir, conf.homography_threshold)
-        bmap = homography_backward_map(hom, vis.shape)
+    bmap, transform, tps_used, _info = fit_control_transform(
+        c_vis, c_ir, vis.shape, conf.whole_image_transform if whole else conf.transform, noise,
+        conf.tps_reg, conf.tps_step, conf.tps_max_points, conf.homography_threshold,
+        conf.auto_gate_px, conf.tps_fallback)
     warped = warp_image(ir, bmap)
     valid = valid_region(bmap, ir.shape)
     t["transform"] = time.perf_counter() - t0

@@ -1,0 +1,179 @@
+"""Whole-image registration helpers: sROI coverage, control-point caps, transform choice.
+
+With the whole image as sROI the fitted transform must cover regions without control points
+(sky, flat ground), where a thin-plate spline extrapolates its local bends and a homography
+its global fit. :func:`select_transform` chooses between them by spatially blocked
+cross-validation of the control points: the points are split into square blocks, each fold
+holds out whole blocks, each candidate is fitted on the other folds and scored by the median
+error at the held-out points; the candidate with the lower score is fitted on all points.
+No ground truth is used.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+from sadnet_sfm.registration.tps import fit_tps
+
+logger = logging.getLogger("sadnet_sfm")
+
+__all__ = ["sroi_coverage", "subsample_controls", "block_folds", "cv_errors",
+           "select_transform", "fit_control_transform", "CANDIDATES"]
+
+#: transforms :func:`select_transform` chooses from
+CANDIDATES = ("tps", "homography")
+
+
+def sroi_coverage(mask: np.ndarray) -> float:
+    """Fraction of the image (bool (H, W) or cell mask) inside the sROI."""
+    mask = np.asarray(mask, bool)
+    return float(mask.mean()) if mask.size else 0.0
+
+
+def subsample_controls(src: np.ndarray, dst: np.ndarray, max_points: int,
+                       seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``max_points`` of the pairs src[k] <-> dst[k] (a fixed-seed random subset,
+    order kept; the TPS solve is O(N^3)). float (N, 2) each."""
+    n = len(src)
+    if n <= max_points:
+        return src, dst
+    sel = np.sort(np.random.default_rng(seed).choice(n, max_points, replace=False))
+    return src[sel], dst[sel]
+
+
+def block_folds(pts: np.ndarray, folds: int = 5, blocks: int = 4, seed: int = 0) -> np.ndarray:
+    """int (N,) fold of each point: the points' bounding box cut into ``blocks`` x ``blocks``
+    cells, the occupied cells dealt to ``folds`` folds in a fixed-seed random order."""
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    lo, hi = pts.min(0), pts.max(0)
+    cell = np.floor((pts - lo) / np.maximum(hi - lo, 1e-9) * blocks).clip(0, blocks - 1)
+    ids = (cell[:, 1] * blocks + cell[:, 0]).astype(np.int64)
+    uniq = np.unique(ids)
+    order = np.random.default_rng(seed).permutation(len(uniq))
+    fold_of = dict(zip(uniq.tolist(), (order % folds).tolist(), strict=True))
+    return np.asarray([fold_of[i] for i in ids.tolist()], np.int64)
+
+
+def _fit_predict(name: str, src: np.ndarray, dst: np.ndarray, query: np.ndarray,
+                 noise_std: float, hom_threshold: float) -> np.ndarray:
+    if name == "tps":
+        return fit_tps(src, dst, reg="ubre", noise_std=noise_std)(query)
+    cv2.setRNGSeed(0)
+    hom, _ = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, float(hom_threshold))
+    if hom is None:
+        raise ValueError("no homography")
+    q = np.concatenate([query, np.ones((len(query), 1))], 1) @ hom.T
+    return q[:, :2] / q[:, 2:3]
+
+
+def cv_errors(src: np.ndarray, dst: np.ndarray, noise_std: float, hom_threshold: float = 3.0,
+              folds: int = 5, blocks: int = 4, max_points: int = 600,
+              candidates: tuple[str, ...] = CANDIDATES) -> dict[str, float]:
+    """Median held-out error (px, in ``dst`` units) of each candidate under spatially
+    blocked cross-validation (:func:`block_folds`) on at most ``max_points`` controls;
+    inf where a fit fails. src, dst: float (N, 2)."""
+    src, dst = subsample_controls(np.asarray(src, np.float64), np.asarray(dst, np.float64),
+                                  max_points)
+    fold = block_folds(src, folds, blocks)
+    out: dict[str, float] = {}
+    for name in candidates:
+        errs = []
+        for f in np.unique(fold):
+            test = fold == f
+            if (~test).sum() < 8 or not test.any():
+                continue
+            try:
+                pred = _fit_predict(name, src[~test], dst[~test], src[test], noise_std,
+                                    hom_threshold)
+            except (ValueError, cv2.error):
+                errs = []
+                break
+            errs.append(np.linalg.norm(pred - dst[test], axis=1))
+        out[name] = float(np.median(np.concatenate(errs))) if errs else float("inf")
+    return out
+
+
+def select_transform(src: np.ndarray, dst: np.ndarray, noise_std: float,
+                     hom_threshold: float = 3.0, margin: float = 0.0) -> tuple[str, dict]:
+    """The candidate (``"tps"`` or ``"homography"``) with the lower blocked-CV error
+    (:func:`cv_errors`); TPS must beat the homography by ``margin`` px. Returns (name,
+    errors per candidate)."""
+    errs = cv_errors(src, dst, noise_std, hom_threshold)
+    name = "tps" if errs["tps"] + margin < errs["homography"] else "homography"
+    if not np.isfinite(errs[name]):
+        name = "tps" if np.isfinite(errs["tps"]) else "homography"
+    logger.info("transform choice by blocked cross-validation: %s (%s)", name,
+                {k: round(v, 3) for k, v in errs.items()})
+    return name, errs
+
+
+def fit_control_transform(
+    vis_pts: np.ndarray, ir_pts: np.ndarray, vis_shape: tuple[int, ...], transform: str,
+    noise_std: float, tps_reg: float | str = "ubre", tps_step: int = 4,
+    tps_max_points: int = 1000, homography_threshold: float = 3.0, gate_px: float = 5.0,
+    tps_fallback: bool = True,
+) -> tuple[np.ndarray, str, float | None, dict]:
+    """Backward map visible -> infrared from control points by ``transform``.
+
+    ``"tps"``: TPS (eq. 21) on at most ``tps_max_points`` controls; ``"homography"``:
+    MAGSAC homography (``homography_threshold`` px); ``"auto"``: the controls are first gated
+    by a MAGSAC homography with the looser ``gate_px`` (drops clusters of wrong dense
+    matches that a TPS would follow), then the TPS on the gated controls and the homography
+    are compared by blocked cross-validation on them (:func:`cv_errors`) and the lower wins.
+
+    Args:
+        vis_pts, ir_pts: float (N, 2) control points (visible, infrared), pixels.
+        vis_shape: (H, W, ...) of the output map.
+        noise_std: per-axis noise of ``ir_pts`` (px) for the UBRE choice of the TPS.
+
+    Returns:
+        (map float32 (H, W, 2), the transform used (``"tps"``, ``"homography"``,
+        ``"homography (tps fallback)"``), the TPS regularisation or None, info dict with
+        ``cv_px`` and ``gated`` for ``"auto"``).
+
+    Raises:
+        ValueError: unknown ``transform``; the fit failed (without ``tps_fallback``).
+    """
+    from sadnet_sfm.registration.warp import (
+        fit_homography,
+        homography_backward_map,
+        tps_backward_map,
+    )
+
+    if transform not in ("tps", "homography", "auto"):
+        raise ValueError(f"transform must be 'tps', 'homography' or 'auto', got {transform!r}")
+    vis_pts = np.asarray(vis_pts, np.float64).reshape(-1, 2)
+    ir_pts = np.asarray(ir_pts, np.float64).reshape(-1, 2)
+    info: dict = {}
+    name = transform
+    t_vis, t_ir = vis_pts, ir_pts
+    if transform == "auto":
+        name = "tps"
+        if len(vis_pts) >= 8:
+            try:
+                cv2.setRNGSeed(0)
+                _, gate = fit_homography(vis_pts, ir_pts, gate_px)
+                if gate.sum() >= 8:
+                    t_vis, t_ir = vis_pts[gate], ir_pts[gate]
+                info["gated"] = int(len(vis_pts) - len(t_vis))
+                name, errs = select_transform(t_vis, t_ir, noise_std, homography_threshold)
+                info["cv_px"] = errs
+            except ValueError as exc:
+                logger.info("transform choice skipped (%s); TPS", exc)
+    if name == "tps":
+        try:
+            a, b = subsample_controls(t_vis, t_ir, tps_max_points)
+            bmap, tps = tps_backward_map(a, b, vis_shape, reg=tps_reg, step=tps_step,
+                                         noise_std=noise_std)
+            return bmap, "tps", tps.reg, info
+        except ValueError as exc:
+            if not tps_fallback:
+                raise
+            logger.warning("TPS fit failed (%s); falling back to a homography", exc)
+            name = "homography (tps fallback)"
+    cv2.setRNGSeed(0)
+    hom, _ = fit_homography(vis_pts, ir_pts, homography_threshold)
+    return homography_backward_map(hom, vis_shape), name, None, info

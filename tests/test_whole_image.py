@@ -1,0 +1,165 @@
+"""Whole-image IR/visible registration: no HOL identity bias, robust transform choice."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from sadnet_sfm.features import get_descriptor
+from sadnet_sfm.features import orient_ms as _orient_ms  # noqa: F401  (registers)
+from sadnet_sfm.matching.guided import GuidedConfig, guided_hdm_match, whole_image_sroi
+from sadnet_sfm.matching.hdm import extract_features
+from sadnet_sfm.registration.pipeline import RegisterConfig, is_whole_image, register_images
+from sadnet_sfm.registration.select import (
+    block_folds,
+    cv_errors,
+    fit_control_transform,
+    subsample_controls,
+)
+
+W, H = 256, 192
+#: ir_warp pixel p shows visible pixel HOM @ p (about 14 px of displacement)
+HOM = np.array([[1.02, 0.01, 14.0], [-0.01, 0.99, -10.0], [1e-5, 0.0, 1.0]])
+
+
+def _repeated_texture(seed: int = 0) -> np.ndarray:
+    """float32 (H, W) in [0, 1]: a 24-px periodic tile, weak noise and a few ellipses (the
+    repetition leaves only a few distinctive structures, as walls and fields do)."""
+    rng = np.random.default_rng(seed)
+    img = 0.6 * cv2.GaussianBlur(rng.random((H, W)).astype(np.float32), (0, 0), 1.5)
+    tile = cv2.GaussianBlur(rng.random((24, 24)).astype(np.float32), (0, 0), 2.0)
+    img += np.tile(tile, (H // 24 + 1, W // 24 + 1))[:H, :W]
+    for _ in range(10):
+        c = (int(rng.integers(0, W)), int(rng.integers(0, H)))
+        ax = (int(rng.integers(4, 14)), int(rng.integers(4, 14)))
+        cv2.ellipse(img, c, ax, float(rng.uniform(0, 180)), 0, 360, float(rng.uniform(0.5, 1.5)),
+                    -1)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    return ((img - img.min()) / np.ptp(img)).astype(np.float32)
+
+
+def _pair() -> tuple[np.ndarray, np.ndarray]:
+    """(ir_warp, vi) float32: contrast-inverted, non-linear infrared warped by HOM."""
+    vi = _repeated_texture()
+    ir = 1.0 - vi**0.6
+    ir_warp = cv2.warpPerspective(ir, HOM, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_REFLECT)
+    return ir_warp, vi
+
+
+def _apply(hom: np.ndarray, p: np.ndarray) -> np.ndarray:
+    q = np.concatenate([p, np.ones((len(p), 1))], 1) @ hom.T
+    return q[:, :2] / q[:, 2:3]
+
+
+def test_whole_image_drops_hol_identity_bias():
+    ir_warp, vi = _pair()
+    desc = get_descriptor("folded_orient_ms")
+    full = np.ones((H, W), bool)
+    f0 = extract_features(ir_warp, full, desc, stride=8, refine="center")
+    f1 = extract_features(vi, full, desc, stride=8, refine="center")
+    assert whole_image_sroi(f0, f1, GuidedConfig().full_roi_fraction)
+
+    def accuracy(conf: GuidedConfig) -> tuple[float, dict]:
+        m, stats = guided_hdm_match(f0, f1, conf)
+        p0, p1 = f0.keypoints[m[:, 0]], f1.keypoints[m[:, 1]]
+        return float(np.mean(np.linalg.norm(_apply(HOM, p0) - p1, axis=1) < 8.0)), stats
+
+    acc, stats = accuracy(GuidedConfig())
+    assert stats["hol"] == 0 and stats["guided"] > 300 and acc > 0.9, (acc, stats)  # 1.0
+    # the HOL term on a whole-image rectangle pulls the repeated texture to the identity
+    acc_hol, stats_hol = accuracy(GuidedConfig(full_roi_hol=True))
+    assert stats_hol["hol"] == 1 and acc_hol < 0.5, (acc_hol, stats_hol)  # 0.08
+
+
+def test_box_sroi_keeps_hol():
+    ir_warp, vi = _pair()
+    desc = get_descriptor("folded_orient_ms")
+    box = np.zeros((H, W), bool)
+    box[40:150, 60:180] = True
+    f0 = extract_features(ir_warp, box, desc, stride=8, refine="center")
+    f1 = extract_features(vi, box, desc, stride=8, refine="center")
+    assert not whole_image_sroi(f0, f1, 0.5)
+    _, stats = guided_hdm_match(f0, f1, GuidedConfig())
+    assert stats["hol"] == 1
+    assert not is_whole_image(box, np.ones((H, W), bool), RegisterConfig())
+    assert is_whole_image(np.ones((H, W), bool), np.ones((H, W), bool), RegisterConfig())
+    with pytest.raises(ValueError, match="full_roi_fraction"):
+        GuidedConfig(full_roi_fraction=0.0)
+    with pytest.raises(ValueError, match="whole_image_transform"):
+        RegisterConfig(whole_image_transform="affine")
+
+
+def _bump(p: np.ndarray) -> np.ndarray:
+    """A smooth non-rigid map (a Gaussian bump of 6 px on a shift), visible -> infrared."""
+    d = 6.0 * np.exp(-np.sum((p - [300.0, 200.0]) ** 2, 1) / (2 * 90.0**2))
+    return p + np.stack([8.0 + d, -5.0 + 0.5 * d], 1)
+
+
+def _map_error(bmap: np.ndarray, truth, centre=None, radius: float = 0.0) -> float:
+    """Median error of the map on an 8-px grid (within ``radius`` of ``centre`` if given)."""
+    ys, xs = np.mgrid[0:480:8, 0:640:8]
+    p = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    err = np.linalg.norm(bmap[ys.ravel(), xs.ravel()] - truth(p), axis=1)
+    if centre is not None:
+        err = err[np.linalg.norm(p - centre, axis=1) < radius]
+    return float(np.median(err))
+
+
+def test_auto_transform_rejects_wrong_cluster_and_keeps_tps():
+    rng = np.random.default_rng(1)
+    vis = np.stack([rng.uniform(0, 640, 700), rng.uniform(0, 480, 700)], 1)
+    ir = _bump(vis) + rng.normal(0, 1.0, vis.shape)
+    # a cluster of self-consistent wrong matches (a wrong grid prediction the dense stage
+    # followed): 20 % of the controls, 12 px off
+    cluster = np.linalg.norm(vis - [520.0, 380.0], axis=1) < 110
+    ir[cluster] += [12.0, 7.0]
+    shape = (480, 640)
+    tps_map, name, _, _ = fit_control_transform(vis, ir, shape, "tps", 4.0)
+    auto_map, auto_name, _, info = fit_control_transform(vis, ir, shape, "auto", 4.0)
+    hom_map, _, _, _ = fit_control_transform(vis, ir, shape, "homography", 4.0)
+    e_tps, e_auto, e_hom = (_map_error(m, _bump) for m in (tps_map, auto_map, hom_map))
+    assert info["gated"] >= cluster.sum() * 0.9, info
+    assert auto_name == "tps" and e_auto < 1.0, (auto_name, info, e_auto)
+    assert e_auto < e_hom, (e_auto, e_hom)  # the bump: TPS beats the homography
+    # inside the wrong cluster the plain TPS follows it, the gated one does not
+    c_tps, c_auto = (_map_error(m, _bump, (520.0, 380.0), 90.0) for m in (tps_map, auto_map))
+    assert c_auto < 1.5 < 6.0 < c_tps, (c_auto, c_tps)
+
+
+def test_auto_transform_picks_homography_for_a_plane():
+    rng = np.random.default_rng(2)
+    vis = np.stack([rng.uniform(0, 640, 400), rng.uniform(0, 480, 400)], 1)
+    hom = np.array([[1.01, 0.02, 9.0], [-0.01, 0.98, -6.0], [2e-5, -1e-5, 1.0]])
+    ir = _apply(hom, vis) + rng.normal(0, 2.0, vis.shape)
+    bmap, name, reg, info = fit_control_transform(vis, ir, (480, 640), "auto", 2.0)
+    errs = info["cv_px"]
+    assert set(errs) == {"tps", "homography"} and np.isfinite(list(errs.values())).all()
+    assert _map_error(bmap, lambda p: _apply(hom, p)) < 0.6, (name, errs)
+
+
+def test_select_helpers():
+    pts = np.random.default_rng(0).uniform(0, 100, (500, 2))
+    folds = block_folds(pts, folds=5, blocks=4)
+    assert folds.shape == (500,) and set(np.unique(folds)) == set(range(5))
+    a, b = subsample_controls(pts, pts + 1, 100)
+    assert len(a) == 100 and np.allclose(b - a, 1)
+    errs = cv_errors(pts, pts + [2.0, -1.0], 1.0)
+    assert errs["tps"] < 0.1 and errs["homography"] < 0.1
+    with pytest.raises(ValueError, match="transform"):
+        fit_control_transform(pts, pts, (100, 100), "affine", 1.0)
+
+
+def test_register_images_whole_image():
+    ir_warp, vi = _pair()
+    full = np.ones((H, W), bool)
+    res = register_images((ir_warp * 255).astype(np.uint8), (vi * 255).astype(np.uint8), full,
+                          full, RegisterConfig(working_height=H))
+    assert res.match_stats["hol"] == 0
+    ys, xs = np.mgrid[16:H - 16:4, 16:W - 16:4]
+    q = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    # backward map: visible pixel -> infrared (ir_warp) pixel = HOM^-1 q
+    err = np.linalg.norm(res.backward_map[ys.ravel(), xs.ravel()] - _apply(np.linalg.inv(HOM), q),
+                         axis=1)
+    assert np.median(err) < 1.5, (np.median(err), res.transform)
