@@ -195,7 +195,8 @@ def test_auto_masks_on_the_synthetic_scene(scene: Path, tmp_path: Path) -> None:
     report = json.loads((out / "segment_report.json").read_text())
     assert report["method"] == "auto" and report["notes"] == []
     assert report["multiview"]["registered"] == 16
-    assert all(v["source"] in ("salient+hull", "hull") for v in report["images"].values())
+    assert all(v["source"] in ("salient+hull", "hull", "salient (confirmed by the hull)")
+               for v in report["images"].values())
     ious = _scene_ious(out, scene)
     assert np.median(ious) >= 0.93 and ious.min() >= 0.85, ious
     assert (out / "overlays.jpg").is_file()
