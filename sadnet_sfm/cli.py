@@ -51,6 +51,10 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                    help="auto (default): bring rotated / rescaled views to a canonical "
                    "in-plane rotation and scale before describing them, and match pairs left "
                    "apart once more in a frame of their own; upright: skip that stage")
+    p.add_argument("--pose-refine", choices=["sift", "none"], default=None,
+                   help="sift: add SIFT tracks the model's epipolar geometry confirms and "
+                   "adjust again (more accurate on the demo and lego, not on fox); none "
+                   "(default): skip")
     p.add_argument("--screen", action=argparse.BooleanOptionalAction, default=None,
                    help="screen the pairs by a coarse HDM match on 1/4 of the grid points and "
                    "match in full only those with enough coarse inliers")
@@ -133,7 +137,9 @@ def _add_register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rescale-tol", type=float, default=None,
                    help="re-match at a corrected scale when the inliers show the object "
                    "more than this fraction larger in one image (default 0.1; 0 = off)")
-    p.add_argument("--transform", choices=["tps", "homography"], default="tps")
+    p.add_argument("--transform", choices=["tps", "homography", "auto"], default="tps",
+                   help="transform for sROIs smaller than the image (auto: TPS or homography "
+                   "by blocked cross-validation; whole-image sROIs always use auto)")
     p.add_argument("--dense-stride", type=int, default=None,
                    help="px between the visible points of the dense coarse-to-fine stage "
                    "(default 4; 0 = off: the transform is fitted on the grid inliers)")
@@ -234,6 +240,9 @@ def _add_segment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--classes", default=None,
                    help="with --method sam: SAM class names, comma separated (default: all)")
     p.add_argument("--device", default="cpu", help="torch device of --method sam/examples")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="keep the salient maps and the quick cameras in this folder and "
+                   "reuse them when the images and options are the same")
     p.add_argument("--overwrite", action="store_true", help="replace masks already in OUT")
 
 
@@ -302,6 +311,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         values["screen"] = args.screen
     if args.screen_min_inliers is not None:
         values["screening"] = {"min_inliers": args.screen_min_inliers}
+    if getattr(args, "pose_refine", None) is not None:
+        values["pose_refine"] = {"method": args.pose_refine}
     if args.remove_outliers:
         values["remove_outliers"] = True
     if args.refine_intrinsics is not None:
@@ -332,6 +343,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
         values["sam_weights"] = str(args.sam_weights)
     if args.classes is not None:
         values["classes"] = tuple(c.strip() for c in args.classes.split(",") if c.strip())
+    if args.cache is not None:
+        values["cache_dir"] = str(args.cache)
     report = segment_images(args.images, args.out, from_dict(SegmentConfig, values),
                             overwrite=args.overwrite)
     print(json.dumps({k: report[k] for k in ("method", "num_images", "num_replaced", "empty",

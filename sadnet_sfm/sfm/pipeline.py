@@ -59,7 +59,8 @@ from sadnet_sfm.sfm.database import (
     write_two_view_geometries,
 )
 from sadnet_sfm.sfm.export import export_points
-from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models
+from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models, write_models
+from sadnet_sfm.sfm.pose_refine import PoseRefineConfig, refine_with_sift
 from sadnet_sfm.sfm.report import Report, dropped_views, write_run_report
 from sadnet_sfm.sfm.silhouette import map_with_silhouette_check
 from sadnet_sfm.sroi.canonical import (
@@ -169,6 +170,10 @@ class ReconstructConfig:
             cameras disagree with the consistent group (lego: 23 of 50 placed on the
             mirrored side), delete the verified pairs that support their placement and map
             again (the check itself takes about a second for 50 cameras).
+        pose_refine: HDM matcher: after mapping, SIFT keypoints inside the masks matched
+            along the model's epipolar geometry are added to the tracks, which are
+            re-triangulated and adjusted with the grid's (:mod:`sadnet_sfm.sfm.pose_refine`;
+            ``method="sift"``; off by default). ``timings["pose_refine"]`` is its cost.
     """
 
     matcher: str = "hdm"
@@ -201,6 +206,7 @@ class ReconstructConfig:
     outlier_nb_neighbors: int = 20
     outlier_std_ratio: float = 2.0
     silhouette_check: bool = True
+    pose_refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
 
     def __post_init__(self) -> None:
         if self.matcher not in MATCHERS:
@@ -226,7 +232,8 @@ class ReconstructConfig:
 
 
 _NESTED = {"hdm": HDMConfig, "verify": VerificationConfig, "mapping": MappingConfig,
-           "screening": ScreenConfig, "canonical": CanonicalConfig}
+           "screening": ScreenConfig, "canonical": CanonicalConfig,
+           "pose_refine": PoseRefineConfig}
 
 
 def _strongest(scores: np.ndarray, candidates: np.ndarray, fraction: float) -> np.ndarray:
@@ -646,6 +653,13 @@ def reconstruct(
         logger.error("%s", exc)
         extra["error"] = str(exc)
     timings["mapping"] = time.perf_counter() - t
+
+    if recs and conf.pose_refine.method == "sift" and conf.matcher == "hdm":
+        t = time.perf_counter()
+        recs[0], extra["pose_refine"] = refine_with_sift(
+            recs[0], database, images_dir, masks, conf.pose_refine, mapping, conf.num_workers)
+        write_models(recs, out_dir)
+        timings["pose_refine"] = time.perf_counter() - t
 
     if recs:
         t = time.perf_counter()

@@ -1,0 +1,219 @@
+"""Pose refinement with precisely localised keypoints guided by the object-only model.
+
+The sROI grid keypoints register every view but are localised less precisely than
+scale-space extrema. After mapping, :func:`refine_with_sift` adds SIFT keypoints (DoG
+extrema with sub-pixel localisation) inside each mask, matches them between the verified
+image pairs (mutual nearest neighbours with a ratio test) and keeps those the epipolar
+geometry of the model's own poses confirms, appends them to the
+database with the grid keypoints, re-triangulates every track with the model's poses and
+runs the final bundle adjustment on both kinds of observations. Registration stays the
+HDM's: no image is added or removed here.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pycolmap
+import torch
+
+from sadnet_sfm.io.images import read_grey
+from sadnet_sfm.sfm.database import read_database, write_database
+from sadnet_sfm.sfm.mapping import MappingConfig, final_bundle_adjustment, incremental_options
+from sadnet_sfm.utils import parallel_map
+
+__all__ = ["POSE_REFINE_METHODS", "PoseRefineConfig", "guided_matches", "refine_with_sift"]
+
+logger = logging.getLogger("sadnet_sfm")
+
+POSE_REFINE_METHODS = ("none", "sift")
+
+
+@dataclass(frozen=True)
+class PoseRefineConfig:
+    """Options of the pose refinement.
+
+    Attributes:
+        method: "sift" (pose-guided SIFT tracks added before the final adjustment) or
+            "none" (the default: the gain is not general yet, see BENCHMARKS.md).
+        max_features: SIFT keypoints per image (inside its mask).
+        max_image_size: SIFT runs on the image downscaled to this long side (px; None =
+            full resolution).
+        ratio: Lowe ratio of the SIFT matches.
+        max_epipolar_px: a candidate lies within this distance (px) of the epipolar line
+            of the model's poses.
+        keep_grid: keep the grid tracks in the adjustment (False: the SIFT tracks alone;
+            a view with few of them is then weakly held).
+    """
+
+    method: str = "none"
+    max_features: int = 4096
+    max_image_size: int | None = 1600
+    ratio: float = 0.8
+    max_epipolar_px: float = 1.5
+    keep_grid: bool = True
+
+    def __post_init__(self) -> None:
+        if self.method not in POSE_REFINE_METHODS:
+            raise ValueError(f"pose_refine.method must be one of {POSE_REFINE_METHODS}, got "
+                             f"{self.method!r}")
+        if self.max_features < 16 or not 0.0 < self.ratio <= 1.0 or self.max_epipolar_px <= 0:
+            raise ValueError("PoseRefineConfig: max_features >= 16, ratio in (0, 1] and "
+                             f"max_epipolar_px > 0, got {self}")
+
+
+def _sift(grey: np.ndarray, mask: np.ndarray, max_features: int) -> tuple[np.ndarray,
+                                                                          np.ndarray]:
+    """SIFT keypoints (N, 2) (pixel centres at integers) and RootSIFT (N, 128) in mask."""
+    img = np.clip(grey * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    kps, desc = cv2.SIFT_create(nfeatures=int(max_features)).detectAndCompute(
+        img, mask.astype(np.uint8) * 255)
+    if desc is None or len(kps) < 2:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+    xy = np.array([k.pt for k in kps], np.float32)
+    desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))
+    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    return xy, desc.astype(np.float32)
+
+
+def _normalised(cam: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
+    """Ours (pixel centres at integers) -> homogeneous normalised coordinates (N, 3)."""
+    x = np.asarray(cam.cam_from_img(np.asarray(xy, np.float64) + 0.5), np.float64)
+    return np.c_[x.reshape(-1, 2), np.ones(len(xy))]
+
+
+def guided_matches(x0: np.ndarray, d0: np.ndarray, x1: np.ndarray, d1: np.ndarray,
+                   E: np.ndarray, focal: float, ratio: float, max_px: float) -> np.ndarray:
+    """Mutual nearest neighbours with a ratio test, kept where they fit the epipolar line.
+
+    Args:
+        x0, x1: homogeneous normalised coordinates (N0, 3), (N1, 3); d0, d1: unit
+            descriptors (N0, D), (N1, D); E: essential matrix with x1^T E x0 = 0;
+            focal: px per normalised unit (for ``max_px``).
+
+    Returns:
+        int64 (K, 2) indices: each pair is the other's nearest neighbour, passes the ratio
+        test over all candidates (a match ambiguous in the image stays out even when it
+        fits the line) and lies within ``max_px`` of the other's epipolar line (both
+        directions).
+    """
+    if len(x0) < 2 or len(x1) < 2:
+        return np.zeros((0, 2), np.int64)
+    with torch.no_grad():
+        t0, t1 = torch.from_numpy(x0), torch.from_numpy(x1)
+        line1 = t0 @ torch.from_numpy(E).T  # (N0, 3): epipolar lines in image 1
+        line0 = t1 @ torch.from_numpy(E)  # (N1, 3): in image 0
+        alg = line1 @ t1.T  # (N0, N1): x1^T E x0
+        d_in1 = alg.abs() / line1[:, :2].norm(dim=1, keepdim=True).clamp_min(1e-12)
+        d_in0 = alg.abs() / line0[:, :2].norm(dim=1)[None, :].clamp_min(1e-12)
+        near = (torch.maximum(d_in0, d_in1) * focal) < max_px
+        dist = (2.0 - 2.0 * (torch.from_numpy(d0) @ torch.from_numpy(d1).T)).clamp_min(0.0)
+        top = torch.topk(dist, 2, dim=1, largest=False)
+        arg = top.indices[:, 0]
+        ok = top.values[:, 0] < ratio**2 * top.values[:, 1]  # squared distances
+        ok &= dist.argmin(dim=0)[arg] == torch.arange(len(x0))
+        ok &= near[torch.arange(len(x0)), arg]
+    rows = torch.nonzero(ok).flatten()
+    return torch.stack([rows, arg[rows]], 1).numpy().astype(np.int64)
+
+
+def _essential(rec: pycolmap.Reconstruction, a: Any, b: Any) -> np.ndarray:
+    """E with x_b^T E x_a = 0 from the model's poses of images a and b."""
+    rel = b.cam_from_world() * a.cam_from_world().inverse()
+    t = np.asarray(rel.translation, np.float64)
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return tx @ np.asarray(rel.rotation.matrix(), np.float64)
+
+
+def refine_with_sift(rec: pycolmap.Reconstruction, database_path: Path, images_dir: Path,
+                     masks: dict[str, np.ndarray], conf: PoseRefineConfig,
+                     mapping: MappingConfig, num_workers: int | None = None
+                     ) -> tuple[pycolmap.Reconstruction, dict[str, Any]]:
+    """Add pose-guided SIFT tracks to a finished model and adjust it again.
+
+    The database at ``database_path`` is rewritten with every image's keypoints followed
+    by its SIFT keypoints and every verified pair's inliers followed by its guided SIFT
+    matches, so that it stays consistent with the returned model.
+
+    Args:
+        rec: the model (registered images' poses are the guide); database_path: its
+            database; masks: original-resolution bool masks by image name.
+
+    Returns:
+        (the re-triangulated, adjusted model, a summary for the report).
+    """
+    dbc = read_database(database_path, ours=True)
+    posed = {im.name: im for im in rec.images.values() if im.has_pose}
+    names = sorted(dbc.image_ids, key=lambda n: dbc.image_ids[n])
+
+    def extract(n: str) -> tuple[np.ndarray, np.ndarray]:
+        if n not in posed:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+        grey, scale = read_grey(images_dir / n, conf.max_image_size)
+        mask = masks[n]
+        if mask.shape != grey.shape:
+            mask = cv2.resize(mask.astype(np.uint8), grey.shape[::-1],
+                              interpolation=cv2.INTER_NEAREST).astype(bool)
+        xy, desc = _sift(grey, mask, conf.max_features)
+        xy = ((xy + 0.5) / scale - 0.5).astype(np.float32)  # original pixels
+        h, w = masks[n].shape
+        r = np.clip(np.rint(xy[:, 1]).astype(int), 0, h - 1)
+        c = np.clip(np.rint(xy[:, 0]).astype(int), 0, w - 1)
+        inside = masks[n][r, c]
+        return xy[inside], desc[inside]
+
+    sift = dict(zip(names, parallel_map(extract, names, num_workers, "sift", "img"),
+                    strict=True))
+    pairs = [p for p in dbc.two_view_geometries if p[0] in posed and p[1] in posed]
+
+    def match(pair: tuple[str, str]) -> np.ndarray:
+        a, b = pair
+        ia, ib = posed[a], posed[b]
+        ca, cb = rec.cameras[ia.camera_id], rec.cameras[ib.camera_id]
+        focal = 0.5 * (ca.mean_focal_length() + cb.mean_focal_length())
+        return guided_matches(_normalised(ca, sift[a][0]), sift[a][1],
+                              _normalised(cb, sift[b][0]), sift[b][1],
+                              _essential(rec, ia, ib), focal, conf.ratio,
+                              conf.max_epipolar_px)
+
+    found = dict(zip(pairs, parallel_map(match, pairs, num_workers, "sift matching"),
+                     strict=True))
+    offset = {n: len(dbc.keypoints[n]) if conf.keep_grid else 0 for n in names}
+    keypoints = {n: np.concatenate([dbc.keypoints[n], sift[n][0]]) if conf.keep_grid
+                 else sift[n][0] for n in names}
+    tvgs = {}
+    for pair, g in dbc.two_view_geometries.items():
+        parts = [np.asarray(g.inlier_matches, np.int64)] if conf.keep_grid else []
+        if pair in found and len(found[pair]):
+            parts.append(found[pair] + np.array([offset[pair[0]], offset[pair[1]]]))
+        if not parts or not sum(len(p) for p in parts):
+            continue
+        new = pycolmap.TwoViewGeometry()
+        new.config, new.F, new.E, new.H = g.config, g.F, g.E, g.H
+        new.inlier_matches = np.concatenate(parts).astype(np.uint32)
+        tvgs[pair] = new
+    shared = len({c.camera_id for c in dbc.cameras.values()}) == 1
+    raw = dbc.matches if conf.keep_grid else {}
+    write_database(database_path, [(n, dbc.cameras[n]) for n in names], keypoints, raw,
+                   shared, tvgs, overwrite=True)
+    options = incremental_options(mapping, images_dir)
+    before = rec.num_points3D()
+    with tempfile.TemporaryDirectory() as tmp:
+        new_rec = pycolmap.triangulate_points(rec, database_path, images_dir, tmp,
+                                              clear_points=True, options=options,
+                                              refine_intrinsics=False)
+    final_bundle_adjustment(new_rec, mapping, images_dir)
+    num = int(sum(len(m) for m in found.values()))
+    logger.info("pose refinement (sift): %.0f keypoints per image, %d guided matches over "
+                "%d pairs; %d -> %d points", np.mean([len(s[0]) for s in sift.values()]),
+                num, len(pairs), before, new_rec.num_points3D())
+    summary = {"method": conf.method, "num_sift_matches": num, "num_pairs": len(pairs),
+               "mean_sift_keypoints": float(np.mean([len(s[0]) for s in sift.values()])),
+               "num_points_before": before}
+    return new_rec, summary
