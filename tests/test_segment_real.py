@@ -52,22 +52,31 @@ def fox(tmp_path_factory: pytest.TempPathFactory) -> dict:
     return _segmented("fox", prepare_fox, tmp_path_factory)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10: measured median 0.963, 5 of 50 views below "
-                   "0.90 (min 0.656): 3 views the quick SIFT model does not register (their "
-                   "salient guess misses the base plate) and 2 with mirrored quick cameras")
-def test_lego_auto_masks(lego: dict) -> None:
+def test_lego_auto_masks_median(lego: dict) -> None:
     iou = lego["iou"]
     assert lego["report"]["method"] == "auto"
     assert np.median(iou) >= 0.96, np.round(np.sort(iou), 3)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 10: measured 5 of 50 views below 0.90 (min "
+                   "0.64, median 0.974): 4 views the quick SIFT model does not register "
+                   "(r_0, r_26, r_42, r_64: their salient guess misses the base plate) and "
+                   "1 with a mirrored quick camera (r_74), all left to their salient guess")
+def test_lego_auto_masks_no_view_below_090(lego: dict) -> None:
+    iou = lego["iou"]
     assert iou.min() >= 0.90, np.round(np.sort(iou), 3)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10: measured median 0.782, 27 of 50 views "
-                   "below 0.80 (salient alone: 0.864, 19 below): the salient guesses miss the "
-                   "dark plaque in more views than the hull tolerates, and GrabCut's colour "
-                   "models confuse the plaque with the wallpaper's shadows")
-def test_fox_auto_masks(fox: dict) -> None:
+def test_fox_auto_masks_no_view_below_080(fox: dict) -> None:
     iou = fox["iou"]
     assert fox["report"]["method"] == "auto"
-    assert np.median(iou) >= 0.92, np.round(np.sort(iou), 3)
     assert iou.min() >= 0.80, np.round(np.sort(iou), 3)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 10: measured median 0.910 (min 0.81, none "
+                   "below 0.80; salient alone 0.864): the hull (tolerance 0.3 chosen, free "
+                   "space carved by the wallpaper's points) stays loose at the fur fringe and "
+                   "in the close-ups, and GrabCut follows it there")
+def test_fox_auto_masks_median(fox: dict) -> None:
+    iou = fox["iou"]
+    assert np.median(iou) >= 0.92, np.round(np.sort(iou), 3)
