@@ -99,7 +99,7 @@ def run_demo(
     Writes ``OUT/scene`` (images, masks, reference.json, object.ply), ``OUT/object``
     (our reconstruction), ``OUT/baseline`` (COLMAP SIFT, full scene), optionally
     ``OUT/baseline_masked``, then ``OUT/report.json`` with one section per run and
-    ``OUT/comparison.md``.
+    ``OUT/comparison.md`` and ``OUT/object/viewer.html`` (ours beside the full-scene run).
 
     ``masks="auto"``: the object-only run and the masked baseline use masks the tool makes
     itself (``reconstruct --masks auto``, in ``OUT/object/masks``) instead of the scene's
@@ -165,5 +165,9 @@ def run_demo(
            else "") + ". The surface error counts every point, so for the full-scene run it "
         "measures the room, not the object.\n\n")
     (out_dir / "comparison.md").write_text(header + table)
+    from .handoff.viewer import write_viewer
+
+    viewer = write_viewer(out_dir / "object", baseline_dir=out_dir / "baseline")
+    logger.info("viewer page (ours beside COLMAP's full-scene model): %s", viewer)
     logger.info("demo finished in %.1f s", report["demo_total_s"])
     return report

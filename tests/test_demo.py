@@ -44,6 +44,8 @@ def test_demo_outputs(demo_dir: Path) -> None:
     table = (demo_dir / "comparison.md").read_text()
     assert "| object fraction |" in table and "baseline" in table
     assert "| pose AUC@2deg" in table and "| relative rotation error median" in table
+    page = (demo_dir / "object" / "viewer.html").read_text()
+    assert "plotly" in page.lower() and "baseline" in page.lower()
     obj = demo_dir / "object"
     rec = pycolmap.Reconstruction(str(obj / "sparse" / "0"))
     report = json.loads((obj / "report.json").read_text())
