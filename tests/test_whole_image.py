@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -163,3 +165,31 @@ def test_register_images_whole_image():
     err = np.linalg.norm(res.backward_map[ys.ravel(), xs.ravel()] - _apply(np.linalg.inv(HOM), q),
                          axis=1)
     assert np.median(err) < 1.5, (np.median(err), res.transform)
+
+
+IR_VIS = Path(__file__).resolve().parents[2] / "shared" / "data" / "ir_vis"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (IR_VIS / "tno").is_dir(), reason=f"TNO pairs not found at {IR_VIS}")
+def test_whole_image_dev_pair(tmp_path):
+    """One synthetic-warp TNO pair of the dev set (tno_01, not among the pairs the
+    whole-image settings were chosen on), whole image as sROI. Measured here: HDM accuracy
+    0.50 (0.14 with HOL), registered EPE 5.47 px (no registration ~14 px); the best
+    transform of dense SIFT's matches 5.23 px, so issue 15's "below every other method"
+    is not met on this pair (xfail, so that reaching it shows)."""
+    from datasets.ir_vis_dev import write_dev_set
+    from sadnet_sfm.registration.eval_matching import eval_matching
+
+    write_dev_set(tmp_path / "dev", IR_VIS, limit=1)
+    res = eval_matching(tmp_path / "dev", tmp_path / "out", roi="full",
+                        methods=("hdm", "dense_sift"))
+    hdm, sift = res["methods"]["hdm"], res["methods"]["dense_sift"]
+    assert res["per_pair"]["hdm"][0]["epe_fallback"] is False
+    assert hdm["accuracy"] > 0.4 and hdm["mean_correct"] > 600, hdm  # with HOL: 0.14, 440
+    reg = hdm["epe_registered_median_px"]
+    assert reg < 0.5 * res["epe_none_median_px"], (reg, res["epe_none_median_px"])
+    best_sift = min(v for k, v in sift.items() if k.startswith("epe_") and k.endswith("_px")
+                    and isinstance(v, float))
+    if reg >= best_sift:
+        pytest.xfail(f"registered EPE {reg:.2f} px >= dense SIFT's best {best_sift:.2f} px")
