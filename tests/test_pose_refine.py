@@ -52,14 +52,17 @@ def test_guided_matches_reject_what_the_epipolar_geometry_forbids() -> None:
 def test_pose_refine_config_is_checked() -> None:
     with pytest.raises(ValueError, match="pose_refine.method"):
         PoseRefineConfig(method="pixsfm")
+    with pytest.raises(ValueError, match="grid_tracks"):
+        PoseRefineConfig(grid_tracks="some")
     with pytest.raises(ValueError, match="max_epipolar_px"):
         PoseRefineConfig(max_epipolar_px=0.0)
 
 
 @pytest.mark.slow
 def test_sift_pose_refinement_on_the_demo_scene(tmp_path) -> None:
-    """Every view stays registered, the SIFT tracks join the model (the database stays
-    consistent with it) and the rotation error drops (measured 0.164 -> 0.092 deg)."""
+    """Every view stays registered, the SIFT tracks join the model and replace the grid
+    tracks of the views they hold (the database stays consistent with the model), and the
+    rotation error drops (measured 0.164 -> 0.051 deg)."""
     import json
 
     import cv2  # noqa: F401  (before pycolmap)
@@ -80,7 +83,8 @@ def test_sift_pose_refinement_on_the_demo_scene(tmp_path) -> None:
     none, sift = reports["none"], reports["sift"]
     assert sift["num_registered"] == none["num_registered"] == 24
     assert sift["extra"]["pose_refine"]["num_sift_matches"] > 1000
-    assert sift["num_points3d"] > none["num_points3d"]
+    assert sift["extra"]["pose_refine"]["num_grid_tracks_removed"] > 0
+    assert sift["num_points3d"] > 500
     assert sift["object_fraction"] >= 0.98
     assert (sift["pose_error"]["rotation_deg_median"]
             < 0.8 * none["pose_error"]["rotation_deg_median"])

@@ -48,8 +48,11 @@ class PoseRefineConfig:
         ratio: Lowe ratio of the SIFT matches.
         max_epipolar_px: a candidate lies within this distance (px) of the epipolar line
             of the model's poses.
-        keep_grid: keep the grid tracks in the adjustment (False: the SIFT tracks alone;
-            a view with few of them is then weakly held).
+        grid_tracks: which grid tracks stay in the last adjustment: "all"; "weak" (only
+            those observed by a view with fewer than ``min_sift_observations`` SIFT
+            observations: the grid's localisation no longer pulls the views SIFT holds
+            well); "none" (the SIFT tracks alone: a view with few of them is weakly held).
+        min_sift_observations: see ``grid_tracks``.
     """
 
     method: str = "none"
@@ -57,12 +60,16 @@ class PoseRefineConfig:
     max_image_size: int | None = 1600
     ratio: float = 0.8
     max_epipolar_px: float = 1.5
-    keep_grid: bool = True
+    grid_tracks: str = "weak"
+    min_sift_observations: int = 100
 
     def __post_init__(self) -> None:
         if self.method not in POSE_REFINE_METHODS:
             raise ValueError(f"pose_refine.method must be one of {POSE_REFINE_METHODS}, got "
                              f"{self.method!r}")
+        if self.grid_tracks not in ("all", "weak", "none"):
+            raise ValueError("pose_refine.grid_tracks must be 'all', 'weak' or 'none', got "
+                             f"{self.grid_tracks!r}")
         if self.max_features < 16 or not 0.0 < self.ratio <= 1.0 or self.max_epipolar_px <= 0:
             raise ValueError("PoseRefineConfig: max_features >= 16, ratio in (0, 1] and "
                              f"max_epipolar_px > 0, got {self}")
@@ -184,12 +191,13 @@ def refine_with_sift(rec: pycolmap.Reconstruction, database_path: Path, images_d
 
     found = dict(zip(pairs, parallel_map(match, pairs, num_workers, "sift matching"),
                      strict=True))
-    offset = {n: len(dbc.keypoints[n]) if conf.keep_grid else 0 for n in names}
-    keypoints = {n: np.concatenate([dbc.keypoints[n], sift[n][0]]) if conf.keep_grid
+    keep_grid = conf.grid_tracks != "none"
+    offset = {n: len(dbc.keypoints[n]) if keep_grid else 0 for n in names}
+    keypoints = {n: np.concatenate([dbc.keypoints[n], sift[n][0]]) if keep_grid
                  else sift[n][0] for n in names}
     tvgs = {}
     for pair, g in dbc.two_view_geometries.items():
-        parts = [np.asarray(g.inlier_matches, np.int64)] if conf.keep_grid else []
+        parts = [np.asarray(g.inlier_matches, np.int64)] if keep_grid else []
         if pair in found and len(found[pair]):
             parts.append(found[pair] + np.array([offset[pair[0]], offset[pair[1]]]))
         if not parts or not sum(len(p) for p in parts):
@@ -199,7 +207,7 @@ def refine_with_sift(rec: pycolmap.Reconstruction, database_path: Path, images_d
         new.inlier_matches = np.concatenate(parts).astype(np.uint32)
         tvgs[pair] = new
     shared = len({c.camera_id for c in dbc.cameras.values()}) == 1
-    raw = dbc.matches if conf.keep_grid else {}
+    raw = dbc.matches if keep_grid else {}
     write_database(database_path, [(n, dbc.cameras[n]) for n in names], keypoints, raw,
                    shared, tvgs, overwrite=True)
     options = incremental_options(mapping, images_dir)
@@ -209,11 +217,41 @@ def refine_with_sift(rec: pycolmap.Reconstruction, database_path: Path, images_d
                                               clear_points=True, options=options,
                                               refine_intrinsics=False)
     final_bundle_adjustment(new_rec, mapping, images_dir)
+    pruned = 0
+    if conf.grid_tracks == "weak":
+        pruned = _prune_grid_tracks(new_rec, offset, conf.min_sift_observations)
+        if pruned:
+            final_bundle_adjustment(new_rec, mapping, images_dir)
     num = int(sum(len(m) for m in found.values()))
     logger.info("pose refinement (sift): %.0f keypoints per image, %d guided matches over "
                 "%d pairs; %d -> %d points", np.mean([len(s[0]) for s in sift.values()]),
                 num, len(pairs), before, new_rec.num_points3D())
     summary = {"method": conf.method, "num_sift_matches": num, "num_pairs": len(pairs),
                "mean_sift_keypoints": float(np.mean([len(s[0]) for s in sift.values()])),
-               "num_points_before": before}
+               "num_points_before": before, "num_grid_tracks_removed": pruned}
     return new_rec, summary
+
+
+def _prune_grid_tracks(rec: pycolmap.Reconstruction, offset: dict[str, int],
+                       min_sift_obs: int) -> int:
+    """Delete the grid tracks (all observations below each image's SIFT offset) that no
+    weak view (fewer than ``min_sift_obs`` SIFT observations) observes; returns how many."""
+    sift_obs = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            start = offset[im.name]
+            sift_obs[im.image_id] = sum(1 for k, p in enumerate(im.points2D)
+                                        if k >= start and p.has_point3D())
+    weak = {i for i, k in sift_obs.items() if k < min_sift_obs}
+    names = {im.image_id: im.name for im in rec.images.values()}
+    doomed = []
+    for pid, pt in rec.points3D.items():
+        els = pt.track.elements
+        if all(e.point2D_idx < offset[names[e.image_id]] for e in els) and not any(
+                e.image_id in weak for e in els):
+            doomed.append(pid)
+    for pid in doomed:
+        rec.delete_point3D(pid)
+    logger.info("pose refinement: %d grid tracks removed (%d weak views keep theirs)",
+                len(doomed), len(weak))
+    return len(doomed)
