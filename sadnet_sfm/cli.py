@@ -106,6 +106,8 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
                    help="camera roll about the optical axis spread over [0, ROLL) deg")
     p.add_argument("--distance-range", type=float, default=1.0,
                    help="camera distances spread over this factor (e.g. 2)")
+    p.add_argument("--pose-refine", choices=["none", "sift"], default="none",
+                   help="pose refinement of the object-only run (as in `reconstruct`)")
     p.add_argument("--masks", choices=["given", "auto"], default="given",
                    help="given: the scene's exact masks; auto: masks the tool makes itself "
                    "(reconstruct --masks auto), evaluated against the exact ones")
@@ -376,7 +378,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
     run_demo(args.out, num_views=args.num_views, seed=args.seed, overwrite=args.overwrite,
-             roll_deg=args.roll, distance_range=args.distance_range, masks=args.masks)
+             roll_deg=args.roll, distance_range=args.distance_range, masks=args.masks,
+             pose_refine=args.pose_refine)
     print((Path(args.out) / "comparison.md").read_text())
     return 0
 

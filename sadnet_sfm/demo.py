@@ -90,9 +90,11 @@ def run_demo(
     roll_deg: float = 0.0,
     distance_range: float = 1.0,
     masks: str = "given",
+    pose_refine: str = "none",
 ) -> dict[str, Any]:
     """Render the synthetic scene, run object-only SfM and the COLMAP baselines, compare.
 
+    ``pose_refine``: the object-only run's pose refinement ("none" or "sift").
     ``roll_deg`` / ``distance_range``: camera roll spread and distance factor of the scene
     (``datasets.synthetic.SceneConfig``; 0 / 1 = the upright ring).
 
@@ -111,6 +113,7 @@ def run_demo(
     from .sfm.baseline import run_colmap_sift
     from .sfm.evaluate import evaluate_output
     from .sfm.pipeline import ReconstructConfig, reconstruct
+    from .sfm.pose_refine import PoseRefineConfig
 
     out_dir = prepare_output_dir(out_dir, overwrite)
     start = time.perf_counter()
@@ -130,7 +133,8 @@ def run_demo(
     sections: dict[str, dict[str, Any]] = {}
     logger.info("object-only SfM (HDM), %s masks", "automatic" if masks == "auto" else "exact")
     reconstruct(images, "auto" if masks == "auto" else exact, out_dir / "object",
-                ReconstructConfig(), overwrite=True)
+                ReconstructConfig(pose_refine=PoseRefineConfig(method=pose_refine)),
+                overwrite=True)
     masks_info = {"source": masks}
     if masks == "auto":
         masks_info.update(_mask_ious(images, out_dir / "object" / "masks", exact))
