@@ -58,10 +58,9 @@ def test_lego_auto_masks_median(lego: dict) -> None:
     assert np.median(iou) >= 0.96, np.round(np.sort(iou), 3)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10: measured 5 of 50 views below 0.90 (min "
-                   "0.64, median 0.974): 4 views the quick SIFT model does not register "
-                   "(r_0, r_26, r_42, r_64: their salient guess misses the base plate) and "
-                   "1 with a mirrored quick camera (r_74), all left to their salient guess")
+@pytest.mark.xfail(strict=True, reason="issue 10: measured 2 of 50 views below 0.90 (min "
+                   "0.81, median 0.965): r_74, whose quick camera is mirrored (176 deg; it "
+                   "keeps its salient guess, 0.81), and r_42 (0.894)")
 def test_lego_auto_masks_no_view_below_090(lego: dict) -> None:
     iou = lego["iou"]
     assert iou.min() >= 0.90, np.round(np.sort(iou), 3)
@@ -73,7 +72,7 @@ def test_fox_auto_masks_no_view_below_080(fox: dict) -> None:
     assert iou.min() >= 0.80, np.round(np.sort(iou), 3)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10: measured median 0.910 (min 0.81, none "
+@pytest.mark.xfail(strict=True, reason="issue 10: measured median 0.908 (min 0.82, none "
                    "below 0.80; salient alone 0.864): the hull (tolerance 0.3 chosen, free "
                    "space carved by the wallpaper's points) stays loose at the fur fringe and "
                    "in the close-ups, and GrabCut follows it there")

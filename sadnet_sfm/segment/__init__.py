@@ -89,7 +89,9 @@ class SegmentConfig:
         sam_weights, classes, device: ``method="sam"``.
         examples_dir: ``method="examples"``: masks the user drew for some of the images.
         keep_guess_above: a view keeps its salient first guess as its mask when the
-            multi-view result agrees with it at least this much (IoU); 1 = never.
+            multi-view result agrees with it at least this much (IoU); 1 = never (the
+            default: the refined mask is the sharper one on the synthetic scene, the guess
+            on lego).
         cache_dir: keep the salient maps and the quick cameras here and reuse them on
             the same images and options (:mod:`.cache`); None = no cache.
     """
@@ -117,7 +119,7 @@ class SegmentConfig:
     device: str = "cpu"
     examples_dir: str | None = None
     num_threads: int = 0
-    keep_guess_above: float = 0.9
+    keep_guess_above: float = 1.0
     cache_dir: str | None = None
 
     def __post_init__(self) -> None:

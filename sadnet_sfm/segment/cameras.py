@@ -60,6 +60,8 @@ class CameraConfig:
         max_exhaustive: exhaustive matching up to this many images, else sequential
             matching with ``sequential_overlap`` neighbours (plus loop detection off).
         num_threads: -1 = all cores.
+        min_pose_inliers: a view registers with at least this many 2D-3D inliers
+            (COLMAP's ``abs_pose_min_num_inliers``).
     """
 
     max_image_size: int = 640
@@ -67,6 +69,7 @@ class CameraConfig:
     max_exhaustive: int = 80
     sequential_overlap: int = 15
     num_threads: int = -1
+    min_pose_inliers: int = 15
 
 
 @dataclass
@@ -82,8 +85,10 @@ class QuickModel:
     observed: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def _mapper_options(num_threads: int) -> pycolmap.IncrementalPipelineOptions:
+def _mapper_options(num_threads: int, min_pose_inliers: int = 15
+                    ) -> pycolmap.IncrementalPipelineOptions:
     o = pycolmap.IncrementalPipelineOptions()
+    o.mapper.abs_pose_min_num_inliers = int(min_pose_inliers)
     o.num_threads = num_threads
     o.random_seed = 0
     o.extract_colors = False
@@ -144,7 +149,8 @@ def quick_cameras(images_dir: Path, names: list[str], conf: CameraConfig | None 
         t_match = time.perf_counter() - t0
         try:
             models = pycolmap.incremental_mapping(database, images_dir, tmp,
-                                                  _mapper_options(conf.num_threads))
+                                                  _mapper_options(conf.num_threads,
+                                                                  conf.min_pose_inliers))
         except RuntimeError as exc:
             models = {}
             logger.info("quick reconstruction failed: %s", exc)
