@@ -69,6 +69,7 @@ def test_sift_pose_refinement_on_the_demo_scene(tmp_path) -> None:
     import pycolmap
 
     from datasets.synthetic import render_scene, scene_config, write_scene
+    from sadnet_sfm.sfm.baseline import run_colmap_sift
     from sadnet_sfm.sfm.evaluate import evaluate_output
     from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct
 
@@ -80,7 +81,14 @@ def test_sift_pose_refinement_on_the_demo_scene(tmp_path) -> None:
                     ReconstructConfig(pose_refine=PoseRefineConfig(method=method)))
         evaluate_output(out, scene / "reference.json", masks_dir=scene / "masks")
         reports[method] = json.loads((out / "report.json").read_text())
+    run_colmap_sift(scene / "images", tmp_path / "masked", masks_dir=scene / "masks")
+    evaluate_output(tmp_path / "masked", scene / "reference.json", masks_dir=scene / "masks")
+    masked = json.loads((tmp_path / "masked" / "report.json").read_text())
     none, sift = reports["none"], reports["sift"]
+    # issue 13's demo target: at least as accurate as masked COLMAP SIFT on the same masks
+    assert (sift["pose_error"]["rotation_deg_median"]
+            <= masked["pose_error"]["rotation_deg_median"])
+    assert sift["surface_error_rel_median"] <= masked["surface_error_rel_median"]
     assert sift["num_registered"] == none["num_registered"] == 24
     assert sift["extra"]["pose_refine"]["num_sift_matches"] > 1000
     assert sift["extra"]["pose_refine"]["num_grid_tracks_removed"] > 0
@@ -88,7 +96,6 @@ def test_sift_pose_refinement_on_the_demo_scene(tmp_path) -> None:
     assert sift["object_fraction"] >= 0.98
     assert (sift["pose_error"]["rotation_deg_median"]
             < 0.8 * none["pose_error"]["rotation_deg_median"])
-    assert sift["surface_error_rel_median"] <= 0.005
     rec = pycolmap.Reconstruction(tmp_path / "sift" / "sparse" / "0")
     with pycolmap.Database.open(tmp_path / "sift" / "database.db") as db:
         for image in rec.images.values():
