@@ -1,6 +1,6 @@
 """Train the IFM fusion auto-encoder (``sadnet_sfm.models.ifm``), the paper's second stage.
 
-Image reconstruction of single grey images with ``0.3 (1 - SSIM) + 0.7 L1`` (eqs. 22-24),
+Image reconstruction of single grey images with ``0.3 (1 - SSIM) + 0.7 L1`` (eqs. 20-22),
 Adam. The paper used 20,000 COCO images at lr 1e-4 for 5 epochs; here the images are
 whatever folders are given (default: the shared LLVIP pairs, both modalities, and the fox
 and lego photos; TNO and msrs_flow are left for ``pipelines/bench_fusion.py``), sampled as

@@ -1,4 +1,4 @@
-"""IFM: the paper's image fusion module (Sec. III-C, eqs. 17-18, losses eqs. 22-24).
+"""IFM: the paper's image fusion module (Sec. III-C, eqs. 17-18, losses eqs. 20-22).
 
 An auto-encoder trained for image reconstruction, then used to fuse: each image is encoded
 into shallow full-resolution features multiplied by a spatial attention map
@@ -131,7 +131,7 @@ def ssim_torch(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float 
 
 
 def ifm_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """The paper's IFM loss: 0.3 (1 - SSIM) + 0.7 L1 (eqs. 22-24)."""
+    """The paper's IFM loss: 0.3 (1 - SSIM) + 0.7 L1 (eqs. 20-22)."""
     return 0.3 * (1.0 - ssim_torch(out, target)) + 0.7 * (out - target).abs().mean()
 
 
