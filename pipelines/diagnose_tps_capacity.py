@@ -1,4 +1,4 @@
-"""Diagnostic: what TPS (eq. 21) and a homography can reach inside the msrs_flow sROIs when
+"""Diagnostic: what TPS (eq. 24) and a homography can reach inside the msrs_flow sROIs when
 the control points come from the ground truth itself.
 
 For each pair with a person on both sides (the ``eval-matching`` protocol's sROIs), control

@@ -1,4 +1,4 @@
-"""Thin-plate spline (eq. 21), warps and the RANSAC gate."""
+"""Thin-plate spline (eq. 24), warps and the RANSAC gate."""
 
 from __future__ import annotations
 

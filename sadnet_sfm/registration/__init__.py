@@ -1,4 +1,4 @@
-"""IR -> visible registration: RANSAC gate, thin-plate spline (eq. 21), warping, pipeline."""
+"""IR -> visible registration: RANSAC gate, thin-plate spline (eq. 24), warping, pipeline."""
 
 from sadnet_sfm.registration.ransac import ransac_inliers
 from sadnet_sfm.registration.tps import TPS, fit_tps

@@ -1,7 +1,7 @@
-"""Coarse-to-fine control points for the TPS (eq. 21): dense re-matching around the grid fit.
+"""Coarse-to-fine control points for the TPS (eq. 24): dense re-matching around the grid fit.
 
 The grid matches (HDM, 8 px cells) give control points quantised to the grid.
-:func:`dense_control_points` fits a first TPS on the grid inliers (UBRE choice of eq. 21's
+:func:`dense_control_points` fits a first TPS on the grid inliers (UBRE choice of eq. 24's
 regularisation with the grid quantisation noise), then
 re-matches visible points on a finer grid inside the visible sROI in a small window around
 the predicted infrared position by orientation correlation only (no HOL, no descriptor

@@ -11,7 +11,7 @@ correspondence (the paper's rule). Per method we report
   of the per-pair ratios over pairs with matches);
 - ``pairs_without_matches``;
 - ``epe_median_px``: median over pairs of the median end-point error inside the visible sROI of
-  a TPS (eq. 21) fitted on the RANSAC inliers (homography, 10 px, ``registration/ransac.py``)
+  a TPS (eq. 24) fitted on the RANSAC inliers (homography, 10 px, ``registration/ransac.py``)
   of that method's matches, its regularisation chosen per pair by the unbiased risk estimate
   with the known quantisation noise of grid positions (``registration/tps.py``, as in the
   registration pipeline); ``epe_homography_median_px``: a least-squares homography on the

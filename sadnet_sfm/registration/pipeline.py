@@ -7,7 +7,7 @@ Table II protocol of ``eval_matching.py``) -> RANSAC gate on the grid matches ->
 the infrared end of each inlier refined at 1 px steps with a sub-pixel fit
 (:func:`sadnet_sfm.matching.guided.refine_matches`) -> dense coarse-to-fine stage: visible
 points every 4 px re-matched by orientation correlation around the prediction of a TPS on
-those inliers (:mod:`sadnet_sfm.registration.dense`) -> TPS (eq. 21, regularisation by
+those inliers (:mod:`sadnet_sfm.registration.dense`) -> TPS (eq. 24, regularisation by
 generalised cross-validation; or a homography for the ablation) fitted in ORIGINAL pixel
 coordinates from visible to infrared -> backward warp of the infrared image into the
 visible frame -> fusion -> metrics. ``num_matches`` / ``num_inliers`` count the grid
@@ -99,7 +99,7 @@ class RegisterConfig:
             within this distance (working px) of a grid inlier (``registration.dense``); 0 =
             everywhere.
         auto_gate_px: gate of ``"auto"`` (original px).
-        tps_reg: TPS regularisation lambda (K + lambda I, eq. 21) in normalised units
+        tps_reg: TPS regularisation lambda (K + lambda I, eq. 24) in normalised units
             (scale-invariant, see ``registration.tps``); 0 interpolates every inlier;
             ``"ubre"`` (default) chooses it per pair by the unbiased risk estimate with the
             known quantisation noise of grid positions, stride / sqrt(12) working px per

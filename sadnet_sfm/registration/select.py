@@ -118,7 +118,7 @@ def fit_control_transform(
 ) -> tuple[np.ndarray, str, float | None, dict]:
     """Backward map visible -> infrared from control points by ``transform``.
 
-    ``"tps"``: TPS (eq. 21) on at most ``tps_max_points`` controls; ``"homography"``:
+    ``"tps"``: TPS (eq. 24) on at most ``tps_max_points`` controls; ``"homography"``:
     MAGSAC homography (``homography_threshold`` px); ``"auto"``: the controls are first gated
     by a MAGSAC homography with the looser ``gate_px`` (drops clusters of wrong dense
     matches that a TPS would follow), then the TPS on the gated controls and the homography

@@ -1,7 +1,7 @@
-"""Thin-plate spline (paper eq. 21) in numpy.
+"""Thin-plate spline (paper eq. 24) in numpy.
 
 The TPS maps a point x to ``f(x) = a0 + A x + sum_i w_i U(|x - c_i|)`` with the kernel
-``U(r) = r^2 log r^2`` (U(0) = 0) and control points c_i. Its parameters solve eq. 21,
+``U(r) = r^2 log r^2`` (U(0) = 0) and control points c_i. Its parameters solve eq. 24,
 
     [ K + reg * I   P ] [ w ]   [ dst ]
     [ P^T           0 ] [ a ] = [  0  ],     K_ij = U(|c_i - c_j|),  P = [1, x, y],
@@ -52,7 +52,7 @@ def tps_kernel(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TPS:
-    """A fitted 2-D thin-plate spline ``src -> dst`` (eq. 21).
+    """A fitted 2-D thin-plate spline ``src -> dst`` (eq. 24).
 
     Attributes:
         centres: float64 (N, 2) control points, normalised coordinates.
@@ -114,7 +114,7 @@ def gcv_reg(kernel: np.ndarray, p: np.ndarray, dst: np.ndarray,
             grid: tuple[float, ...] = GCV_GRID, noise_var: float | None = None
             ) -> tuple[float, np.ndarray]:
     """Generalised cross-validation (or, with ``noise_var``, UBRE) choice of the TPS
-    regularisation (eq. 21).
+    regularisation (eq. 24).
 
     With Q2 (n, n-3) an orthonormal basis of the null space of P^T and
     B = Q2^T K Q2 = V diag(e) V^T, the residual of the smoothed fit is
@@ -150,7 +150,7 @@ def gcv_reg(kernel: np.ndarray, p: np.ndarray, dst: np.ndarray,
 
 def fit_tps(src: np.ndarray, dst: np.ndarray, reg: float | str = 0.0,
             noise_std: float | None = None) -> TPS:
-    """Fit the TPS mapping ``src`` to ``dst`` (eq. 21).
+    """Fit the TPS mapping ``src`` to ``dst`` (eq. 24).
 
     Args:
         src: float (N, 2) control points (x, y), pixels.

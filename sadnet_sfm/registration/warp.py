@@ -3,7 +3,7 @@
 A backward map ``map`` of float32 (H_vis, W_vis, 2) gives for every visible pixel (x, y)
 the infrared pixel ``map[y, x] = (x_ir, y_ir)`` it shows, so ``cv2.remap`` samples the
 infrared image directly (no holes). Hence the TPS is fitted in that direction, from
-visible coordinates to infrared coordinates (eq. 21 with X' = visible, X = infrared).
+visible coordinates to infrared coordinates (eq. 24 with X' = visible, X = infrared).
 Pixel centres are at integers in both images (``sadnet_sfm/types.py``), which is
 cv2.remap's convention.
 """
@@ -32,7 +32,7 @@ def tps_backward_map(
     step: int = 4,
     noise_std: float | None = None,
 ) -> tuple[np.ndarray, TPS]:
-    """Backward map visible -> infrared from a TPS fitted on matched points (eq. 21).
+    """Backward map visible -> infrared from a TPS fitted on matched points (eq. 24).
 
     Args:
         vis_pts: float (N, 2) matched points in the visible image, pixels.
