@@ -48,9 +48,9 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                    default=None, help="image pair selection (auto: exhaustive for small sets)")
     p.add_argument("--num-neighbors", type=int, default=None, help="pairs per image (retrieval)")
     p.add_argument("--orientation", choices=["auto", "upright"], default=None,
-                   help="auto (default): bring rotated / rescaled views to a canonical "
-                   "in-plane rotation and scale before describing them, and match pairs left "
-                   "apart once more in a frame of their own; upright: skip that stage")
+                   help="auto: bring rotated / rescaled views to a canonical in-plane "
+                   "rotation and scale before describing them, and match pairs left apart "
+                   "once more in a frame of their own; upright (default): skip that stage")
     p.add_argument("--pose-refine", choices=["sift", "none"], default=None,
                    help="sift: add SIFT tracks the model's epipolar geometry confirms and "
                    "adjust again (more accurate on the demo and lego, not on fox); none "

@@ -47,7 +47,7 @@ def test_demo_scene_with_roll_and_distance_registers_every_view(rolled_demo: dic
 
 
 def test_demo_scene_with_roll_and_distance_rotation_target(rolled_demo: dict) -> None:
-    """Within 1.2x of the upright demo's rotation median (0.164 deg, default options; the
+    """Within 1.2x of the upright demo's rotation median (0.164 deg with auto; the
     rolled scene measured 0.131: its pairs of near and far views are matched again at
     the scale their similarity gives)."""
     assert rolled_demo["extra"]["canonical"]["num_pair_frames"] > 0
