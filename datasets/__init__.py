@@ -1,8 +1,10 @@
-"""Data sets: synthetic object-in-a-room scenes (``datasets.synthetic``), the shared
-multi-view sets (``datasets.multiview``) and the MSRS pairs (``datasets.msrs``).
+"""Loaders for the shared data sets: the multi-view sets (``datasets.multiview``), the
+MSRS pairs (``datasets.msrs``, re-exporting :mod:`sadnet_sfm.registration.msrs`), msrs_seg
+(``datasets.msrs_seg``) and the IR/visible dev set (``datasets.ir_vis_dev``).
 
-Names are loaded lazily so that ``python -m datasets.synthetic`` runs cleanly and a light
-import does not pull in open3d / OpenCV.
+This folder is not installed: tests and ``pipelines/`` import it from the repository root.
+The synthetic scenes are :mod:`sadnet_sfm.scenes.synthetic` (``datasets.synthetic`` re-exports
+them). Names are loaded lazily so that a light import does not pull in open3d / OpenCV.
 """
 
 from __future__ import annotations

@@ -28,9 +28,14 @@ sys.path.insert(0, str(REPO))
 
 import cv2  # noqa: E402
 
-from datasets.msrs import evaluation_pairs, invert_map, load_pair, sroi_masks  # noqa: E402
 from sadnet_sfm.fusion.metrics import epe  # noqa: E402
 from sadnet_sfm.matching.guided import DenseConfig  # noqa: E402
+from sadnet_sfm.registration.msrs import (  # noqa: E402
+    evaluation_pairs,
+    invert_map,
+    load_pair,
+    sroi_masks,
+)
 from sadnet_sfm.registration.warp import homography_backward_map, tps_backward_map  # noqa: E402
 
 CASES = (("exact", 0.0, 0.0), ("iid_1px", 1.0, 0.0), ("iid_2px", 2.0, 0.0),

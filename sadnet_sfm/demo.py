@@ -1,7 +1,7 @@
 """The built-in demo: a synthetic scene, object-only SfM vs COLMAP's full-scene SIFT.
 
 Needs no external data: the scene (a textured object inside a textured room, exact masks
-and cameras) is rendered by ``datasets.synthetic``. Both reconstructions are evaluated
+and cameras) is rendered by ``sadnet_sfm.scenes.synthetic``. Both reconstructions are evaluated
 against the scene's ground truth and set side by side in ``OUT/comparison.md``.
 """
 
@@ -96,7 +96,7 @@ def run_demo(
 
     ``pose_refine``: the object-only run's pose refinement ("none" or "sift").
     ``roll_deg`` / ``distance_range``: camera roll spread and distance factor of the scene
-    (``datasets.synthetic.SceneConfig``; 0 / 1 = the upright ring).
+    (``sadnet_sfm.scenes.synthetic.SceneConfig``; 0 / 1 = the upright ring).
 
     Writes ``OUT/scene`` (images, masks, reference.json, object.ply), ``OUT/object``
     (our reconstruction), ``OUT/baseline`` (COLMAP SIFT, full scene), optionally
@@ -108,7 +108,7 @@ def run_demo(
     exact ones; every run is still evaluated against the exact masks, and
     ``report["masks"]`` gives the IoU of the automatic masks.
     """
-    from datasets.synthetic import render_scene, scene_config, write_scene
+    from sadnet_sfm.scenes.synthetic import render_scene, scene_config, write_scene
 
     from .sfm.baseline import run_colmap_sift
     from .sfm.evaluate import evaluate_output

@@ -244,7 +244,7 @@ def test_orientation_option_is_checked() -> None:
 def test_scene_roll_and_distance_ground_truth() -> None:
     """The generator's cameras carry the roll: the rolled scene's views differ from the
     upright ones by a rotation about each optical axis (same centres up to the distance)."""
-    from datasets.synthetic import make_cameras, scene_config
+    from sadnet_sfm.scenes.synthetic import make_cameras, scene_config
 
     up = scene_config(num_views=8)
     R0, t0 = make_cameras(up, np.random.default_rng(5))

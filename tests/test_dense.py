@@ -77,7 +77,7 @@ def test_dev_set_generator(tmp_path):
     import scipy.io
 
     from datasets.ir_vis_dev import hot_boxes, random_warp, write_dev_set
-    from datasets.msrs import evaluation_pairs, load_pair, sroi_masks
+    from sadnet_sfm.registration.msrs import evaluation_pairs, load_pair, sroi_masks
 
     gt = random_warp((120, 160), np.random.default_rng(0), mean_disp_px=10.0)
     ys, xs = np.mgrid[0:120, 0:160]

@@ -10,7 +10,6 @@ import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.synthetic import look_at
 from sadnet_sfm.io.reference import (
     CameraReference,
     Reference,
@@ -19,6 +18,7 @@ from sadnet_sfm.io.reference import (
     opengl_c2w_to_colmap_w2c,
     save_reference,
 )
+from sadnet_sfm.scenes.synthetic import look_at
 from sadnet_sfm.sfm.evaluate import (
     align_rotation_aware,
     align_sim3,
@@ -459,7 +459,7 @@ def test_reference_errors_name_the_file(tmp_path) -> None:
 def test_full_scene_sift_on_synthetic_scene(tmp_path) -> None:
     """End to end on real SfM output: COLMAP SIFT on a rendered scene registers every view,
     the evaluation finds sub-degree errors, and the room carries most of the points."""
-    from datasets.synthetic import SceneConfig, render_scene, write_scene
+    from sadnet_sfm.scenes.synthetic import SceneConfig, render_scene, write_scene
 
     scene_dir = write_scene(render_scene(SceneConfig(num_views=12, seed=1)), tmp_path / "s")
     out = tmp_path / "out"

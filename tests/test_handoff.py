@@ -42,7 +42,7 @@ def make_synthetic_run(root: Path, num_views: int = 4, width: int = 160, height:
     ``database.db`` (keypoints = the observations; matches of consecutive images = the
     shared tracks plus 10 wrong ones; verified inliers = the shared tracks) and a
     ``report.json`` naming the images and masks folders."""
-    from datasets.synthetic import SceneConfig, render_scene, write_scene
+    from sadnet_sfm.scenes.synthetic import SceneConfig, render_scene, write_scene
     from sadnet_sfm.sfm.database import write_database
     from sadnet_sfm.sfm.evaluate import reconstruction_from_reference
 

@@ -68,7 +68,7 @@ def test_sift_pose_refinement_on_the_demo_scene(tmp_path) -> None:
     import cv2  # noqa: F401  (before pycolmap)
     import pycolmap
 
-    from datasets.synthetic import render_scene, scene_config, write_scene
+    from sadnet_sfm.scenes.synthetic import render_scene, scene_config, write_scene
     from sadnet_sfm.sfm.baseline import run_colmap_sift
     from sadnet_sfm.sfm.evaluate import evaluate_output
     from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct

@@ -166,7 +166,7 @@ def test_register_fails_loudly_on_empty_sroi(synthetic_pair):
 
 @pytest.mark.skipif(not MSRS.is_dir(), reason=f"msrs_flow data not found at {MSRS}")
 def test_msrs_protocol():
-    from datasets import msrs
+    from sadnet_sfm.registration import msrs
 
     names, skipped = msrs.evaluation_pairs(MSRS)
     assert len(names) == 13 and len(skipped) == 7  # people in 13 boxes_vi files

@@ -11,7 +11,7 @@ import pytest
 
 from datasets.multiview import multiview_root, prepare_lego
 from datasets.rotated import rotate_set
-from datasets.synthetic import render_scene, scene_config, write_scene
+from sadnet_sfm.scenes.synthetic import render_scene, scene_config, write_scene
 from sadnet_sfm.sfm.evaluate import evaluate_output
 from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct

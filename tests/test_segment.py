@@ -173,7 +173,7 @@ def test_grabcut_refine_recovers_a_disc_from_a_rough_prior() -> None:
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from datasets.synthetic import SceneConfig, render_scene, write_scene
+    from sadnet_sfm.scenes.synthetic import SceneConfig, render_scene, write_scene
 
     out = tmp_path_factory.mktemp("segscene")
     return write_scene(render_scene(SceneConfig(num_views=16, width=400, height=300,

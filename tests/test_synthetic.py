@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.synthetic import SceneConfig, look_at, render_scene, write_scene
 from sadnet_sfm.io.reference import load_reference
+from sadnet_sfm.scenes.synthetic import SceneConfig, look_at, render_scene, write_scene
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
 """Table II evaluation: feature matching inside the semantic region (paper Sec. IV-B).
 
-On a folder laid out like ``ir_vis/msrs_flow`` (see ``datasets/msrs.py``: ``vi/``,
+On a folder laid out like ``ir_vis/msrs_flow`` (see ``registration/msrs.py``: ``vi/``,
 ``ir_warp/``, ``flow/``, ``boxes_vi/``, ``boxes_ir/``) every method matches the distorted
 infrared image (``ir_warp``) to the visible one; only matches with both points inside the
 sROIs count; a match is correct when its visible point lies < 8 px from the ground-truth
@@ -31,7 +31,7 @@ correspondence (the paper's rule). Per method we report
   A pair with too few inliers (< ``RegisterConfig.min_inliers``, where ``register`` fails)
   is scored as unregistered (identity map) and counted in ``epe_fallback_pairs``.
 
-sROIs (``roi="boxes"``): the protocol of ``datasets/msrs.py`` (person boxes; the infrared box
+sROIs (``roi="boxes"``): the protocol of ``registration/msrs.py`` (person boxes; the infrared box
 moved into ``ir_warp`` as the bounding box of the warped box region); ``roi="full"``: the
 whole image on both sides; ``roi="sam"``: the SAM network (``sam_weights``) run on ``ir_warp``
 and on ``vi`` alone (sROI source ``"sam"``), on the same pairs as ``"boxes"`` (a pair where
@@ -402,7 +402,7 @@ def eval_matching(
         ValueError: bad ``roi`` / ``methods`` / ``window_px``; FileNotFoundError: bad folder;
         FileExistsError: non-empty ``out_dir`` without ``overwrite``.
     """
-    from datasets.msrs import (
+    from sadnet_sfm.registration.msrs import (
         evaluation_pairs,
         invert_map,
         is_correct,
