@@ -4,6 +4,7 @@ The public API, imported on first use (so that ``import sadnet_sfm`` stays light
 
     from sadnet_sfm import reconstruct, segment_images, evaluate_output, register
     from sadnet_sfm import run_colmap_sift, export_model, ReconstructConfig
+    from sadnet_sfm import ReconstructionError  # raised by reconstruct when no model is made
 """
 
 import importlib
@@ -19,6 +20,7 @@ _API = {
     "reconstruct": "sadnet_sfm.sfm.pipeline",
     "ReconstructConfig": "sadnet_sfm.sfm.pipeline",
     "reconstruct_config_from_dict": "sadnet_sfm.sfm.pipeline",
+    "ReconstructionError": "sadnet_sfm.sfm.report",
     "run_colmap_sift": "sadnet_sfm.sfm.baseline",
     "evaluate_output": "sadnet_sfm.sfm.evaluate",
     "segment_images": "sadnet_sfm.segment",

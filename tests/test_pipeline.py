@@ -146,3 +146,52 @@ def test_empty_mask_is_reported(tmp_path, caplog):
     assert masks["a.png"].all() and not masks["b.png"].any() and sizes["a.png"] == (30, 20)
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warned) == 1 and "b.png" in warned[0] and "empty" in warned[0]
+
+
+def _blank_scene(root: Path, n: int = 3) -> tuple[Path, Path]:
+    """Uniform grey images with a central mask: keypoints but nothing to match."""
+    import cv2
+
+    images, masks = root / "images", root / "masks"
+    images.mkdir(parents=True)
+    masks.mkdir()
+    mask = np.zeros((120, 160), np.uint8)
+    mask[20:100, 30:130] = 255
+    for i in range(n):
+        cv2.imwrite(str(images / f"v{i}.png"), np.full((120, 160, 3), 128, np.uint8))
+        cv2.imwrite(str(masks / f"v{i}.png.png"), mask)
+    return images, masks
+
+
+def test_reconstruct_without_a_model_raises_after_writing_the_report(tmp_path):
+    from sadnet_sfm import ReconstructionError
+
+    images, masks = _blank_scene(tmp_path)
+    out = tmp_path / "out"
+    with pytest.raises(ReconstructionError, match="no model was produced from 3 images") as exc:
+        reconstruct(images, masks, out, ReconstructConfig())
+    assert "no pair of images has a match (of 3 pairs tried)" in str(exc.value)
+    assert exc.value.report.num_registered == 0
+    assert isinstance(exc.value, RuntimeError)
+    saved = json.loads((out / "report.json").read_text())
+    assert saved["num_registered"] == 0 and saved["extra"]["num_verified_pairs"] == 0
+    assert len(saved["extra"]["dropped_views"]) == 3
+    assert (out / "database.db").is_file()
+
+
+def test_cli_reconstruct_without_a_model_exits_1_with_the_reason(tmp_path):
+    import subprocess
+    import sys
+
+    images, masks = _blank_scene(tmp_path)
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "sadnet_sfm.cli", "reconstruct", str(images),
+                          "--masks", str(masks), "--out", str(out)],
+                         capture_output=True, text=True)
+    assert res.returncode == 1, res.stderr
+    assert "Traceback" not in res.stderr
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith("sadnet-sfm reconstruct: failed: no model was produced from 3 "
+                           "images: no pair of images has a match"), last
+    assert f"kept in {out}" in last
+    assert (out / "report.json").is_file() and (out / "database.db").is_file()

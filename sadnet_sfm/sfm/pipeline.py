@@ -61,7 +61,13 @@ from sadnet_sfm.sfm.database import (
 from sadnet_sfm.sfm.export import export_points
 from sadnet_sfm.sfm.mapping import MappingConfig, run_mapping_models, write_models
 from sadnet_sfm.sfm.pose_refine import PoseRefineConfig, refine_with_sift
-from sadnet_sfm.sfm.report import Report, dropped_views, write_run_report
+from sadnet_sfm.sfm.report import (
+    ReconstructionError,
+    Report,
+    dropped_views,
+    no_model_message,
+    write_run_report,
+)
 from sadnet_sfm.sfm.silhouette import map_with_silhouette_check
 from sadnet_sfm.sroi.canonical import (
     Canonical,
@@ -522,8 +528,12 @@ def reconstruct(
         conf: options (defaults when None).
 
     Returns:
-        the :class:`Report` (also written to ``out_dir/report.json``). When mapping builds
-        no model the report has ``num_registered == 0`` and ``extra["error"]``.
+        the :class:`Report` (also written to ``out_dir/report.json``).
+
+    Raises:
+        ReconstructionError: no model was produced; the message says why (pair counts,
+            the mapper's error), raised after ``report.json`` and ``database.db`` are written
+            (``exc.report`` is the report).
     """
     conf = conf if conf is not None else ReconstructConfig()
     t_start = time.perf_counter()
@@ -692,4 +702,7 @@ def reconstruct(
         timings["total"],
         ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
     )
+    if not recs:
+        raise ReconstructionError(
+            no_model_message(report, out_dir, conf.verify.min_num_inliers), report)
     return report

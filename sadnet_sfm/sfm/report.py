@@ -222,3 +222,31 @@ def dropped_views(
         else:
             out[n] = f"not registered by the mapper (best verified pair: {best} inliers)"
     return out
+
+
+class ReconstructionError(RuntimeError):
+    """A run that produced no model. ``report`` is the run's :class:`Report` (already
+    written to ``report.json``, with ``database.db`` beside it)."""
+
+    def __init__(self, message: str, report: Report) -> None:
+        super().__init__(message)
+        self.report = report
+
+
+def no_model_message(report: Report, out_dir: str | Path, min_inliers: int) -> str:
+    """One line saying why a run built no model, from the counts in ``report.extra``."""
+    extra = report.extra
+    pairs, matched = extra.get("num_pairs", 0), extra.get("num_matched_pairs", 0)
+    verified = extra.get("num_verified_pairs", 0)
+    if not matched:
+        why = f"no pair of images has a match (of {pairs} pairs tried)"
+    elif not verified:
+        why = (f"no matched pair verified with >= {min_inliers} inliers ({matched} of "
+               f"{pairs} pairs matched)")
+    else:
+        why = (f"the mapper could not start or grow a model from {verified} verified pairs "
+               f"({matched} of {pairs} pairs matched)")
+    msg = f"no model was produced from {report.num_images} images: {why}"
+    if extra.get("error"):
+        msg += f"; mapper: {str(extra['error']).rstrip('.')}"
+    return f"{msg}; report.json and database.db kept in {out_dir}".replace("\n", " ")
