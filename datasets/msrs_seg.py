@@ -5,12 +5,11 @@ Layout under ``root``: ``ir/NAME.png`` (grey), ``vi/NAME.png`` (RGB), ``boxes_ir
 0 person, 1 bicycle, 2 car). No per-pixel labels exist, so :func:`pseudo_label` derives
 them from the boxes: inside a box the hot region of the infrared image (:func:`hot_region`:
 pixels above the midpoint of the box's Otsu threshold and the median of the surrounding
-background, closed, components >= 10 % of the largest, holes filled) or the GrabCut region
-of the visible image (``sroi.sources.tighten_box(mode="grabcut")``); outside every box,
-background. (The largest Otsu component alone, ``tighten_box(mode="hot")``, keeps only the
-hottest part of a person: its bounding box reached IoU >= 0.5 with 40 % of the validation
-infrared person boxes, against 98 % for :func:`hot_region`, which fills a median 59 % of
-the box.)
+background, closed, components >= 10 % of the largest, holes filled); outside every box,
+background. The pairs are pixel-registered, so a visible image takes its infrared partner's
+label by default (``vi_labels="ir"``: the visible annotators missed most far / night
+people); ``vi_labels="grabcut"``: the GrabCut region inside the visible image's own boxes
+(``sroi.sources.tighten_box``), which mostly falls back to the filled box.
 
 Split by name (:func:`split_names`): a name goes to validation when crc32(name) % 5 == 0
 (deterministic, ~20 %). Names that also occur in ``msrs_flow`` (the matching benchmark) are
@@ -36,7 +35,7 @@ logger = logging.getLogger("sadnet_sfm")
 
 __all__ = ["CLASS_IDS", "SegImage", "list_names", "split_names", "load_images",
            "pseudo_label", "component_boxes", "box_iou", "box_scores", "parse_classes",
-           "cached_labels", "evaluate_split", "hot_region"]
+           "cached_labels", "evaluate_split", "hot_region", "VI_LABELS", "calibrate"]
 
 CLASS_IDS = {"person": 0, "bicycle": 1, "car": 2}
 MODALITIES = ("ir", "vi")
@@ -163,11 +162,22 @@ def hot_region(grey: np.ndarray, box_xyxy: Sequence[float]) -> np.ndarray:
     return out
 
 
-def pseudo_label(img: SegImage, classes: Sequence[str]) -> np.ndarray:
-    """bool (K, H, W) labels, one per class of ``classes``, from the image's boxes (module
-    docstring: hot region in infrared, GrabCut in visible, background outside boxes)."""
+VI_LABELS = ("ir", "grabcut")
+
+
+def pseudo_label(img: SegImage, classes: Sequence[str],
+                 partner: SegImage | None = None) -> np.ndarray:
+    """bool (K, H, W) labels, one per class of ``classes``, from the boxes (module
+    docstring: hot region in infrared, background outside boxes). A visible image takes
+    the label of its infrared ``partner`` (the pairs are pixel-registered) when given,
+    else GrabCut inside its own boxes."""
     from sadnet_sfm.sroi.sources import tighten_box
 
+    if img.modality == "vi" and partner is not None:
+        if partner.modality != "ir" or partner.grey.shape != img.grey.shape:
+            raise ValueError(f"partner of vi/{img.name} must be an infrared image of the "
+                             f"same size, got {partner.modality}/{partner.name}")
+        return pseudo_label(partner, classes)
     h, w = img.grey.shape
     out = np.zeros((len(classes), h, w), dtype=bool)
     for k, cls in enumerate(classes):
@@ -227,10 +237,14 @@ def box_scores(pred: np.ndarray, gt_boxes: np.ndarray, iou: float = 0.5,
 
 
 def cached_labels(root: str | Path, images: Sequence[SegImage], classes: Sequence[str],
-                  cache: str | Path | None) -> list[np.ndarray]:
+                  cache: str | Path | None, vi_labels: str = "ir") -> list[np.ndarray]:
     """:func:`pseudo_label` of every image, read from / written to the ``.npz`` ``cache``
-    (keyed by data folder, classes and image names; GrabCut takes ~1 s per visible image)."""
-    key = f"{Path(root).resolve()}|{','.join(classes)}|{LABEL_VERSION}"
+    (keyed by data folder, classes, ``vi_labels`` and image names). ``vi_labels``:
+    ``"ir"`` = a visible image takes its infrared partner's label (read from ``root/ir``),
+    ``"grabcut"`` = GrabCut inside its own boxes (~1 s per image)."""
+    if vi_labels not in VI_LABELS:
+        raise ValueError(f"vi_labels must be one of {VI_LABELS}, got {vi_labels!r}")
+    key = f"{Path(root).resolve()}|{','.join(classes)}|{LABEL_VERSION}|vi={vi_labels}"
     ids = [f"{im.modality}/{im.name}" for im in images]
     store: dict[str, np.ndarray] = {}
     if cache is not None and Path(cache).is_file():
@@ -243,7 +257,10 @@ def cached_labels(root: str | Path, images: Sequence[SegImage], classes: Sequenc
         from tqdm import tqdm
 
         for i in tqdm(todo, desc="pseudo-labels", unit="image"):
-            lab = pseudo_label(images[i], classes)
+            partner = None
+            if images[i].modality == "vi" and vi_labels == "ir":
+                partner = load_images(root, [images[i].name], ("ir",))[0]
+            lab = pseudo_label(images[i], classes, partner)
             store[ids[i]] = np.packbits(lab.ravel())
             shape[ids[i]] = lab.shape
         if cache is not None:
@@ -256,43 +273,94 @@ def cached_labels(root: str | Path, images: Sequence[SegImage], classes: Sequenc
     return out
 
 
+def _person_boxes(im: SegImage) -> np.ndarray:
+    return boxes_to_xyxy([b for b in im.boxes if b.cls == CLASS_IDS["person"]], im.grey.shape)
+
+
+CALIBRATION_THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.7)
+CALIBRATION_MIN_AREAS = (0, 40, 80, 160)
+
+
+def calibrate(model, root: str | Path, names: Sequence[str], device: str = "cpu",
+              thresholds: Sequence[float] = CALIBRATION_THRESHOLDS,
+              min_areas: Sequence[int] = CALIBRATION_MIN_AREAS) -> dict:
+    """Decision threshold and minimum component area of a person SAM ``model`` chosen on
+    the infrared images of ``names`` (give training names only): the pair with the best
+    person box F1 (:func:`box_scores`); ties -> the higher recall. Returns
+    ``{"threshold", "min_area", "table": [[t, a, recall, precision, f1], ...]}``."""
+    from sadnet_sfm.segment.learned import drop_small, sam_probabilities
+
+    classes = model.conf.classes
+    if "person" not in classes:
+        raise ValueError(f"calibration needs a 'person' map; the weights know {list(classes)}")
+    k = classes.index("person")
+    probs, gts = [], []
+    for im in load_images(root, names, ("ir",)):
+        probs.append(sam_probabilities(model, im.grey, device)[k])
+        gts.append(_person_boxes(im))
+    table = []
+    for t in thresholds:
+        for a in min_areas:
+            tp = nb = nc = 0
+            for p, gt in zip(probs, gts, strict=True):
+                m, b, c = box_scores(drop_small(p > t, a), gt)
+                tp, nb, nc = tp + m, nb + b, nc + c
+            r, pr = tp / max(nb, 1), tp / max(nc, 1)
+            table.append([float(t), int(a), r, pr, 2 * r * pr / max(r + pr, 1e-12)])
+    best = max(table, key=lambda row: (round(row[4], 6), row[2]))
+    return {"threshold": best[0], "min_area": best[1], "table": table}
+
+
 def evaluate_split(weights: str | Path, root: str | Path, names: Sequence[str] | None = None,
-                   device: str = "cpu", threshold: float = 0.5,
-                   cache: str | Path | None = None) -> dict:
+                   device: str = "cpu", threshold: float | None = None,
+                   cache: str | Path | None = None, vi_labels: str = "ir") -> dict:
     """SAM ``weights`` on the validation split (default) of ``root``, per modality: person
-    box recall / precision (:func:`box_scores`, IoU >= 0.5) and pooled IoU of every class
-    map against the box-derived labels."""
+    box recall / precision (:func:`box_scores`, IoU >= 0.5, against each image's own boxes;
+    visible images also against the infrared boxes of the registered partner,
+    ``vi_vs_ir_boxes``) and pooled IoU of every class map against the box-derived labels
+    (``vi_labels`` as in :func:`cached_labels`). Masks: ``segment.learned.sam_masks`` with
+    the weights' threshold / minimum area (or ``threshold``)."""
     from sadnet_sfm.models.sam import load_sam
-    from sadnet_sfm.segment.learned import sam_probabilities
+    from sadnet_sfm.segment.learned import sam_masks
 
     model = load_sam(weights).to(device)
     classes = model.conf.classes
     if names is None:
         names = split_names(list_names(root))[1]
     images = load_images(root, names)
-    labels = cached_labels(root, images, classes, cache)
+    labels = cached_labels(root, images, classes, cache, vi_labels)
+    ir_boxes = {im.name: _person_boxes(im) for im in images if im.modality == "ir"}
     res: dict = {"weights": str(weights), "classes": list(classes), "num_pairs": len(names),
-                 "attention": model.conf.attention, "per_image": {}}
+                 "attention": model.conf.attention, "input_scale": model.conf.input_scale,
+                 "threshold": model.conf.threshold if threshold is None else threshold,
+                 "min_area": model.conf.min_area, "vi_labels": vi_labels, "per_image": {}}
     for mod in MODALITIES:
         tp = nb = nc = 0
+        tp2 = nb2 = 0
         inter = np.zeros(len(classes))
         union = np.zeros(len(classes))
         for im, lab in zip(images, labels, strict=True):
             if im.modality != mod:
                 continue
-            pred = sam_probabilities(model, im.grey if model.conf.in_channels == 1 else im.rgb,
-                                     device) > threshold
+            pred = sam_masks(model, im.grey if model.conf.in_channels == 1 else im.rgb,
+                             device, threshold)
             inter += (pred & lab).sum(axis=(1, 2))
             union += (pred | lab).sum(axis=(1, 2))
             if "person" in classes:
-                gt = boxes_to_xyxy([b for b in im.boxes if b.cls == CLASS_IDS["person"]],
-                                   im.grey.shape)
-                m, b, c = box_scores(pred[classes.index("person")], gt)
+                p = pred[classes.index("person")]
+                m, b, c = box_scores(p, _person_boxes(im))
                 tp, nb, nc = tp + m, nb + b, nc + c
                 res["per_image"][f"{mod}/{im.name}"] = [m, b, c]
+                if mod == "vi":
+                    m2, b2, _ = box_scores(p, ir_boxes[im.name])
+                    tp2, nb2 = tp2 + m2, nb2 + b2
         res[mod] = {"person_box_recall": tp / nb if nb else None,
                     "person_box_precision": tp / nc if nc else None,
                     "person_boxes": nb, "components": nc,
                     "iou_vs_labels": {c: float(inter[k] / union[k]) if union[k] else None
                                       for k, c in enumerate(classes)}}
+        if mod == "vi" and nb2:
+            res[mod]["vs_ir_boxes"] = {"person_box_recall": tp2 / nb2,
+                                       "person_box_precision": tp2 / nc if nc else None,
+                                       "person_boxes": nb2}
     return res

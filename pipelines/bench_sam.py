@@ -2,6 +2,8 @@
 
     # on-demand selection from 2 example masks (lego composited on grey 128; fox)
     python pipelines/bench_sam.py examples --out outputs/sam_examples
+    # threshold / minimum area of SAM weights chosen on the training split (writes OUT/W.pt)
+    python pipelines/bench_sam.py calibrate --weights W.pt --out outputs/sam_cal
     # infrared/visible SAM on the msrs_seg validation split (box recall / precision, IoU);
     # without --weights: the weight-free `hot` sROI source on the validation infrared images
     python pipelines/bench_sam.py validate --weights W.pt [W2.pt ...] --out outputs/sam_val
@@ -119,6 +121,30 @@ def bench_hot(data: Path) -> dict:
                            "person_boxes": nb, "components": nc}}}
 
 
+def bench_calibrate(out: Path, weights: list[Path], data: Path, device: str) -> dict:
+    """Threshold / minimum area of each ``weights`` chosen on the training infrared images
+    (``datasets.msrs_seg.calibrate``); writes ``out/<name>`` with them set."""
+    import dataclasses
+
+    from datasets.msrs_seg import calibrate, list_names, split_names
+    from sadnet_sfm.models.sam import load_sam, save_sam
+
+    res = {}
+    train = split_names(list_names(data))[0]
+    for w in weights:
+        model = load_sam(w)
+        cal = calibrate(model, data, train, device)
+        model.conf = dataclasses.replace(model.conf, threshold=cal["threshold"],
+                                         min_area=cal["min_area"])
+        dst = out / w.name
+        save_sam(model, dst, {"calibrated_from": str(w)})
+        res[str(w)] = cal | {"written": str(dst)}
+        best = [r for r in cal["table"] if r[:2] == [cal["threshold"], cal["min_area"]]][0]
+        print(f"{w}: threshold {best[0]}, min_area {best[1]}, train IR recall {best[2]:.3f} "
+              f"precision {best[3]:.3f} -> {dst}", flush=True)
+    return res
+
+
 def bench_validate(out: Path, weights: list[Path], data: Path, device: str,
                    cache: Path | None) -> dict:
     from datasets.msrs_seg import evaluate_split
@@ -175,7 +201,7 @@ def bench_matching(out: Path, weights: Path, data: Path, rows: list[str], grow: 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("what", choices=["examples", "validate", "matching"])
+    ap.add_argument("what", choices=["examples", "validate", "matching", "calibrate"])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--weights", type=Path, nargs="*", default=[])
     ap.add_argument("--data", type=Path, default=None)
@@ -203,6 +229,9 @@ def main() -> None:
             res = bench_validate(args.out, args.weights,
                                  args.data or SHARED / "ir_vis" / "msrs_seg", args.device,
                                  args.label_cache)
+    elif args.what == "calibrate":
+        res = bench_calibrate(args.out, args.weights,
+                              args.data or SHARED / "ir_vis" / "msrs_seg", args.device)
     else:
         if len(args.weights) != 1:
             sys.exit("error: matching needs exactly one --weights W.pt")

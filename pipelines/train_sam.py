@@ -20,6 +20,8 @@ every ``--log-every`` steps to ``OUT.log.jsonl``.
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import sys
 import time
@@ -36,6 +38,7 @@ from tqdm import tqdm  # noqa: E402
 
 from datasets.msrs_seg import (  # noqa: E402
     cached_labels,
+    calibrate,
     list_names,
     load_images,
     parse_classes,
@@ -45,9 +48,11 @@ from sadnet_sfm.models.sam import SAM, SamConfig, save_sam, standardise, weighte
 
 
 def sample(grey: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
-           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """One augmented crop: float32 (1, h, w) image, float32 (K, h / 8, w / 8) cell targets."""
-    s = rng.uniform(0.8, 1.25)
+           rng: np.random.Generator, input_scale: float = 1.0
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """One augmented crop of the image resized by ``input_scale`` x U(0.8, 1.25): float32
+    (1, h, w) image, float32 (K, h / 8, w / 8) cell targets."""
+    s = input_scale * rng.uniform(0.8, 1.25)
     h0, w0 = grey.shape
     hs, ws = max(crop[0], round(h0 * s)), max(crop[1], round(w0 * s))
     img = cv2.resize(standardise(grey.astype(np.float32) / 255.0), (ws, hs),
@@ -85,13 +90,23 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (paper: 1e-3)")
     ap.add_argument("--w", type=float, default=0.7, help="positive weight of the BCE")
     ap.add_argument("--modalities", default="ir,vi")
+    ap.add_argument("--input-scale", type=float, default=1.0,
+                    help="images are resized by this factor before the network")
+    ap.add_argument("--vi-labels", choices=["ir", "grabcut"], default="ir",
+                    help="visible labels: the infrared partner's (registered pairs) or "
+                         "GrabCut in the visible boxes")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint-every", type=int, default=200)
     ap.add_argument("--log-every", type=int, default=20)
+    ap.add_argument("--snapshots", action="store_true",
+                    help="also write the weights at every checkpoint to OUT.stepN.pt")
     ap.add_argument("--device", default=None, help="default: cuda when present, else cpu")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--label-cache", type=Path, default=None,
                     help="pseudo-label cache (.npz; default OUT.labels.npz)")
+    ap.add_argument("--no-calibrate", action="store_true",
+                    help="keep threshold 0.5 / no minimum area instead of choosing them on "
+                         "the training infrared images (person box F1)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args()
@@ -101,7 +116,8 @@ def main() -> None:
         if len(crop) != 2 or any(c % 8 or c < 64 for c in crop):
             raise ValueError(f"--crop {args.crop!r} must be two multiples of 8, >= 64")
         conf = SamConfig(in_channels=1, width=args.width, dim=args.dim,
-                         attention=args.attention, classes=classes)
+                         attention=args.attention, classes=classes,
+                         input_scale=args.input_scale)
         names = list_names(args.data)
     except (ValueError, FileNotFoundError) as exc:
         sys.exit(f"error: {exc}")
@@ -119,7 +135,8 @@ def main() -> None:
     train_names, val_names = split_names(names)
     images = load_images(args.data, train_names, args.modalities.split(","))
     labels = cached_labels(args.data, images, classes, args.label_cache
-                           or args.out.with_name(args.out.name + ".labels.npz"))
+                           or args.out.with_name(args.out.name + ".labels.npz"),
+                           args.vi_labels)
     print(f"{len(train_names)} train pairs ({len(images)} images), {len(val_names)} validation "
           f"pairs; classes {classes}; device {device}", flush=True)
     model = SAM(conf).to(device)
@@ -148,7 +165,7 @@ def main() -> None:
     t0 = time.perf_counter()
     bar = tqdm(range(start + 1, args.steps + 1), initial=start, total=args.steps, unit="step")
     for step in bar:
-        xs, ys = zip(*(sample(images[i].grey, labels[i], crop, rng)
+        xs, ys = zip(*(sample(images[i].grey, labels[i], crop, rng, args.input_scale)
                        for i in rng.integers(len(images), size=args.batch)), strict=True)
         x = torch.from_numpy(np.stack(xs)).to(device)
         y = torch.from_numpy(np.stack(ys)).to(device)
@@ -170,13 +187,29 @@ def main() -> None:
                         "sched": sched.state_dict(), "rng": rng.bit_generator.state,
                         "torch_rng": torch.get_rng_state(), "step": step, "steps": args.steps,
                         "config": conf.__dict__ | {"classes": classes}}, ckpt_path)
+            if args.snapshots and step < args.steps:
+                snap = copy.deepcopy(model).cpu().eval()
+                save_sam(snap, args.out.with_name(f"{args.out.stem}.step{step}{args.out.suffix}"),
+                         {"step": step, "steps": args.steps})
     bar.close()
     model.eval()
     meta = {"data": str(args.data), "steps": args.steps, "batch": args.batch, "crop": crop,
             "lr": args.lr, "w": args.w, "seed": args.seed, "modalities": args.modalities,
+            "vi_labels": args.vi_labels,
             "train_pairs": len(train_names), "validation_pairs": len(val_names),
             "seconds": time.perf_counter() - t0, "device": device}
-    save_sam(model.cpu(), args.out, meta)
+    model = model.cpu()
+    if "person" in classes and not args.no_calibrate:
+        cal = calibrate(model, args.data, train_names)
+        model.conf = dataclasses.replace(model.conf, threshold=cal["threshold"],
+                                         min_area=cal["min_area"])
+        best = [r for r in cal["table"] if r[:2] == [cal["threshold"], cal["min_area"]]][0]
+        meta["calibration"] = {"on": "train infrared person boxes", "threshold": best[0],
+                               "min_area": best[1], "recall": best[2], "precision": best[3],
+                               "f1": best[4]}
+        print(f"calibrated on the training images: threshold {best[0]}, min_area {best[1]} "
+              f"(train IR person box recall {best[2]:.3f}, precision {best[3]:.3f})")
+    save_sam(model, args.out, meta)
     print(f"wrote {args.out}: {json.dumps(meta)}")
 
 

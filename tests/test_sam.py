@@ -312,6 +312,51 @@ def test_hot_region_keeps_every_warm_part_of_a_person():
     assert not region[:15].any() and not region[105:].any()  # nothing outside the box
 
 
+def test_visible_images_take_the_label_of_their_infrared_partner():
+    from datasets.msrs_seg import SegImage, pseudo_label
+    from sadnet_sfm.io.boxes import YoloBox
+
+    rng = np.random.default_rng(1)
+    ir = rng.integers(20, 50, (80, 100)).astype(np.uint8)
+    ir[20:60, 40:52] = 210
+    box = YoloBox(0, 0.46, 0.5, 0.2, 0.6)
+    ir_img = SegImage("a.png", "ir", ir, np.dstack([ir] * 3), [box])
+    vis = rng.integers(0, 255, (80, 100, 3)).astype(np.uint8)
+    vi_img = SegImage("a.png", "vi", vis[..., 0], vis, [])  # no visible box at all
+    want = pseudo_label(ir_img, ("person",))
+    assert want[0, 20:60, 40:52].mean() > 0.9 and not want[0, :, :30].any()
+    assert np.array_equal(pseudo_label(vi_img, ("person",), partner=ir_img), want)
+    assert not pseudo_label(vi_img, ("person",)).any()  # own (empty) boxes: nothing
+    with pytest.raises(ValueError, match="partner"):
+        pseudo_label(vi_img, ("person",), partner=vi_img)
+
+
+def test_input_scale_threshold_and_small_components(tmp_path: Path):
+    import dataclasses
+
+    from sadnet_sfm.segment.learned import drop_small, sam_masks, sam_probabilities
+
+    m = np.zeros((30, 40), bool)
+    m[2:4, 2:4] = True  # 4 px
+    m[10:20, 10:20] = True  # 100 px
+    assert drop_small(m, 5).sum() == 100 and drop_small(m, 0).sum() == 104
+    torch.manual_seed(0)
+    model = SAM(SamConfig(width=4, dim=8, input_scale=2.0)).eval()
+    img = np.random.default_rng(0).integers(0, 255, (36, 52)).astype(np.uint8)
+    prob = sam_probabilities(model, img)
+    assert prob.shape == (1, 36, 52)
+    x = torch.from_numpy(np.zeros((1, 1, 72, 104), np.float32))
+    assert model(x).shape[2:] == (9, 13)  # the 1/8 grid of the image at twice its size
+    t = float(np.median(prob))
+    model.conf = dataclasses.replace(model.conf, threshold=t)
+    assert np.array_equal(sam_masks(model, img), prob > t)
+    path = tmp_path / "s.pt"
+    save_sam(model, path)
+    assert load_sam(path).conf.threshold == t and load_sam(path).conf.input_scale == 2.0
+    with pytest.raises(ValueError, match="threshold"):
+        SamConfig(threshold=1.0)
+
+
 def test_train_sam_script_checkpoints_resumes_and_logs(tmp_path: Path):
     import json
     import subprocess
@@ -337,6 +382,11 @@ def test_train_sam_script_checkpoints_resumes_and_logs(tmp_path: Path):
     run = subprocess.run(base, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert load_sam(out).conf.classes == ("person",)
+    from datasets.msrs_seg import CALIBRATION_MIN_AREAS, CALIBRATION_THRESHOLDS
+
+    conf = load_sam(out).conf
+    assert conf.threshold in CALIBRATION_THRESHOLDS and conf.min_area in CALIBRATION_MIN_AREAS
+    assert "calibrated on the training images" in run.stdout
     log = [json.loads(line) for line in (tmp_path / "w.pt.log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3, 4]
     again = subprocess.run(base, capture_output=True, text=True, timeout=300)

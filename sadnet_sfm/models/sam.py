@@ -17,7 +17,9 @@ Ablation (i) (``attention``): ``"both"`` (the paper), ``"lws"`` or ``"aesp"``; t
 branch is replaced by F itself, so the prediction head is the same in all three. Windows at
 the border are zero-padded and the padded tokens are masked out of the attention.
 Loss: the weighted BCE of Sec. III-D with w = 0.7 (:func:`weighted_bce`). Masks are
-``R > DECISION_THRESHOLD`` (0.5) after bilinear upsampling of the 1/8 logits.
+``R > conf.threshold`` after bilinear upsampling of the 1/8 logits, on the image resized by
+``conf.input_scale``, without components under ``conf.min_area`` pixels
+(``segment.learned.sam_masks``).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ __all__ = ["SamConfig", "SAM", "window_attention", "strip_means", "weighted_bce"
 CHECKPOINT_FORMAT = "sadnet_sfm.sam.v1"
 ATTENTION_MODES = ("both", "lws", "aesp")
 STRIDE = 8
-#: threshold of the upsampled sROI probability R
+#: default threshold of the upsampled sROI probability R (``SamConfig.threshold``)
 DECISION_THRESHOLD = 0.5
 
 
@@ -59,6 +61,10 @@ class SamConfig:
         lws_blocks: window Transformer blocks, each followed by a conv block.
         attention: ``"both"``, ``"lws"`` or ``"aesp"`` (ablation (i)).
         classes: the class names, one output map each (e.g. ``("person",)``).
+        input_scale: images are resized by this factor before the network (1/8 of the
+            scaled image is the output grid; 2 gives a 1/4 grid of the original pixels).
+        threshold: decision threshold of the upsampled R (chosen on training images).
+        min_area: predicted components smaller than this (original pixels) are dropped.
     """
 
     in_channels: int = 1
@@ -69,6 +75,9 @@ class SamConfig:
     lws_blocks: int = 2
     attention: str = "both"
     classes: tuple[str, ...] = ("person",)
+    input_scale: float = 1.0
+    threshold: float = 0.5
+    min_area: int = 0
 
     def __post_init__(self) -> None:
         if self.in_channels not in (1, 3):
@@ -82,6 +91,11 @@ class SamConfig:
             raise ValueError("window, lws_blocks and width must be >= 1")
         if not self.classes:
             raise ValueError("classes must name at least one class")
+        if not 0.1 <= self.input_scale <= 8:
+            raise ValueError(f"input_scale must be in [0.1, 8], got {self.input_scale}")
+        if not 0.0 < self.threshold < 1.0 or self.min_area < 0:
+            raise ValueError(f"threshold must be in (0, 1) and min_area >= 0, got "
+                             f"{self.threshold}, {self.min_area}")
         object.__setattr__(self, "classes", tuple(str(c) for c in self.classes))
 
 

@@ -33,7 +33,7 @@ from sadnet_sfm.models.sam import (
 logger = logging.getLogger("sadnet_sfm")
 
 __all__ = ["ExamplesConfig", "segment_sam", "segment_from_examples", "sam_probabilities",
-           "image_tensor"]
+           "sam_masks", "drop_small", "image_tensor"]
 
 
 def _check_image(name: str, img: np.ndarray) -> None:
@@ -60,13 +60,15 @@ def image_tensor(img: np.ndarray, in_channels: int) -> torch.Tensor:
 def sam_probabilities(model: SAM, img: np.ndarray, device: str = "cpu",
                       max_side: int | None = None) -> np.ndarray:
     """float32 (K, H, W) sROI probabilities of ``model`` on one image (uint8 grey / RGB),
-    optionally computed at a longest side of ``max_side`` px and resized back."""
+    computed at a longest side of ``max_side`` px (default: the image resized by
+    ``model.conf.input_scale``) and resized back."""
     h, w = img.shape[:2]
     work = img
-    if max_side is not None and max(h, w) != max_side:
-        s = max_side / max(h, w)
+    s = (max_side / max(h, w) if max_side is not None
+         else float(model.conf.input_scale))
+    if s != 1.0:
         work = cv2.resize(img, (max(8, round(w * s)), max(8, round(h * s))),
-                          interpolation=cv2.INTER_AREA)
+                          interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
     model.eval()
     x = image_tensor(work, model.conf.in_channels).to(device)
     prob = model.probabilities(x)[0].float().cpu().numpy()
@@ -75,9 +77,30 @@ def sam_probabilities(model: SAM, img: np.ndarray, device: str = "cpu",
     return prob
 
 
+def drop_small(mask: np.ndarray, min_area: int) -> np.ndarray:
+    """bool (H, W) ``mask`` without its 8-connected components under ``min_area`` pixels."""
+    if min_area <= 0 or not mask.any():
+        return mask
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_area
+    keep[0] = False
+    return keep[lab]
+
+
+def sam_masks(model: SAM, img: np.ndarray, device: str = "cpu",
+              threshold: float | None = None) -> np.ndarray:
+    """bool (K, H, W) masks of ``model`` on one image: probabilities
+    (:func:`sam_probabilities`) above ``threshold`` (default ``model.conf.threshold``),
+    components under ``model.conf.min_area`` pixels dropped."""
+    conf = model.conf
+    t = conf.threshold if threshold is None else threshold
+    prob = sam_probabilities(model, img, device)
+    return np.stack([drop_small(p > t, conf.min_area) for p in prob])
+
+
 def segment_sam(images: Mapping[str, np.ndarray], weights: str | Path,
                 classes: Sequence[str] | None = None, device: str = "cpu",
-                threshold: float = DECISION_THRESHOLD) -> dict[str, np.ndarray]:
+                threshold: float | None = None) -> dict[str, np.ndarray]:
     """Masks of a trained SAM, each image predicted alone.
 
     Args:
@@ -85,7 +108,7 @@ def segment_sam(images: Mapping[str, np.ndarray], weights: str | Path,
         weights: checkpoint of ``pipelines/train_sam.py``.
         classes: union of these classes' maps (None = every class the weights know).
         device: torch device.
-        threshold: threshold of the sROI probability R.
+        threshold: threshold of the sROI probability R (None: the one of the weights).
 
     Returns:
         name -> bool (H, W) mask.
@@ -104,8 +127,7 @@ def segment_sam(images: Mapping[str, np.ndarray], weights: str | Path,
     out = {}
     for name, img in images.items():
         _check_image(name, img)
-        prob = sam_probabilities(model, img, device)
-        out[name] = (prob[idx] > threshold).any(axis=0)
+        out[name] = sam_masks(model, img, device, threshold)[idx].any(axis=0)
     return out
 
 
