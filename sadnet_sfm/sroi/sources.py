@@ -120,8 +120,8 @@ def sam_sroi(image: np.ndarray, weights: str | Path | None = None,
     """sROI predicted by a trained SAM network from ``image`` alone, grown by ``grow_px``."""
     if weights is None:
         raise ValueError("sROI source 'sam' needs weights=<checkpoint of pipelines/train_sam.py>")
-    from sadnet_sfm.models.sam import DECISION_THRESHOLD, load_sam
-    from sadnet_sfm.segment.learned import sam_probabilities
+    from sadnet_sfm.models.sam import load_sam
+    from sadnet_sfm.segment.learned import sam_masks
 
     path = Path(weights)
     key = (str(path.resolve()), path.stat().st_mtime if path.is_file() else 0.0, device)
@@ -134,9 +134,9 @@ def sam_sroi(image: np.ndarray, weights: str | Path | None = None,
     bad = [c for c in wanted if c not in known]
     if bad:
         raise ValueError(f"SAM weights {path} know the classes {list(known)}, not {bad}")
-    prob = sam_probabilities(model, _rgb_u8(image) if model.conf.in_channels == 3
-                             else _grey_u8(image), device)
-    mask = (prob[[known.index(c) for c in wanted]] > DECISION_THRESHOLD).any(axis=0)
+    masks = sam_masks(model, _rgb_u8(image) if model.conf.in_channels == 3
+                      else _grey_u8(image), device)
+    mask = masks[[known.index(c) for c in wanted]].any(axis=0)
     if grow_px > 0 and mask.any():
         size = 2 * int(grow_px) + 1
         mask = cv2.dilate(mask.astype(np.uint8), np.ones((size, size), np.uint8)) > 0
