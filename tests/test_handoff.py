@@ -35,61 +35,9 @@ from sadnet_sfm.io.reference import load_reference
 ROT_TOL_DEG = 1e-6
 
 
-def make_synthetic_run(root: Path, num_views: int = 4, width: int = 160, height: int = 120,
-                       focal: float = 130.0, surface_step: int = 25) -> dict:
-    """A run folder ``root/out`` on the rendered demo scene: ``sparse/0`` with the true
-    cameras, object points (mesh vertices) and room points (mostly outside the masks),
-    ``database.db`` (keypoints = the observations; matches of consecutive images = the
-    shared tracks plus 10 wrong ones; verified inliers = the shared tracks) and a
-    ``report.json`` naming the images and masks folders."""
-    from sadnet_sfm.scenes.synthetic import SceneConfig, render_scene, write_scene
-    from sadnet_sfm.sfm.database import write_database
-    from sadnet_sfm.sfm.evaluate import reconstruction_from_reference
-
-    scene = render_scene(SceneConfig(num_views=num_views, width=width, height=height,
-                                     focal=focal, supersample=1))
-    write_scene(scene, root / "scene")
-    ref = load_reference(root / "scene" / "reference.json")
-    obj = np.asarray(scene.object_mesh.vertices)[::surface_step]
-    room = np.random.default_rng(0).uniform(-3.5, 3.5, (40, 3))
-    room = room[np.abs(room).max(axis=1) > 1.5]  # away from the object
-    rec = reconstruction_from_reference(ref, np.concatenate([obj, room]))
-    out = root / "out"
-    (out / "sparse" / "0").mkdir(parents=True)
-    rec.write(str(out / "sparse" / "0"))
-    (out / "report.json").write_text(json.dumps({"extra": {
-        "images_dir": str(root / "scene" / "images"),
-        "masks_dir": str(root / "scene" / "masks")}}))
-    by_name = {im.name: im for im in rec.images.values()}
-    kps = {n: np.array([p.xy for p in by_name[n].points2D]).reshape(-1, 2) - 0.5
-           for n in scene.names}
-    rng = np.random.default_rng(1)
-    matches, tvgs = {}, {}
-    for a, b in zip(scene.names[:-1], scene.names[1:], strict=True):
-        ia, ib = by_name[a].image_id, by_name[b].image_id
-        good = []
-        for p in rec.points3D.values():
-            els = {el.image_id: el.point2D_idx for el in p.track.elements}
-            if ia in els and ib in els:
-                good.append((els[ia], els[ib]))
-        good = np.array(good, dtype=np.int64).reshape(-1, 2)
-        bad = np.stack([rng.integers(0, len(kps[a]), 10), rng.integers(0, len(kps[b]), 10)], 1)
-        matches[(a, b)] = np.concatenate([good, bad])
-        tvg = pycolmap.TwoViewGeometry()
-        tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-        tvg.inlier_matches = good.astype(np.uint32)
-        tvgs[(a, b)] = tvg
-    cams = [(n, rec.cameras[by_name[n].camera_id]) for n in scene.names]
-    write_database(out / "database.db", cams, kps, matches, two_view_geometries=tvgs)
-    masks = {n: cv2.imread(str(root / "scene" / "masks" / f"{n}.png"), 0) > 0
-             for n in scene.names}
-    return {"out": out, "rec": rec, "masks": masks, "scene": scene, "surface": obj,
-            "root": root}
-
-
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    return make_synthetic_run(tmp_path_factory.mktemp("handoff"))
+def run(tmp_path_factory, synthetic_run):
+    return synthetic_run(tmp_path_factory.mktemp("handoff"))
 
 
 def _poses(rec: pycolmap.Reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -1,4 +1,5 @@
-"""Mapping options and starting the incremental mapper from an existing model."""
+"""Mapping options and starting the incremental mapper from an existing model
+(``point_database`` and the other fixtures: tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -14,20 +15,8 @@ from sadnet_sfm.sfm.database import (
     write_two_view_geometries,
 )
 from sadnet_sfm.sfm.mapping import MappingConfig, incremental_options, run_mapping_models
-from tests.test_database import _camera, _sim3_centre_error, synthetic_scene
 
 CONF = MappingConfig(ba_refine_focal_length=False, ba_refine_extra_params=False)
-
-
-def _database(tmp_path, n_images: int = 6):
-    names, centres, kps, matches = synthetic_scene(n_images=n_images)
-    cams = {n: _camera() for n in names}
-    db_path = tmp_path / "database.db"
-    write_database(db_path, [(n, cams[n]) for n in names], kps, matches, shared_camera=True)
-    write_two_view_geometries(db_path, estimate_two_view_geometries(cams, kps, matches,
-                                                                    VerificationConfig()))
-    (tmp_path / "images").mkdir()
-    return db_path, names, centres
 
 
 def test_incremental_options_global_ba_tolerance():
@@ -36,8 +25,8 @@ def test_incremental_options_global_ba_tolerance():
     assert incremental_options(loose, "img").ba_global_function_tolerance == pytest.approx(1e-4)
 
 
-def test_mapping_from_input_model_registers_the_rest(tmp_path):
-    db_path, names, centres = _database(tmp_path)
+def test_mapping_from_input_model_registers_the_rest(tmp_path, point_database, centre_error):
+    db_path, names, centres = point_database(tmp_path)
     rec = run_mapping_models(db_path, tmp_path / "images", tmp_path / "a", options=CONF)[0]
     assert rec.num_reg_images() == len(names)
     start = pycolmap.Reconstruction(rec)
@@ -51,7 +40,7 @@ def test_mapping_from_input_model_registers_the_rest(tmp_path):
                               input_model=start)
     new = recs[0]
     assert new.num_reg_images() == len(names)
-    assert _sim3_centre_error(new, names, centres) < 1e-3
+    assert centre_error(new, names, centres) < 1e-3
     # the start model's frame is kept (up to the BA's refinement), not re-initialised
     by_name = {im.name: im for im in new.images.values()}
     n = next(iter(kept_pose))
@@ -59,17 +48,17 @@ def test_mapping_from_input_model_registers_the_rest(tmp_path):
     assert not (tmp_path / "b" / ".mapping_tmp").exists()
 
 
-def test_input_model_needs_incremental(tmp_path):
-    db_path, _, _ = _database(tmp_path, n_images=3)
+def test_input_model_needs_incremental(tmp_path, point_database):
+    db_path, _, _ = point_database(tmp_path, n_images=3)
     with pytest.raises(ValueError, match="incremental"):
         run_mapping_models(db_path, tmp_path / "images", tmp_path / "o", "global", CONF,
                            pycolmap.Reconstruction())
 
 
-def test_robust_final_ba_resists_a_gross_observation(tmp_path):
+def test_robust_final_ba_resists_a_gross_observation(tmp_path, point_database, centre_error):
     from sadnet_sfm.sfm.mapping import final_bundle_adjustment
 
-    db_path, names, centres = _database(tmp_path)
+    db_path, names, centres = point_database(tmp_path)
     rec = run_mapping_models(db_path, tmp_path / "images", tmp_path / "a", options=CONF)[0]
     # move one observation of 20% of the points by 30 px (wrong matches kept in the tracks)
     ids = sorted(rec.point3D_ids())[::5]
@@ -83,16 +72,16 @@ def test_robust_final_ba_resists_a_gross_observation(tmp_path):
         final_bundle_adjustment(r, MappingConfig(ba_refine_focal_length=False,
                                                  ba_refine_extra_params=False,
                                                  final_ba_loss=loss, final_filter_rel=0.0))
-        errors[loss] = _sim3_centre_error(r, names, centres)
+        errors[loss] = centre_error(r, names, centres)
     assert errors["trivial"] > 1e-3  # the corrupted observations do pull a squared loss
     assert errors["cauchy"] < 0.5 * errors["trivial"], errors
     with pytest.raises(ValueError, match="final_ba_loss"):
         MappingConfig(final_ba_loss="l2")
 
 
-def _corrupted_model(tmp_path, every: int = 5, offset: float = 30.0):
+def _corrupted_model(point_database, tmp_path, every: int = 5, offset: float = 30.0):
     """A mapped synthetic model with one observation of every ``every``-th point moved."""
-    db_path, names, centres = _database(tmp_path)
+    db_path, names, centres = point_database(tmp_path)
     rec = run_mapping_models(db_path, tmp_path / "images", tmp_path / "a", options=CONF)[0]
     ids = sorted(rec.point3D_ids())[::every]
     moved = []
@@ -104,10 +93,10 @@ def _corrupted_model(tmp_path, every: int = 5, offset: float = 30.0):
     return rec, moved, names, centres
 
 
-def test_filter_observations_removes_the_gross_ones(tmp_path):
+def test_filter_observations_removes_the_gross_ones(tmp_path, point_database):
     from sadnet_sfm.sfm.mapping import filter_observations, reprojection_errors
 
-    rec, moved, _, _ = _corrupted_model(tmp_path)
+    rec, moved, _, _ = _corrupted_model(point_database, tmp_path)
     n_obs = rec.compute_num_observations()
     removed = filter_observations(rec, 10.0, min_obs_per_image=0)
     # each moved observation goes; a track of two then loses its point (two observations)
@@ -118,10 +107,10 @@ def test_filter_observations_removes_the_gross_ones(tmp_path):
     assert worst <= 10.0
 
 
-def test_filter_observations_keeps_a_minimum_per_image(tmp_path):
+def test_filter_observations_keeps_a_minimum_per_image(tmp_path, point_database):
     from sadnet_sfm.sfm.mapping import filter_observations, reprojection_errors
 
-    rec, _, _, _ = _corrupted_model(tmp_path, every=2)
+    rec, _, _, _ = _corrupted_model(point_database, tmp_path, every=2)
     counts = {i: len(e) for i, (e, _) in reprojection_errors(rec).items()}
     bad = {i: int((e > 10.0).sum()) for i, (e, _) in reprojection_errors(rec).items()}
     n_obs = rec.compute_num_observations()
@@ -140,25 +129,26 @@ def test_filter_observations_keeps_a_minimum_per_image(tmp_path):
         MappingConfig(final_filter_rel=-1.0)
 
 
-def test_final_filter_frees_a_squared_loss_from_gross_observations(tmp_path):
+def test_final_filter_frees_a_squared_loss_from_gross_observations(tmp_path, point_database,
+                                                                   centre_error):
     from sadnet_sfm.sfm.mapping import final_bundle_adjustment
 
-    rec, _, names, centres = _corrupted_model(tmp_path)
+    rec, _, names, centres = _corrupted_model(point_database, tmp_path)
     errors = {}
     for rel in (0.0, 2.0):
         r = pycolmap.Reconstruction(rec)
         final_bundle_adjustment(r, MappingConfig(ba_refine_focal_length=False,
                                                  ba_refine_extra_params=False,
                                                  final_ba_loss="trivial", final_filter_rel=rel))
-        errors[rel] = _sim3_centre_error(r, names, centres)
+        errors[rel] = centre_error(r, names, centres)
     assert errors[0.0] > 1e-3
     assert errors[2.0] < 0.2 * errors[0.0], errors
 
 
-def test_retriangulate_rebuilds_tracks_from_the_database(tmp_path):
+def test_retriangulate_rebuilds_tracks_from_the_database(tmp_path, point_database, centre_error):
     from sadnet_sfm.sfm.mapping import retriangulate
 
-    db_path, names, centres = _database(tmp_path)
+    db_path, names, centres = point_database(tmp_path)
     conf = dataclasses.replace(CONF, final_retriangulate=False)
     rec = run_mapping_models(db_path, tmp_path / "images", tmp_path / "a", options=conf)[0]
     # drop half of the points: the triangulator must build them again from the matches
@@ -170,14 +160,15 @@ def test_retriangulate_rebuilds_tracks_from_the_database(tmp_path):
                         tmp_path / "images")
     assert new.num_points3D() > 0.9 * n
     assert new.num_reg_images() == rec.num_reg_images()
-    assert _sim3_centre_error(new, names, centres) < 0.05
+    assert centre_error(new, names, centres) < 0.05
 
 
-def test_global_mapping_keeps_the_verified_geometries_and_retriangulates(tmp_path):
+def test_global_mapping_keeps_the_verified_geometries_and_retriangulates(
+        tmp_path, point_scene, pinhole_camera, centre_error):
     from sadnet_sfm.sfm.database import read_database
 
-    names, centres, kps, matches = synthetic_scene(n_images=6)
-    cams = {n: _camera() for n in names}
+    names, centres, kps, matches = point_scene(n_images=6)
+    cams = {n: pinhole_camera() for n in names}
     db_path = tmp_path / "database.db"
     write_database(db_path, [(n, cams[n]) for n in names], kps, matches, shared_camera=True)
     write_two_view_geometries(db_path, estimate_two_view_geometries(cams, kps, matches,
@@ -201,7 +192,7 @@ def test_global_mapping_keeps_the_verified_geometries_and_retriangulates(tmp_pat
     assert geometries() == before
     rec = recs[0]
     assert rec.num_reg_images() == len(names)
-    assert _sim3_centre_error(rec, names, centres) < 0.05
+    assert centre_error(rec, names, centres) < 0.05
     # the re-triangulation from the verified matches keeps or adds points, never loses
     assert rec.num_points3D() >= plain.num_points3D()
     assert not (tmp_path / "b" / ".mapping_tmp").exists()

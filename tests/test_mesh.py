@@ -9,13 +9,12 @@ import numpy as np
 import pytest
 
 from sadnet_sfm.handoff.mesh import MeshConfig, mesh_reconstruction
-from tests.test_handoff import make_synthetic_run
 
 
 @pytest.fixture(scope="module")
-def meshed(tmp_path_factory):
-    run = make_synthetic_run(tmp_path_factory.mktemp("mesh"), num_views=16, width=320,
-                             height=240, focal=260, surface_step=4)
+def meshed(tmp_path_factory, synthetic_run):
+    run = synthetic_run(tmp_path_factory.mktemp("mesh"), num_views=16, width=320,
+                        height=240, focal=260, surface_step=4)
     res = mesh_reconstruction(run["out"])
     return run, res
 

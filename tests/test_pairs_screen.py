@@ -18,7 +18,6 @@ from sadnet_sfm.sfm.pipeline import (
     reconstruct_config_from_dict,
 )
 from sadnet_sfm.types import ImageFeatures
-from tests.test_baseline import render_corner_scene
 
 GRID = 30  # 30 x 30 sROI cells, stride 8: a 240 x 240 image
 F_PX = 300.0
@@ -132,8 +131,8 @@ def test_cli_screen_flags():
     assert args.screen is None and args.screen_min_inliers is None
 
 
-def test_reconstruct_with_screen(tmp_path):
-    scene = render_corner_scene(tmp_path / "scene")
+def test_reconstruct_with_screen(tmp_path, corner_scene):
+    scene = corner_scene(tmp_path / "scene")
     out = tmp_path / "out"
     conf = ReconstructConfig(matcher="hdm", screen=True)
     rep = reconstruct(scene["images"], scene["masks"], out, conf)

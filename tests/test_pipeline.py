@@ -10,15 +10,14 @@ import pycolmap
 import pytest
 
 from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct, reconstruct_config_from_dict
-from tests.test_baseline import render_corner_scene, sim3_centre_error
 
 OUTPUTS = ("database.db", "pairs.txt", "sparse/0/images.bin", "points.ply", "points.glb",
            "report.json", "config.json")
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    return render_corner_scene(tmp_path_factory.mktemp("corner"))
+def scene(tmp_path_factory, corner_scene):
+    return corner_scene(tmp_path_factory.mktemp("corner"))
 
 
 @pytest.mark.parametrize(
@@ -31,7 +30,7 @@ def scene(tmp_path_factory):
     ],
     ids=["sift", "hdm", "hdm-colmapverif", "hdm-global"],
 )
-def test_reconstruct_recovers_cameras(scene, tmp_path, conf):
+def test_reconstruct_recovers_cameras(scene, tmp_path, conf, centre_error):
     out = tmp_path / "out"
     rep = reconstruct(scene["images"], scene["masks"], out, conf)
     for f in OUTPUTS:
@@ -40,7 +39,7 @@ def test_reconstruct_recovers_cameras(scene, tmp_path, conf):
     assert rep.object_fraction is not None and rep.object_fraction > 0.95
     assert rep.mean_reprojection_error_px < 1.5
     rec = pycolmap.Reconstruction(out / "sparse" / "0")
-    assert sim3_centre_error(rec, scene["names"], scene["centres"]) < 5e-2
+    assert centre_error(rec, scene["names"], scene["centres"]) < 5e-2
     saved = json.loads((out / "config.json").read_text())
     assert reconstruct_config_from_dict(saved) == conf
 
@@ -83,7 +82,7 @@ FOX = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "multivie
 @pytest.mark.slow
 @pytest.mark.skipif(not (FOX / "images").is_dir(), reason=f"real data not found at {FOX}")
 @pytest.mark.parametrize("matcher", ["sift", "hdm"])
-def test_fox_first_12_views(tmp_path, matcher):
+def test_fox_first_12_views(tmp_path, matcher, centre_error):
     """12 consecutive fox views at 1024 px, masked: all registered, centres within 5 %
     of instant-ngp's (COLMAP) reference after Sim(3) (measured: sift 0.95 %, hdm 2.9 %)."""
     images, masks = tmp_path / "images", tmp_path / "masks"
@@ -100,7 +99,7 @@ def test_fox_first_12_views(tmp_path, matcher):
     assert rep.num_registered == 12
     assert rep.object_fraction > 0.95
     rec = pycolmap.Reconstruction(tmp_path / "out" / "sparse" / "0")
-    assert sim3_centre_error(rec, names, np.array([centres[n] for n in names])) < 5e-2
+    assert centre_error(rec, names, np.array([centres[n] for n in names])) < 5e-2
 
 
 def test_given_intrinsics_are_kept_fixed_unless_asked():

@@ -12,12 +12,11 @@ import numpy as np
 import pytest
 
 from sadnet_sfm.handoff.viewer import write_viewer
-from tests.test_handoff import make_synthetic_run
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    return make_synthetic_run(tmp_path_factory.mktemp("viewer"))
+def run(tmp_path_factory, synthetic_run):
+    return synthetic_run(tmp_path_factory.mktemp("viewer"))
 
 
 def _status(page: str) -> dict[str, str]:
