@@ -10,7 +10,9 @@
   ray-cast into pinhole cameras;
 - ``synthetic_run(root, ...)``: a finished run folder on the rendered demo scene (true
   cameras, object and room points, database, report.json);
-- ``centre_error(rec, names, centres)``: camera-centre error after a Sim(3) alignment.
+- ``centre_error(rec, names, centres)``: camera-centre error after a Sim(3) alignment;
+- ``grey_texture(h, w, seed)``: float32 (H, W) in [0, 1], blurred noise at two scales
+  (SIFT-friendly texture).
 
 Each fixture returns a function, so that a test picks its own sizes and folder.
 """
@@ -127,7 +129,16 @@ def _centre_error(rec: pycolmap.Reconstruction, names: list[str], centres: np.nd
     return float(np.abs(aligned - gt).max() / np.linalg.norm(gt - gt.mean(0), axis=1).mean())
 
 
-# ---- the textured cube corner (rendered images) --------------------------------------------
+# ---- textures and the textured cube corner (rendered images) ---------------------------------
+
+
+def _grey_texture(h: int, w: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w), np.float32)
+    for s in (1.5, 4.0):
+        img += cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), s)
+    img -= img.min()
+    return img / img.max()
 
 
 def _texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
@@ -292,6 +303,11 @@ def point_database() -> Callable[..., tuple[Path, list[str], np.ndarray]]:
 @pytest.fixture(scope="session")
 def centre_error() -> Callable[[pycolmap.Reconstruction, list[str], np.ndarray], float]:
     return _centre_error
+
+
+@pytest.fixture(scope="session")
+def grey_texture() -> Callable[..., np.ndarray]:
+    return _grey_texture
 
 
 @pytest.fixture(scope="session")

@@ -18,15 +18,6 @@ from sadnet_sfm.matching.hdm import extract_features
 from sadnet_sfm.sroi.grid import sroi_grid_keypoints
 
 
-def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    img = np.zeros((h, w), np.float32)
-    for s in (1.5, 4.0):
-        img += cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), s)
-    img -= img.min()
-    return img / img.max()
-
-
 def test_registry(monkeypatch):
     # load every backend into the real registry first: a backend module imported while the
     # copy below is in place would register there only, and (cached) never again, which
@@ -54,9 +45,9 @@ def test_registry(monkeypatch):
         register_descriptor("rootsift")(Constant)
 
 
-def test_rootsift_properties_and_shift_invariance():
+def test_rootsift_properties_and_shift_invariance(grey_texture):
     h, w = 160, 200
-    img = _texture(h, w)
+    img = grey_texture(h, w)
     shift = (3.4, -1.6)
     a = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
     img2 = cv2.warpAffine(img, a, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
@@ -83,9 +74,9 @@ def test_rootsift_properties_and_shift_invariance():
         desc(np.zeros((8, 8, 3), np.float32), kp[:1])
 
 
-def test_extract_features_end_to_end():
+def test_extract_features_end_to_end(grey_texture):
     h, w = 96, 128
-    img = _texture(h, w, 2)
+    img = grey_texture(h, w, 2)
     yy, xx = np.mgrid[:h, :w]
     mask = (xx - 64) ** 2 + (yy - 48) ** 2 <= 40**2
     f = extract_features(img, mask, get_descriptor("rootsift"))

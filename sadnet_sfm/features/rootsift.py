@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from sadnet_sfm.features.base import register_descriptor
+from sadnet_sfm.features.sift import rootsift_normalise
 
 __all__ = ["RootSIFT"]
 
@@ -73,11 +74,7 @@ class RootSIFT:
                 f"OpenCV SIFT returned {0 if desc is None else len(out_kps)} descriptors for "
                 f"{n} keypoints; check that the keypoints lie inside the {image.shape} image"
             )
-        desc = desc.astype(np.float32)
-        desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)  # L1 (SIFT is >= 0)
-        np.sqrt(desc, out=desc)
-        desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
-        return desc
+        return rootsift_normalise(desc)
 
     @staticmethod
     def _orient(img8: np.ndarray, kps: list) -> list:

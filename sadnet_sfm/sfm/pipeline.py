@@ -33,6 +33,7 @@ import numpy as np
 
 from sadnet_sfm.config import from_dict, to_dict, write_config
 from sadnet_sfm.features.base import get_descriptor
+from sadnet_sfm.features.sift import detect_rootsift
 from sadnet_sfm.io.images import (
     camera_for_image,
     image_size,
@@ -282,30 +283,6 @@ def _resize_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return out.astype(bool)
 
 
-def sift_features(
-    grey: np.ndarray, mask: np.ndarray, max_features: int = 4096
-) -> tuple[np.ndarray, np.ndarray]:
-    """OpenCV SIFT keypoints inside ``mask`` with RootSIFT descriptors.
-
-    Args:
-        grey: float32 (H, W) in [0, 1]; mask: bool (H, W).
-
-    Returns:
-        keypoints float32 (N, 2) (OpenCV: pixel centres at integers, like ours),
-        descriptors float32 (N, 128), L2-normalised RootSIFT.
-    """
-    img = np.clip(grey * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    sift = cv2.SIFT_create(nfeatures=int(max_features))
-    kps, desc = sift.detectAndCompute(img, mask.astype(np.uint8) * 255)
-    if desc is None or len(kps) == 0:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
-    xy = np.array([k.pt for k in kps], dtype=np.float32)
-    desc = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
-    desc = np.sqrt(desc)
-    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
-    return xy, desc.astype(np.float32)
-
-
 def match_mutual_ratio(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np.ndarray:
     """Mutual nearest neighbours (L2) passing Lowe's ratio test; int64 (K, 2)."""
     if len(d0) < 2 or len(d1) < 2:
@@ -478,7 +455,8 @@ def _image_features(images_dir: Path, names: list[str], masks: dict[str, np.ndar
             if conf.matcher == "hdm":
                 return _hdm_features(images_dir, n, grey, scale, mask, masks[n], descriptor,
                                      dim, conf, Canonical())
-            xy, desc = sift_features(grey, mask, conf.sift_max_features)
+            found = detect_rootsift(grey, mask, conf.sift_max_features)
+            xy, desc = found.keypoints, found.descriptors
             xy_orig = ((xy + 0.5) / scale - 0.5).astype(np.float32)
             inside = _inside(masks[n], xy_orig)
             return (xy[inside], desc[inside]), xy_orig[inside], desc[inside]

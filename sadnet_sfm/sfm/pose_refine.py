@@ -23,6 +23,7 @@ import numpy as np
 import pycolmap
 import torch
 
+from sadnet_sfm.features.sift import detect_rootsift
 from sadnet_sfm.io.images import read_grey
 from sadnet_sfm.sfm.database import read_database, write_database
 from sadnet_sfm.sfm.mapping import MappingConfig, final_bundle_adjustment, incremental_options
@@ -73,20 +74,6 @@ class PoseRefineConfig:
         if self.max_features < 16 or not 0.0 < self.ratio <= 1.0 or self.max_epipolar_px <= 0:
             raise ValueError("PoseRefineConfig: max_features >= 16, ratio in (0, 1] and "
                              f"max_epipolar_px > 0, got {self}")
-
-
-def _sift(grey: np.ndarray, mask: np.ndarray, max_features: int) -> tuple[np.ndarray,
-                                                                          np.ndarray]:
-    """SIFT keypoints (N, 2) (pixel centres at integers) and RootSIFT (N, 128) in mask."""
-    img = np.clip(grey * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    kps, desc = cv2.SIFT_create(nfeatures=int(max_features)).detectAndCompute(
-        img, mask.astype(np.uint8) * 255)
-    if desc is None or len(kps) < 2:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
-    xy = np.array([k.pt for k in kps], np.float32)
-    desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))
-    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
-    return xy, desc.astype(np.float32)
 
 
 def _normalised(cam: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
@@ -167,7 +154,8 @@ def refine_with_sift(rec: pycolmap.Reconstruction, database_path: Path, images_d
         if mask.shape != grey.shape:
             mask = cv2.resize(mask.astype(np.uint8), grey.shape[::-1],
                               interpolation=cv2.INTER_NEAREST).astype(bool)
-        xy, desc = _sift(grey, mask, conf.max_features)
+        found = detect_rootsift(grey, mask, conf.max_features, min_keypoints=2)
+        xy, desc = found.keypoints, found.descriptors
         xy = ((xy + 0.5) / scale - 0.5).astype(np.float32)  # original pixels
         h, w = masks[n].shape
         r = np.clip(np.rint(xy[:, 1]).astype(int), 0, h - 1)

@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 import torch
 
+from sadnet_sfm.features.sift import detect_rootsift
 from sadnet_sfm.utils import torch_threads
 
 __all__ = [
@@ -196,18 +197,14 @@ def coarse_features(grey: np.ndarray, mask: np.ndarray,
     img = cv2.resize(img, size, interpolation=interp)
     m = cv2.resize(mask[r0:r1, c0:c1].astype(np.uint8) * 255, size,
                    interpolation=cv2.INTER_NEAREST)
-    kps, desc = cv2.SIFT_create(nfeatures=conf.max_features).detectAndCompute(img, m)
-    if desc is None or len(kps) < 2:
+    found = detect_rootsift(img, m > 0, conf.max_features, min_keypoints=2)
+    if len(found.keypoints) == 0:
         return empty
-    xy = np.array([k.pt for k in kps], np.float32)
-    ang = np.array([k.angle for k in kps], np.float32)
+    xy = found.keypoints
     # crop pixel (centres at integers) -> image pixel
     fx, fy = size[0] / (c1 - c0), size[1] / (r1 - r0)
     xy = np.stack([(xy[:, 0] + 0.5) / fx - 0.5 + c0, (xy[:, 1] + 0.5) / fy - 0.5 + r0], 1)
-    desc = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
-    desc = np.sqrt(desc)
-    desc /= np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
-    return CoarseFeatures(xy.astype(np.float32), desc.astype(np.float32), long_side, ang)
+    return CoarseFeatures(xy.astype(np.float32), found.descriptors, long_side, found.angles)
 
 
 def _mutual_ratio_batch(d0: torch.Tensor, others: torch.Tensor, sizes: torch.Tensor,
