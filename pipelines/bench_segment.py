@@ -2,7 +2,7 @@
 
     python pipelines/bench_segment.py --dataset lego --out outputs/bench_segment_lego
     python pipelines/bench_segment.py --dataset fox --out outputs/bench_segment_fox [--reconstruct]
-        [--cache DIR] [--config '{"tolerance_candidates": [0.2]}']
+        [--cache DIR --data DIR] [--config '{"tolerance_candidates": [0.2]}']
 
 Writes the masks (``OUT/masks``), ``OUT/iou.json`` (per-view IoU against the set's masks:
 lego's alpha, fox's GrabCut masks) and prints median / min / views below the targets.
@@ -67,6 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reconstruct", action="store_true")
     ap.add_argument("--cache", default=None,
                     help="keep/reuse the salient maps and quick cameras here")
+    ap.add_argument("--data", type=Path, default=None,
+                    help="where the prepared set goes (default OUT/data; reuse one so "
+                    "that --cache hits: lego's composites are written there)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s")
     root = multiview_root(args.dataset)
@@ -74,45 +77,52 @@ def main(argv: list[str] | None = None) -> int:
         print(f"../shared/data/multiview/{args.dataset} is absent", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    prep = (prepare_lego if args.dataset == "lego" else prepare_fox)(root, args.out / "data")
+    prep = (prepare_lego if args.dataset == "lego" else prepare_fox)(
+        root, args.data or args.out / "data")
     names = list_images(prep.images_dir)
     values = json.loads(args.config) if args.config else {}
     values["method"] = args.method
     if args.cache:
         values["cache_dir"] = args.cache
     conf = segment_config(values)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     report = segment_images(prep.images_dir, args.out / "masks", conf, overwrite=True)
-    seg_s = time.perf_counter() - t
+    seg_s, seg_cpu = time.perf_counter() - t, time.process_time() - c
     ious = mask_ious(args.out / "masks", prep.masks_dir, names)
     low = 0.90 if args.dataset == "lego" else 0.80
     result = {"dataset": args.dataset, "method": report["method"], "segment_s": seg_s,
+              "segment_cpu_s": seg_cpu,
               "timings_s": report["timings_s"], "iou": summary(ious, low), "per_view": ious,
               "replaced": [n for n, v in report["images"].items() if v["replaced_by_hull"]],
               "notes": report["notes"]}
     if args.reconstruct:
         from datasets.multiview import reference_intrinsics
         from sadnet_sfm.sfm.evaluate import evaluate_output
-        from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct
+        from sadnet_sfm.sfm.pipeline import MappingConfig, ReconstructConfig, reconstruct
 
-        conf_r = ReconstructConfig()
+        # lego: one mapper thread, as tests/test_real_sfm.py (the multi-threaded mapper is
+        # not repeatable there); fox: the intrinsics of transforms.json, as that test
+        conf_r = ReconstructConfig(mapping=MappingConfig(num_threads=1))
         if args.dataset == "fox":
             model, params = reference_intrinsics(prep.reference)
             conf_r = ReconstructConfig(intrinsics={"model": model, "params": params})
         for label, masks in (("given", prep.masks_dir), ("auto", args.out / "masks")):
             out = args.out / f"reconstruct_{label}"
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             reconstruct(prep.images_dir, masks, out, conf_r, overwrite=True)
-            wall = time.perf_counter() - t
+            wall, cpu = time.perf_counter() - t, time.process_time() - c
             evaluate_output(out, prep.reference, masks_dir=prep.masks_dir)
             rep = json.loads((out / "report.json").read_text())
             result[f"reconstruct_{label}"] = {
-                "wall_s": wall, "num_registered": rep["num_registered"],
+                "wall_s": wall, "cpu_s": cpu, "num_registered": rep["num_registered"],
                 "object_fraction_vs_given": rep["object_fraction"],
                 "rotation_deg_median": rep["pose_error"]["rotation_deg_median"],
                 "rotation_deg_max": rep["pose_error"]["rotation_deg_max"],
-                "center_rel_median": rep["pose_error"]["center_rel_median"]}
+                "center_rel_median": rep["pose_error"]["center_rel_median"],
+                "accurate_fraction": rep["pose_error"]["accurate_fraction"],
+                "masks_source": rep.get("extra", {}).get("masks_source")}
         result["segment_over_reconstruct"] = seg_s / result["reconstruct_given"]["wall_s"]
+        result["segment_over_reconstruct_cpu"] = seg_cpu / result["reconstruct_given"]["cpu_s"]
     (args.out / "iou.json").write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k != "per_view"}, indent=2))
     worst = sorted(ious, key=ious.get)[:8]

@@ -22,7 +22,7 @@ from sadnet_sfm.segment.multiview import (
     project_hull,
     visual_hull,
 )
-from sadnet_sfm.segment.refine import grabcut_refine
+from sadnet_sfm.segment.refine import colour_models, grabcut_refine
 from sadnet_sfm.segment.salient import salient_available
 
 
@@ -169,6 +169,37 @@ def test_grabcut_refine_recovers_a_disc_from_a_rough_prior() -> None:
     # a first guess that misses most of the object, inside a loose hull
     out = grabcut_refine(img, disc(95, 80, 20), hull=disc(104, 84, 52))
     assert _iou(out, truth) > 0.97
+
+
+def test_colour_models_of_other_views_recover_a_part_the_guess_misses() -> None:
+    rng = np.random.default_rng(1)
+    h, w = 160, 200
+
+    def view(x0: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        img = np.zeros((h, w, 3), np.uint8)
+        img[..., 1] = rng.integers(120, 200, (h, w))  # green noisy background
+        img[..., 0] = rng.integers(0, 60, (h, w))
+        red = np.zeros((h, w), bool)
+        blue = np.zeros((h, w), bool)
+        red[40:120, x0:x0 + 50] = True
+        blue[40:120, x0 + 50:x0 + 90] = True
+        img[red] = np.stack([rng.integers(180, 255, red.sum()), rng.integers(0, 50, red.sum()),
+                             rng.integers(0, 50, red.sum())], 1)
+        img[blue] = np.stack([rng.integers(0, 50, blue.sum()), rng.integers(0, 50, blue.sum()),
+                              rng.integers(180, 255, blue.sum())], 1)
+        return img, red, blue
+
+    img1, red1, blue1 = view(30)
+    obj1 = red1 | blue1
+    ring = ~cv2.dilate(obj1.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    assert colour_models([(img1, obj1, np.zeros_like(obj1))]) is None  # no background
+    models = colour_models([(img1, obj1, ring)])
+    assert models is not None and models[0].shape == (1, 65) and models[1].shape == (1, 65)
+    img2, red2, blue2 = view(60)
+    # the guess holds the red part only; the blue part lies in the undecided region
+    hull = cv2.dilate(red2.astype(np.uint8), np.ones((1, 95), np.uint8)).astype(bool)
+    out = grabcut_refine(img2, red2, hull=hull, models=models)
+    assert _iou(out, red2 | blue2) > 0.95
 
 
 @pytest.fixture(scope="module")

@@ -58,9 +58,6 @@ def test_lego_auto_masks_median(lego: dict) -> None:
     assert np.median(iou) >= 0.96, np.round(np.sort(iou), 3)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10: measured 2 of 50 views below 0.90 (min "
-                   "0.81, median 0.965): r_74, whose quick camera is mirrored (176 deg; it "
-                   "keeps its salient guess, 0.81), and r_42 (0.894)")
 def test_lego_auto_masks_no_view_below_090(lego: dict) -> None:
     iou = lego["iou"]
     assert iou.min() >= 0.90, np.round(np.sort(iou), 3)
@@ -72,10 +69,10 @@ def test_fox_auto_masks_no_view_below_080(fox: dict) -> None:
     assert iou.min() >= 0.80, np.round(np.sort(iou), 3)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 10: measured median 0.908 (min 0.82, none "
-                   "below 0.80; salient alone 0.864): the hull (tolerance 0.3 chosen, free "
-                   "space carved by the wallpaper's points) stays loose at the fur fringe and "
-                   "in the close-ups, and GrabCut follows it there")
+@pytest.mark.xfail(strict=True, reason="issue 10: measured median 0.917 (min 0.82, none "
+                   "below 0.80; salient alone 0.864) against GrabCut-made masks that are "
+                   "themselves loose in places (wallpaper beside the ears, the mirror frame); "
+                   "ours still keeps shadowed wallpaper beside the plaque in some views")
 def test_fox_auto_masks_median(fox: dict) -> None:
     iou = fox["iou"]
     assert np.median(iou) >= 0.92, np.round(np.sort(iou), 3)

@@ -7,8 +7,10 @@
   against the image (:mod:`.refine`);
 - ``auto`` (default): rough cameras from a quick whole-image reconstruction
   (:mod:`.cameras`), the fixation point and a voxel hull of the first guesses with a vote
-  (:mod:`.multiview`), re-projected into every view and refined, twice; a view whose
-  first guess disagrees with the hull gets the re-projected hull as its prior. Without
+  (:mod:`.multiview`), re-projected into every view and refined with colour models
+  learned over all views (:mod:`.refine`); a view whose first guess disagrees with the
+  hull gets the re-projected hull as its prior, a view whose camera disagrees with the
+  hull keeps its own guess, cut by the same colour models. Without
   onnxruntime it runs as ``carve``; without usable cameras it falls back to ``salient``
   and the report says so;
 - ``carve``: the same loop seeded from the fixation point and the sparse points alone;
@@ -39,7 +41,11 @@ from sadnet_sfm.segment.multiview import (
     visual_hull,
 )
 from sadnet_sfm.segment.refine import (
+    ColourModels,
     RefineConfig,
+    band_px,
+    colour_models,
+    disk,
     grabcut_refine,
     hull_support,
     keep_components,
@@ -94,6 +100,14 @@ class SegmentConfig:
             on lego).
         cache_dir: keep the salient maps and the quick cameras here and reuse them on
             the same images and options (:mod:`.cache`); None = no cache.
+        colour_model: the colours the refinement separates object and background by:
+            "shared" (one pair of models learned over all registered views, from where
+            the first guess and the hull agree and a ring around them,
+            :func:`sadnet_sfm.segment.refine.colour_models`), "view" (GrabCut's own models
+            per view), "suspect" (per view, shared for the views whose camera is suspect).
+        replaced_sure: for a view whose first guess the hull replaces, where the
+            object is sure before the band's erosion: "guess" (the hull's silhouette
+            where the guess agrees with it) or "hull" (all of the silhouette).
     """
 
     method: str = "auto"
@@ -121,6 +135,8 @@ class SegmentConfig:
     num_threads: int = 0
     keep_guess_above: float = 1.0
     cache_dir: str | None = None
+    colour_model: str = "shared"
+    replaced_sure: str = "guess"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -131,6 +147,12 @@ class SegmentConfig:
                              f"non-empty: {self}")
         if not all(0.0 <= t < 1.0 for t in self.tolerance_candidates + self.hull_tolerance):
             raise ValueError(f"tolerances must be in [0, 1): {self}")
+        if self.colour_model not in ("view", "suspect", "shared"):
+            raise ValueError(f"colour_model must be 'view', 'suspect' or 'shared', got "
+                             f"{self.colour_model!r}")
+        if self.replaced_sure not in ("guess", "hull"):
+            raise ValueError(f"replaced_sure must be 'guess' or 'hull', got "
+                             f"{self.replaced_sure!r}")
         if self.work_size < 32 or self.hull_size < 32:
             raise ValueError(f"work_size and hull_size must be >= 32, got {self}")
         if self.method == "sam" and not self.sam_weights:
@@ -256,11 +278,33 @@ def _usable_cameras(model: QuickModel, names: list[str],
 
 
 def _refine_all(rgbs: dict[str, np.ndarray], priors: dict[str, np.ndarray],
-                hulls: dict[str, np.ndarray], conf: RefineConfig) -> dict[str, np.ndarray]:
+                hulls: dict[str, np.ndarray], conf: RefineConfig,
+                models: ColourModels | None = None,
+                sure: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     from tqdm import tqdm
 
-    return {n: grabcut_refine(rgbs[n], priors[n], hulls[n], conf)
+    sure = sure or {}
+    return {n: grabcut_refine(rgbs[n], priors[n], hulls[n], conf, models, sure.get(n))
             for n in tqdm(priors, desc="refine", unit="img")}
+
+
+def _shared_models(rgbs: dict[str, np.ndarray], guesses: dict[str, np.ndarray],
+                   silhouettes: dict[str, np.ndarray], conf: RefineConfig
+                   ) -> ColourModels | None:
+    """Colour models of the object and of the background around it, learned over all
+    views: object = where the first guess and the hull's silhouette agree (eroded by the
+    band), background = a ring around both (beyond twice the band)."""
+    samples = []
+    for n, sil in silhouettes.items():
+        g = guesses[n]
+        if not (sil.any() and g.any()):
+            continue
+        b = band_px(sil, conf)
+        fg = cv2.erode((sil & g).astype(np.uint8), disk(b)).astype(bool)
+        near = cv2.dilate((sil | g).astype(np.uint8), disk(2 * b)).astype(bool)
+        ring = cv2.dilate(near.astype(np.uint8), disk(4 * b)).astype(bool) & ~near
+        samples.append((rgbs[n], fg, ring))
+    return colour_models(samples)
 
 
 def _carve_seeds(model: QuickModel, fix: Fixation, rgbs: dict[str, np.ndarray],
@@ -355,7 +399,7 @@ def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
         info.setdefault("hull_s", []).append(time.perf_counter() - t)
         logger.info("hull round %d: tolerance %.2f, %d voxels", rnd + 1, tol,
                     hull.num_occupied)
-        priors = {}
+        priors, sure = {}, {}
         for n in active:
             sil, g = silhouettes[n], current[n]
             grown = _grow(sil, max(2, round(0.01 * max(sil.shape))))
@@ -363,18 +407,33 @@ def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
             outside = float((g & ~grown).sum() / max(g.sum(), 1))
             replaced = cov < conf.replace_below or outside > conf.outside_above
             priors[n] = sil if replaced else g & grown
+            if replaced and conf.replaced_sure == "guess":
+                # the hull is loose (concavities, the unseen underside): only where the
+                # guess agrees with it is the object sure
+                sure[n] = sil & g
             if rnd == 0:
                 results[n] = ViewResult(g, "", cov, outside, replaced)
             elif replaced:
                 results[n].replaced = True
-        refined = _refine_all(rgbs, priors, silhouettes, conf.refine)
+        models = None
+        if conf.colour_model == "shared":
+            models = _shared_models(rgbs, {n: current[n] for n in active}, silhouettes,
+                                    conf.refine)
+        refined = _refine_all(rgbs, priors, silhouettes, conf.refine, models, sure)
         if rnd == 0:
             # is the re-projection on the object, or partly on the background (a wrong
             # camera, e.g. mirrored)? Such a view keeps its own guess and leaves the hull
             support = {n: hull_support(rgbs[n], silhouettes[n], conf.refine) for n in active}
             suspect = [n for n in active if support[n] < conf.min_hull_support
                        and guesses[n].any()]
-            alone = _per_image(rgbs, {n: guesses[n] for n in suspect}, conf, "")
+            if suspect and conf.colour_model == "view":
+                models = None  # the per-view models of the guess alone
+            elif suspect and models is None:
+                models = _shared_models(rgbs, {n: current[n] for n in active
+                                               if n not in suspect},
+                                        {n: silhouettes[n] for n in active
+                                         if n not in suspect}, conf.refine)
+            alone = _per_image(rgbs, {n: guesses[n] for n in suspect}, conf, "", models)
             for n in suspect:
                 refined[n] = alone[n].mask
                 results[n].replaced = False
@@ -408,10 +467,12 @@ def _replace(conf: Any, **kw: Any) -> Any:
 
 
 def _per_image(rgbs: dict[str, np.ndarray], guesses: dict[str, np.ndarray],
-               conf: SegmentConfig, source: str) -> dict[str, ViewResult]:
-    """Each first guess refined against its image alone (no multi-view check)."""
+               conf: SegmentConfig, source: str,
+               models: ColourModels | None = None) -> dict[str, ViewResult]:
+    """Each first guess refined against its image alone (no multi-view check; with
+    ``models``, the colour models of the other views)."""
     hulls = {n: _grow(g, max(3, round(0.03 * max(g.shape)))) for n, g in guesses.items()}
-    refined = _refine_all(rgbs, guesses, hulls, conf.refine)
+    refined = _refine_all(rgbs, guesses, hulls, conf.refine, models)
     return {n: ViewResult(refined[n], source) for n in guesses}
 
 

@@ -2,7 +2,11 @@
 
 The prior (a first guess, or the re-projected hull) fixes where the object surely is
 (the prior eroded by ``band``) and surely is not (outside the hull grown by
-``2 * band``); GrabCut's colour models decide the band in between.
+``2 * band``); GrabCut's colour models decide the band in between. The colour models
+can be learned once over all views (:func:`colour_models`: the object's colours where the
+hull and the first guesses agree, the background's around them) and used frozen in every
+view, so that a view whose own undecided region holds much background, or whose guess
+misses a part of the object, is cut by the colours the other views agree on.
 """
 
 from __future__ import annotations
@@ -44,7 +48,8 @@ class RefineConfig:
                              f"{self.undecided!r}")
 
 
-def _disk(r: int) -> np.ndarray:
+def disk(r: int) -> np.ndarray:
+    """Elliptic structuring element of radius ``r`` (at least 1)."""
     r = max(int(r), 1)
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
@@ -64,8 +69,57 @@ def band_px(mask: np.ndarray, conf: RefineConfig) -> int:
     return max(conf.min_band_px, int(round(conf.band * np.sqrt(max(mask.sum(), 1)))))
 
 
+ColourModels = tuple[np.ndarray, np.ndarray]
+
+
+def colour_models(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                  max_pixels: int = 200_000, seed: int = 0) -> ColourModels | None:
+    """GrabCut's two colour GMMs (OpenCV's (1, 65) background and object models) learned
+    from labelled pixels of many views at once.
+
+    Args:
+        samples: per view (uint8 (H, W, 3) RGB, bool (H, W) sure object, bool (H, W) sure
+            background).
+        max_pixels: at most this many pixels per class (drawn evenly over the views).
+
+    Returns:
+        (background model, object model), or None when a class has too few pixels.
+    """
+    rng = np.random.default_rng(seed)
+    per_class: list[list[np.ndarray]] = [[], []]
+    for rgb, fg, bg in samples:
+        for k, m in enumerate((bg, fg)):
+            px = rgb[m]
+            take = max_pixels // max(len(samples), 1)
+            if len(px) > take:
+                px = px[rng.choice(len(px), take, replace=False)]
+            per_class[k].append(px)
+    bg_px, fg_px = (np.concatenate(c) if c else np.zeros((0, 3), np.uint8) for c in per_class)
+    if min(len(bg_px), len(fg_px)) < 50:
+        return None
+    # one image holding both classes, labelled for sure: GrabCut only fits the models
+    n = len(bg_px) + len(fg_px)
+    w = 512
+    h = -(-n // w)
+    img = np.zeros((h * w, 3), np.uint8)
+    lab = np.full(h * w, cv2.GC_BGD, np.uint8)
+    img[:len(bg_px)] = bg_px
+    img[len(bg_px):n] = fg_px
+    lab[len(bg_px):n] = cv2.GC_FGD
+    img[n:] = bg_px[rng.integers(0, len(bg_px), h * w - n)]
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    try:
+        cv2.grabCut(np.ascontiguousarray(cv2.cvtColor(img.reshape(h, w, 3), cv2.COLOR_RGB2BGR)),
+                    lab.reshape(h, w), None, bgd, fgd, 1, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return None
+    return bgd, fgd
+
+
 def grabcut_refine(rgb: np.ndarray, prior: np.ndarray, hull: np.ndarray | None = None,
-                   conf: RefineConfig | None = None) -> np.ndarray:
+                   conf: RefineConfig | None = None,
+                   models: ColourModels | None = None,
+                   sure: np.ndarray | None = None) -> np.ndarray:
     """Refine ``prior`` against the image.
 
     Args:
@@ -73,6 +127,10 @@ def grabcut_refine(rgb: np.ndarray, prior: np.ndarray, hull: np.ndarray | None =
         prior: bool (H, W), the mask to refine.
         hull: bool (H, W), where the object may be at most (default: the prior); pixels
             farther than ``2 * band`` from it are background.
+        models: colour models learned over all views (:func:`colour_models`): used as
+            they are (one graph cut) instead of GrabCut's per-view models.
+        sure: bool (H, W), where the object surely is before the erosion by the band
+            (default: prior and hull).
 
     Returns:
         bool (H, W). An empty prior gives an empty mask.
@@ -85,13 +143,14 @@ def grabcut_refine(rgb: np.ndarray, prior: np.ndarray, hull: np.ndarray | None =
     hull = prior if hull is None else hull
     b = band_px(prior, conf)
     region = prior | hull
-    sure_fg = cv2.erode((prior & hull).astype(np.uint8), _disk(b)).astype(bool)
+    sure = prior & hull if sure is None else sure & hull
+    sure_fg = cv2.erode(sure.astype(np.uint8), disk(b)).astype(bool)
     if conf.undecided == "hull":
-        maybe_fg = hull | cv2.dilate(prior.astype(np.uint8), _disk(b // 2)).astype(bool)
+        maybe_fg = hull | cv2.dilate(prior.astype(np.uint8), disk(b // 2)).astype(bool)
     else:
-        maybe_fg = cv2.dilate(prior.astype(np.uint8), _disk(b // 2)).astype(bool) & \
-            cv2.dilate(hull.astype(np.uint8), _disk(b)).astype(bool)
-    maybe_bg = cv2.dilate(region.astype(np.uint8), _disk(2 * b)).astype(bool)
+        maybe_fg = cv2.dilate(prior.astype(np.uint8), disk(b // 2)).astype(bool) & \
+            cv2.dilate(hull.astype(np.uint8), disk(b)).astype(bool)
+    maybe_bg = cv2.dilate(region.astype(np.uint8), disk(2 * b)).astype(bool)
     trimap = np.full(prior.shape, cv2.GC_BGD, np.uint8)
     trimap[maybe_bg] = cv2.GC_PR_BGD
     trimap[maybe_fg] = cv2.GC_PR_FGD
@@ -113,10 +172,15 @@ def grabcut_refine(rgb: np.ndarray, prior: np.ndarray, hull: np.ndarray | None =
         size = (max(1, round(cw * s)), max(1, round(ch * s)))
         img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
         crop = cv2.resize(crop, size, interpolation=cv2.INTER_NEAREST)
-    bgd = np.zeros((1, 65), np.float64)
-    fgd = np.zeros((1, 65), np.float64)
+    if models is not None:
+        bgd, fgd = models[0].copy(), models[1].copy()
+        mode, iters = cv2.GC_EVAL_FREEZE_MODEL, 1
+    else:
+        bgd = np.zeros((1, 65), np.float64)
+        fgd = np.zeros((1, 65), np.float64)
+        mode, iters = cv2.GC_INIT_WITH_MASK, conf.iterations
     try:
-        cv2.grabCut(img, crop, None, bgd, fgd, conf.iterations, cv2.GC_INIT_WITH_MASK)
+        cv2.grabCut(img, crop, None, bgd, fgd, iters, mode)
     except cv2.error:
         return prior.copy()  # a degenerate colour model (e.g. one colour): keep the prior
     fg = ((crop == cv2.GC_FGD) | (crop == cv2.GC_PR_FGD)).astype(np.float32)
@@ -138,7 +202,7 @@ def hull_support(rgb: np.ndarray, silhouette: np.ndarray,
         return 0.0
     b = band_px(silhouette, conf)
     trimap = np.full(silhouette.shape, cv2.GC_BGD, np.uint8)
-    trimap[cv2.dilate(silhouette.astype(np.uint8), _disk(2 * b)) > 0] = cv2.GC_PR_BGD
+    trimap[cv2.dilate(silhouette.astype(np.uint8), disk(2 * b)) > 0] = cv2.GC_PR_BGD
     trimap[silhouette] = cv2.GC_PR_FGD
     rows, cols = np.nonzero(trimap != cv2.GC_BGD)
     m = 4 * b
