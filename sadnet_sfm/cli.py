@@ -73,6 +73,9 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                    "on the exported point cloud")
     p.add_argument("--viz", action="store_true", help="write OUT/viewer.html at the end")
     p.add_argument("--overwrite", action="store_true", help="allow a non-empty OUT")
+    p.add_argument("--resume", action="store_true", help="continue a killed run in OUT: "
+                   "reuse its features, matches and verified database made with the same "
+                   "options and inputs (another configuration is an error)")
 
 
 def _add_baseline(sub: argparse._SubParsersAction) -> None:
@@ -323,7 +326,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     if params is not None:
         values["intrinsics"] = {"model": model or "PINHOLE", "params": params}
     conf = reconstruct_config_from_dict(values)
-    report = reconstruct(args.images, args.masks, args.out, conf, overwrite=args.overwrite)
+    report = reconstruct(args.images, args.masks, args.out, conf, overwrite=args.overwrite,
+                         resume=args.resume)
     _print_summary(report)
     if args.viz and report.num_registered > 0:
         from .handoff.viewer import write_viewer

@@ -27,10 +27,12 @@ def torch_threads(num: int) -> Iterator[None]:
 
 
 def parallel_map(fn: Callable[[T], R], items: Iterable[T], num_workers: int | None = None,
-                 desc: str | None = None, unit: str = "pair") -> list[R]:
+                 desc: str | None = None, unit: str = "pair",
+                 on_result: Callable[[T, R], None] | None = None) -> list[R]:
     """``[fn(x) for x in items]`` on ``num_workers`` threads (torch, OpenCV and numpy's
     large ops release the GIL), each torch op single-threaded; results in input order, with
-    a progress bar when ``desc`` is given."""
+    a progress bar when ``desc`` is given; ``on_result(x, fn(x))`` is called on the calling
+    thread as each result arrives (in input order)."""
     items = list(items)
     workers = max(1, num_workers or os.cpu_count() or 1)
     bar = tqdm(total=len(items), desc=desc, unit=unit, disable=desc is None)
@@ -39,11 +41,15 @@ def parallel_map(fn: Callable[[T], R], items: Iterable[T], num_workers: int | No
         if workers == 1:
             for x in items:
                 out.append(fn(x))
+                if on_result is not None:
+                    on_result(x, out[-1])
                 bar.update()
         else:
             with ThreadPoolExecutor(workers) as pool:
-                for r in pool.map(fn, items):
+                for x, r in zip(items, pool.map(fn, items), strict=True):
                     out.append(r)
+                    if on_result is not None:
+                        on_result(x, r)
                     bar.update()
     bar.close()
     return out

@@ -12,6 +12,9 @@ PRODUCTS = (
     "report.json", "config.json", "pairs.txt", "comparison.md", "scene", "object", "baseline",
     "baseline_masked", "warped_ir.png", "fused.png", "matches.png", "results.json", "results.md",
     "pairs", "colmap_masks", "export", "viewer.html", "mesh.ply", "mesh.glb",
+    "features.h5", "matches.h5", "matches.parts", "database_verified.db", "stages.json",
+    "features.h5.tmp", "matches.h5.tmp", "database.db.tmp", "database_verified.db.tmp",
+    "stages.json.tmp", ".mapping_tmp",
 )
 
 

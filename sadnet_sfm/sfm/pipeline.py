@@ -16,7 +16,10 @@ Stages (each a plain function from the modules it wires):
 6. export ``points.ply`` / ``points.glb`` and ``report.json``.
 
 Outputs in ``out_dir``: ``database.db``, ``pairs.txt``, ``sparse/0`` (largest model;
-others in ``sparse/1..``), ``points.ply``, ``points.glb``, ``report.json``, ``config.json``.
+others in ``sparse/1..``), ``points.ply``, ``points.glb``, ``report.json``, ``config.json``;
+``features.h5`` / ``matches.h5`` (hloc's layout, :mod:`sadnet_sfm.io.hloc`),
+``database_verified.db`` (the database as verified, before mapping edits it) and
+``stages.json``, which ``resume`` reads (:mod:`sadnet_sfm.sfm.resume`).
 """
 
 from __future__ import annotations
@@ -42,7 +45,6 @@ from sadnet_sfm.io.images import (
     read_grey,
     read_mask,
 )
-from sadnet_sfm.io.outputs import prepare_output_dir
 from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
 from sadnet_sfm.matching.pairs import (
     ScreenConfig,
@@ -68,6 +70,20 @@ from sadnet_sfm.sfm.report import (
     dropped_views,
     no_model_message,
     write_run_report,
+)
+from sadnet_sfm.sfm.resume import (
+    FeatureSet,
+    FrameKey,
+    MatchStore,
+    copy_database,
+    finished_run,
+    input_fingerprint,
+    load_features,
+    prepare_resume,
+    read_stage,
+    save_features,
+    stage_values,
+    write_stage,
 )
 from sadnet_sfm.sfm.silhouette import map_with_silhouette_check
 from sadnet_sfm.sroi.canonical import (
@@ -401,27 +417,11 @@ def _canonical_frames(images_dir: Path, names: list[str], masks: dict[str, np.nd
     return [x[:3] for x in loaded], frames, extra_frames, summary
 
 
-FrameKey = tuple[str, Canonical | None]  # (image, extra frame); None = its canonical frame
-
-
-@dataclass
-class _Features:
-    """Output of the feature stage."""
-
-    feats: dict[FrameKey, ImageFeatures]  # HDM features of every image / extra frame
-    offsets: dict[FrameKey, int]  # where each one's keypoints start in ``keypoints``
-    pair_frames: dict[tuple[str, str], list[tuple[FrameKey, FrameKey]]]  # extra matchings
-    sift: dict[str, tuple[np.ndarray, np.ndarray]]
-    keypoints: dict[str, np.ndarray]  # float32 (N, 2), original pixels, all frames
-    local_descs: list[np.ndarray]  # per image, its own frame's descriptors (retrieval)
-    canonical: dict[str, Any] | None  # summary for the report
-
-
 def _image_features(images_dir: Path, names: list[str], masks: dict[str, np.ndarray],
-                    conf: ReconstructConfig, timings: dict[str, float]) -> _Features:
+                    conf: ReconstructConfig, timings: dict[str, float]) -> FeatureSet:
     """Feature stage: HDM (or SIFT) features of every image in its canonical frame, and
     of the extra frames of pairs (orientation "auto"); keypoints in original pixels."""
-    out = _Features({}, {}, {}, {}, {}, [], None)
+    out = FeatureSet({}, {}, {}, {}, {}, [], None)
     descriptor = get_descriptor(conf.descriptor) if conf.matcher == "hdm" else None
     dim = int(descriptor.dim) if descriptor is not None else 128
     extra_frames: list = []
@@ -459,7 +459,7 @@ def _image_features(images_dir: Path, names: list[str], masks: dict[str, np.ndar
             xy, desc = found.keypoints, found.descriptors
             xy_orig = ((xy + 0.5) / scale - 0.5).astype(np.float32)
             inside = _inside(masks[n], xy_orig)
-            return (xy[inside], desc[inside]), xy_orig[inside], desc[inside]
+            return desc[inside], xy_orig[inside], desc[inside]
 
         items = list(names)
         keys = [(n, None) for n in names]
@@ -488,12 +488,64 @@ def _image_features(images_dir: Path, names: list[str], masks: dict[str, np.ndar
     return out
 
 
+def _match_stage(fs: FeatureSet, pairs: list[tuple[str, str]], store: MatchStore,
+                 conf: ReconstructConfig) -> dict[tuple[str, str], np.ndarray]:
+    """Matches int64 (K, 2) of every pair with any (in ``pairs`` order); the pairs not yet
+    in ``store`` are matched and added to it as they come."""
+
+    def match_pair(pair: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
+        a, b = pair
+        if conf.matcher != "hdm":
+            m = match_mutual_ratio(fs.sift[a], fs.sift[b], conf.sift_ratio)
+            return m, np.ones(len(m), np.float32)  # mutual NN + ratio: no score
+        found = [hdm_match(fs.feats[(a, None)], fs.feats[(b, None)], conf.hdm)]
+        # the pair again in its own frame; its keypoints are other rows of the same images
+        extra = fs.pair_frames.get(pair, []) + [
+            (kb, ka) for ka, kb in fs.pair_frames.get((b, a), [])]
+        for ka, kb in extra:
+            m, sc = hdm_match(fs.feats[ka], fs.feats[kb], conf.hdm)
+            found.append((m + np.array([fs.offsets[ka], fs.offsets[kb]], m.dtype), sc))
+        if len(found) == 1:
+            return found[0]
+        return np.concatenate([m for m, _ in found]), np.concatenate([x for _, x in found])
+
+    todo = [p for p in pairs if p not in store]
+    parallel_map(match_pair, todo, conf.num_workers, "matching",
+                 on_result=lambda pair, r: store.add(pair, *r))
+    store.finish(pairs)
+    logger.info("matching: %d pairs matched, %d read back; %s written (%.2f s)", len(todo),
+                len(pairs) - len(todo), store.path, store.write_s)
+    return {p: store.found[p][0] for p in pairs if len(store.found[p][0])}
+
+
+def _verify_stage(database: Path, pairs_txt: Path, cameras: dict[str, Any],
+                  keypoints: dict[str, np.ndarray], matches: dict[tuple[str, str], np.ndarray],
+                  shared: bool, conf: ReconstructConfig) -> tuple[int, dict[tuple[str, str], int]]:
+    """Write the database and verify its pairs; (verified pairs, inliers per pair)."""
+    names = list(cameras)
+    write_database(database, [(n, cameras[n]) for n in names], keypoints, matches, shared)
+    if conf.verification == "ours":
+        tvgs = estimate_two_view_geometries(cameras, keypoints, matches, conf.verify, True,
+                                            conf.num_workers)
+        write_two_view_geometries(database, tvgs)
+        return len(tvgs), {pair: len(g.inlier_matches) for pair, g in tvgs.items()}
+    import pycolmap
+
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.max_error = conf.verify.max_error_px
+    opts.min_num_inliers = conf.verify.min_num_inliers
+    num_verified = verify_matches(database, pairs_txt, opts)
+    return num_verified, {pair: len(g.inlier_matches)
+                          for pair, g in read_database(database).two_view_geometries.items()}
+
+
 def reconstruct(
     images_dir: str | Path,
     masks_dir: str | Path | None,
     out_dir: str | Path,
     conf: ReconstructConfig | None = None,
     overwrite: bool = False,
+    resume: bool = False,
 ) -> Report:
     """Object-only SfM of the images in ``images_dir`` restricted to their masks.
 
@@ -502,8 +554,15 @@ def reconstruct(
         masks_dir: masks (``<image name>.png`` or ``<stem>.png``, nonzero = object);
             None = whole images; "auto" = made first by :func:`sadnet_sfm.segment.
             segment_images` into ``out_dir/masks``.
-        out_dir: output folder; a non-empty one is refused unless ``overwrite``.
+        out_dir: output folder; a non-empty one is refused unless ``overwrite`` or
+            ``resume``.
         conf: options (defaults when None).
+        overwrite: start afresh in a non-empty ``out_dir`` (only this tool's products
+            are removed).
+        resume: continue the run in ``out_dir`` (:mod:`sadnet_sfm.sfm.resume`): features
+            and verified database with the same stage hash are reused, matching keeps the
+            pairs already written, mapping starts again from the verified database; an
+            output made with other options or inputs raises StageMismatchError.
 
     Returns:
         the :class:`Report` (also written to ``out_dir/report.json``).
@@ -521,15 +580,21 @@ def reconstruct(
     if masks_dir is not None and not masks_dir.is_dir():
         raise FileNotFoundError(f"mask directory {masks_dir} does not exist")
     names = list_images(images_dir)
-    prepare_output_dir(out_dir, overwrite)
+    prepare_resume(out_dir, overwrite, resume)
     if auto_masks:
         from sadnet_sfm.segment import segment_images
 
         masks_dir = out_dir / "masks"
-        segment_images(images_dir, masks_dir, overwrite=overwrite)
+        if not (resume and (masks_dir / "segment_report.json").is_file()):
+            segment_images(images_dir, masks_dir, overwrite=overwrite or resume)
+    values = stage_values(to_dict(conf), input_fingerprint(images_dir, names, masks_dir))
+    finished = finished_run(out_dir, values) if resume else None
+    if finished is not None:
+        return finished
     write_config(conf, out_dir / "config.json")
     logger.info("reconstruct %d images from %s: %s", len(names), images_dir, to_dict(conf))
     timings: dict[str, float] = {}
+    resumed: dict[str, Any] = {}
 
     t = time.perf_counter()
     masks, sizes = _load_masks(images_dir, masks_dir, names)
@@ -544,7 +609,14 @@ def reconstruct(
 
     # features (working resolution, canonical frame) -> keypoints in original pixels
     t = time.perf_counter()
-    fs = _image_features(images_dir, names, masks, conf, timings)
+    features_h5 = out_dir / "features.h5"
+    fs = load_features(features_h5, names, values["features"]) if resume else None
+    resumed["features"] = fs is not None
+    if fs is None:
+        fs = _image_features(images_dir, names, masks, conf, timings)
+        t_h5 = time.perf_counter()
+        save_features(features_h5, fs, names, sizes, values["features"])
+        logger.info("features: %s written (%.2f s)", features_h5, time.perf_counter() - t_h5)
     keypoints, local_descs = fs.keypoints, fs.local_descs
     timings["features"] = time.perf_counter() - t
     num_kps = {n: len(k) for n, k in keypoints.items()}
@@ -565,46 +637,30 @@ def reconstruct(
     selected = set(pairs)
     pairs += [p for p in fs.pair_frames if p not in selected and p[::-1] not in selected]
     pairs_txt = write_pairs_txt(pairs, out_dir / "pairs.txt")
-    def match_pair(pair: tuple[str, str]) -> np.ndarray:
-        a, b = pair
-        if conf.matcher != "hdm":
-            return match_mutual_ratio(fs.sift[a][1], fs.sift[b][1], conf.sift_ratio)
-        found = [hdm_match(fs.feats[(a, None)], fs.feats[(b, None)], conf.hdm)[0]]
-        # the pair again in its own frame; its keypoints are other rows of the same images
-        extra = fs.pair_frames.get(pair, []) + [
-            (kb, ka) for ka, kb in fs.pair_frames.get((b, a), [])]
-        for ka, kb in extra:
-            m = hdm_match(fs.feats[ka], fs.feats[kb], conf.hdm)[0]
-            found.append(m + np.array([fs.offsets[ka], fs.offsets[kb]], m.dtype))
-        return found[0] if len(found) == 1 else np.concatenate(found)
-
-    matches: dict[tuple[str, str], np.ndarray] = {}
-    results = parallel_map(match_pair, pairs, conf.num_workers, "matching")
-    for pair, m in zip(pairs, results, strict=True):
-        if len(m):
-            matches[pair] = m
+    store = MatchStore(out_dir / "matches.h5", values["matches"], num_kps, pairs, resume)
+    resumed["matched_pairs"] = len(store.found)
+    matches = _match_stage(fs, pairs, store, conf)
     timings["matching"] = time.perf_counter() - t
     fs.feats.clear()
     fs.sift.clear()
 
     t = time.perf_counter()
-    database = out_dir / "database.db"
-    write_database(database, [(n, cameras[n]) for n in names], keypoints, matches, shared)
-    if conf.verification == "ours":
-        tvgs = estimate_two_view_geometries(cameras, keypoints, matches, conf.verify, True,
-                                            conf.num_workers)
-        write_two_view_geometries(database, tvgs)
-        num_verified = len(tvgs)
-        verified = {pair: len(g.inlier_matches) for pair, g in tvgs.items()}
+    database, verified_db = out_dir / "database.db", out_dir / "database_verified.db"
+    record = read_stage(out_dir, "database", values["database"]) if resume else None
+    resumed["database"] = record is not None and verified_db.is_file()
+    if resumed["database"]:
+        copy_database(verified_db, database)
+        num_verified = int(record["num_verified"])
+        verified = {(a, b): int(k) for a, b, k in record["verified"]}
+        logger.info("verification: %s read back (same stage hash)", verified_db)
     else:
-        import pycolmap
-
-        opts = pycolmap.TwoViewGeometryOptions()
-        opts.ransac.max_error = conf.verify.max_error_px
-        opts.min_num_inliers = conf.verify.min_num_inliers
-        num_verified = verify_matches(database, pairs_txt, opts)
-        verified = {pair: len(g.inlier_matches)
-                    for pair, g in read_database(database).two_view_geometries.items()}
+        for suffix in ("", "-wal", "-shm", "-journal"):  # a killed run's
+            database.with_name(database.name + suffix).unlink(missing_ok=True)
+        num_verified, verified = _verify_stage(database, pairs_txt, cameras, keypoints,
+                                               matches, shared, conf)
+        copy_database(database, verified_db)
+        write_stage(out_dir, "database", values["database"], num_verified=int(num_verified),
+                    verified=[[a, b, k] for (a, b), k in verified.items()])
     timings["verification"] = time.perf_counter() - t
     best_inliers: dict[str, int] = {}
     for (a, b), k in verified.items():
@@ -629,9 +685,12 @@ def reconstruct(
     }
     if fs.canonical is not None:
         extra["canonical"] = fs.canonical
+    if resume:
+        extra["resumed"] = resumed
     t = time.perf_counter()
     recs = []
     mapping = _mapping_options(conf)
+    logger.info("mapping (%s) from %s", conf.mapper, database)
     try:
         if conf.silhouette_check and masks_dir is not None:
             recs, extra["silhouette_check"] = map_with_silhouette_check(
@@ -671,6 +730,8 @@ def reconstruct(
     report = write_run_report(out_dir, recs, len(names), timings,
                               masks if masks_dir is not None else None,
                               f"{conf.matcher}_{conf.verification}_{conf.mapper}", extra)
+    if recs:
+        write_stage(out_dir, "mapping", values["mapping"])
     logger.info(
         "reconstruct: %d/%d images registered, %d points, object fraction %s, %.1f s (%s)",
         report.num_registered,
@@ -681,6 +742,7 @@ def reconstruct(
         ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
     )
     if not recs:
+        write_stage(out_dir, "mapping", None)
         raise ReconstructionError(
             no_model_message(report, out_dir, conf.verify.min_num_inliers), report)
     return report
