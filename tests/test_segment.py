@@ -312,6 +312,10 @@ def test_config_rejects_bad_options() -> None:
         SegmentConfig(tolerance_candidates=(0.2, 1.0))
     with pytest.raises(ValueError, match="max_free_rays"):
         HullConfig(max_free_rays=-1)
+    with pytest.raises(ValueError, match="colour_model"):
+        SegmentConfig(colour_model="global")
+    with pytest.raises(ValueError, match="replaced_sure"):
+        SegmentConfig(replaced_sure="all")
 
 
 def test_cache_round_trip(tmp_path: Path) -> None:
