@@ -78,6 +78,20 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
                    "options and inputs (another configuration is an error)")
 
 
+def _add_import_hloc(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("import-hloc", help="hloc's features.h5 / matches.h5 restricted to the "
+                       "masks -> our verification, mapping and export")
+    p.add_argument("features", type=Path, help="hloc features.h5 (keypoints per image name)")
+    p.add_argument("matches", type=Path, help="hloc matches.h5 (matches0 per pair)")
+    p.add_argument("pairs", type=Path, help="pairs file (name0 name1 per line)")
+    p.add_argument("--images", type=Path, required=True, help="folder of the images")
+    p.add_argument("--masks", type=Path, default=None, help="object masks (COLMAP naming); "
+                   "keypoints outside them are dropped")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
+    p.add_argument("--overwrite", action="store_true", help="allow a non-empty OUT")
+
+
 def _add_baseline(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("baseline", help="COLMAP's own SIFT pipeline (full scene or masked)")
     p.add_argument("images", type=Path)
@@ -260,7 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (_add_reconstruct, _add_segment, _add_baseline, _add_evaluate, _add_demo,
-                _add_register, _add_eval_matching, _add_export, _add_viz, _add_mesh):
+                _add_register, _add_eval_matching, _add_export, _add_viz, _add_mesh,
+                _add_import_hloc):
         add(sub)
     return parser
 
@@ -333,6 +348,17 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         from .handoff.viewer import write_viewer
 
         write_viewer(args.out)
+    return 0 if report.num_registered > 0 else 1
+
+
+def cmd_import_hloc(args: argparse.Namespace) -> int:
+    from .sfm.import_hloc import import_hloc
+    from .sfm.pipeline import reconstruct_config_from_dict
+
+    conf = reconstruct_config_from_dict({"mapper": args.mapper})
+    report = import_hloc(args.features, args.matches, args.pairs, args.images, args.masks,
+                         args.out, conf, overwrite=args.overwrite)
+    _print_summary(report)
     return 0 if report.num_registered > 0 else 1
 
 
@@ -509,6 +535,7 @@ COMMANDS = {
     "export": cmd_export,
     "viz": cmd_viz,
     "mesh": cmd_mesh,
+    "import-hloc": cmd_import_hloc,
 }
 
 

@@ -297,3 +297,41 @@ def test_sift_feature_set_round_trip(tmp_path):
         assert np.array_equal(back.keypoints[n], fs.keypoints[n])
     with h5py.File(path, "r") as fd:
         assert fd["a.png"]["descriptors"].shape == (128, 30)
+
+
+def test_import_hloc_of_our_own_files_gives_the_same_model(reference, scene, tmp_path):
+    """hloc-layout files in, our verification and mapping: the run's own features.h5 /
+    matches.h5 give its database and model again; keypoints outside the masks go."""
+    from sadnet_sfm.sfm.import_hloc import import_hloc, masked_matches
+
+    out = tmp_path / "imported"
+    assert main(["import-hloc", str(reference / "features.h5"), str(reference / "matches.h5"),
+                 str(reference / "pairs.txt"), "--images", str(scene / "images"), "--masks",
+                 str(scene / "masks"), "--out", str(out)]) == 0
+    a = read_database(reference / "database_verified.db")
+    b = read_database(out / "database.db")
+    assert all(np.array_equal(a.keypoints[n], b.keypoints[n]) for n in a.keypoints)
+    assert sorted(a.two_view_geometries) == sorted(b.two_view_geometries)
+    rep = import_hloc(reference / "features.h5", reference / "matches.h5",
+                      reference / "pairs.txt", scene / "images", scene / "masks",
+                      tmp_path / "imported1", CONF)
+    _assert_same_model(tmp_path / "imported1", reference)
+    assert rep.num_registered == NUM_VIEWS - sum(
+        1 for _ in json.loads((reference / "report.json").read_text())["extra"][
+            "dropped_views"])
+    # half masks: only the keypoints on their left half stay, matches re-indexed to them
+    names = sorted(a.keypoints)
+    half = {}
+    for n in names:
+        m = np.zeros((480, 640), bool)
+        m[:, :320] = True
+        half[n] = m
+    pairs = [tuple(line.split()) for line in (reference / "pairs.txt").read_text().splitlines()]
+    kps, matches = masked_matches(reference / "features.h5", reference / "matches.h5", pairs,
+                                  half)
+    full, _ = masked_matches(reference / "features.h5", reference / "matches.h5", pairs,
+                             {n: np.ones((480, 640), bool) for n in names})
+    for n in names:
+        assert np.all(kps[n][:, 0] < 319.5) and 0 < len(kps[n]) < len(full[n])
+    for (p, q), m in matches.items():
+        assert m[:, 0].max() < len(kps[p]) and m[:, 1].max() < len(kps[q])

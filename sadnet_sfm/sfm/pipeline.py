@@ -518,7 +518,7 @@ def _match_stage(fs: FeatureSet, pairs: list[tuple[str, str]], store: MatchStore
     return {p: store.found[p][0] for p in pairs if len(store.found[p][0])}
 
 
-def _verify_stage(database: Path, pairs_txt: Path, cameras: dict[str, Any],
+def verify_stage(database: Path, pairs_txt: Path, cameras: dict[str, Any],
                   keypoints: dict[str, np.ndarray], matches: dict[tuple[str, str], np.ndarray],
                   shared: bool, conf: ReconstructConfig) -> tuple[int, dict[tuple[str, str], int]]:
     """Write the database and verify its pairs; (verified pairs, inliers per pair)."""
@@ -537,6 +537,75 @@ def _verify_stage(database: Path, pairs_txt: Path, cameras: dict[str, Any],
     num_verified = verify_matches(database, pairs_txt, opts)
     return num_verified, {pair: len(g.inlier_matches)
                           for pair, g in read_database(database).two_view_geometries.items()}
+
+
+def map_stage(database: Path, images_dir: Path, out_dir: Path, names: list[str],
+              masks: dict[str, np.ndarray], masks_dir: Path | None, num_kps: dict[str, int],
+              verified: dict[tuple[str, str], int], extra: dict[str, Any],
+              timings: dict[str, float], t_start: float, conf: ReconstructConfig) -> Report:
+    """Mapping (with the silhouette model check when there are masks), optional pose
+    refinement, export and ``report.json`` from a verified ``database``; ``verified`` =
+    inliers per pair. Raises ReconstructionError when no model was produced."""
+    best_inliers: dict[str, int] = {}
+    for (a, b), k in verified.items():
+        for n in (a, b):
+            best_inliers[n] = max(best_inliers.get(n, 0), k)
+    t = time.perf_counter()
+    recs = []
+    mapping = _mapping_options(conf)
+    logger.info("mapping (%s) from %s", conf.mapper, database)
+    try:
+        if conf.silhouette_check and masks_dir is not None:
+            recs, extra["silhouette_check"] = map_with_silhouette_check(
+                database, images_dir, out_dir, masks, conf.mapper, mapping
+            )
+        else:
+            recs = run_mapping_models(database, images_dir, out_dir, conf.mapper, mapping)
+    except RuntimeError as exc:
+        logger.error("%s", exc)
+        extra["error"] = str(exc)
+    timings["mapping"] = time.perf_counter() - t
+
+    if recs and conf.pose_refine.method == "sift" and conf.matcher == "hdm":
+        t = time.perf_counter()
+        recs[0], extra["pose_refine"] = refine_with_sift(
+            recs[0], database, images_dir, masks, conf.pose_refine, mapping, conf.num_workers)
+        write_models(recs, out_dir)
+        timings["pose_refine"] = time.perf_counter() - t
+
+    if recs:
+        t = time.perf_counter()
+        info = export_points(
+            recs[0],
+            out_dir,
+            conf.remove_outliers,
+            conf.outlier_nb_neighbors,
+            conf.outlier_std_ratio,
+        )
+        extra["num_exported_points"] = info["num_points"]
+        timings["export"] = time.perf_counter() - t
+    extra["dropped_views"] = dropped_views(names, recs, num_kps, best_inliers,
+                                           mapping.abs_pose_min_num_inliers,
+                                           conf.verify.min_num_inliers)
+    for n, why in extra["dropped_views"].items():
+        logger.warning("view %s not registered: %s", n, why)
+    timings["total"] = time.perf_counter() - t_start
+    report = write_run_report(out_dir, recs, len(names), timings,
+                              masks if masks_dir is not None else None,
+                              f"{conf.matcher}_{conf.verification}_{conf.mapper}", extra)
+    logger.info(
+        "reconstruct: %d/%d images registered, %d points, object fraction %s, %.1f s (%s)",
+        report.num_registered,
+        report.num_images,
+        report.num_points3d,
+        report.object_fraction,
+        timings["total"],
+        ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
+    )
+    if not recs:
+        raise ReconstructionError(
+            no_model_message(report, out_dir, conf.verify.min_num_inliers), report)
+    return report
 
 
 def reconstruct(
@@ -656,17 +725,12 @@ def reconstruct(
     else:
         for suffix in ("", "-wal", "-shm", "-journal"):  # a killed run's
             database.with_name(database.name + suffix).unlink(missing_ok=True)
-        num_verified, verified = _verify_stage(database, pairs_txt, cameras, keypoints,
+        num_verified, verified = verify_stage(database, pairs_txt, cameras, keypoints,
                                                matches, shared, conf)
         copy_database(database, verified_db)
         write_stage(out_dir, "database", values["database"], num_verified=int(num_verified),
                     verified=[[a, b, k] for (a, b), k in verified.items()])
     timings["verification"] = time.perf_counter() - t
-    best_inliers: dict[str, int] = {}
-    for (a, b), k in verified.items():
-        for n in (a, b):
-            best_inliers[n] = max(best_inliers.get(n, 0), k)
-
     extra: dict[str, Any] = {
         "matcher": conf.matcher,
         "images_dir": str(images_dir.resolve()),  # read by `export` / `mesh` / `viz`
@@ -687,62 +751,11 @@ def reconstruct(
         extra["canonical"] = fs.canonical
     if resume:
         extra["resumed"] = resumed
-    t = time.perf_counter()
-    recs = []
-    mapping = _mapping_options(conf)
-    logger.info("mapping (%s) from %s", conf.mapper, database)
     try:
-        if conf.silhouette_check and masks_dir is not None:
-            recs, extra["silhouette_check"] = map_with_silhouette_check(
-                database, images_dir, out_dir, masks, conf.mapper, mapping
-            )
-        else:
-            recs = run_mapping_models(database, images_dir, out_dir, conf.mapper, mapping)
-    except RuntimeError as exc:
-        logger.error("%s", exc)
-        extra["error"] = str(exc)
-    timings["mapping"] = time.perf_counter() - t
-
-    if recs and conf.pose_refine.method == "sift" and conf.matcher == "hdm":
-        t = time.perf_counter()
-        recs[0], extra["pose_refine"] = refine_with_sift(
-            recs[0], database, images_dir, masks, conf.pose_refine, mapping, conf.num_workers)
-        write_models(recs, out_dir)
-        timings["pose_refine"] = time.perf_counter() - t
-
-    if recs:
-        t = time.perf_counter()
-        info = export_points(
-            recs[0],
-            out_dir,
-            conf.remove_outliers,
-            conf.outlier_nb_neighbors,
-            conf.outlier_std_ratio,
-        )
-        extra["num_exported_points"] = info["num_points"]
-        timings["export"] = time.perf_counter() - t
-    extra["dropped_views"] = dropped_views(names, recs, num_kps, best_inliers,
-                                           mapping.abs_pose_min_num_inliers,
-                                           conf.verify.min_num_inliers)
-    for n, why in extra["dropped_views"].items():
-        logger.warning("view %s not registered: %s", n, why)
-    timings["total"] = time.perf_counter() - t_start
-    report = write_run_report(out_dir, recs, len(names), timings,
-                              masks if masks_dir is not None else None,
-                              f"{conf.matcher}_{conf.verification}_{conf.mapper}", extra)
-    if recs:
-        write_stage(out_dir, "mapping", values["mapping"])
-    logger.info(
-        "reconstruct: %d/%d images registered, %d points, object fraction %s, %.1f s (%s)",
-        report.num_registered,
-        report.num_images,
-        report.num_points3d,
-        report.object_fraction,
-        timings["total"],
-        ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
-    )
-    if not recs:
+        report = map_stage(database, images_dir, out_dir, names, masks, masks_dir, num_kps,
+                           verified, extra, timings, t_start, conf)
+    except ReconstructionError:
         write_stage(out_dir, "mapping", None)
-        raise ReconstructionError(
-            no_model_message(report, out_dir, conf.verify.min_num_inliers), report)
+        raise
+    write_stage(out_dir, "mapping", values["mapping"])
     return report
