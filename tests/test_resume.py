@@ -316,6 +316,7 @@ def test_import_hloc_of_our_own_files_gives_the_same_model(reference, scene, tmp
                       reference / "pairs.txt", scene / "images", scene / "masks",
                       tmp_path / "imported1", CONF)
     _assert_same_model(tmp_path / "imported1", reference)
+    assert rep.method == "hloc_ours_incremental"
     assert rep.num_registered == NUM_VIEWS - sum(
         1 for _ in json.loads((reference / "report.json").read_text())["extra"][
             "dropped_views"])

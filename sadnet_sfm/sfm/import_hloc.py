@@ -118,4 +118,5 @@ def import_hloc(features_h5: str | Path, matches_h5: str | Path, pairs_txt: str 
              "mean_num_keypoints": float(np.mean(list(num_kps.values()))),
              "shared_camera": bool(shared)}
     return map_stage(out_dir / "database.db", images_dir, out_dir, names, masks, masks_dir,
-                     num_kps, verified, extra, timings, t_start, conf)
+                     num_kps, verified, extra, timings, t_start, conf,
+                     method=f"hloc_{conf.verification}_{conf.mapper}")

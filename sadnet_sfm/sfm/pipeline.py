@@ -542,10 +542,12 @@ def verify_stage(database: Path, pairs_txt: Path, cameras: dict[str, Any],
 def map_stage(database: Path, images_dir: Path, out_dir: Path, names: list[str],
               masks: dict[str, np.ndarray], masks_dir: Path | None, num_kps: dict[str, int],
               verified: dict[tuple[str, str], int], extra: dict[str, Any],
-              timings: dict[str, float], t_start: float, conf: ReconstructConfig) -> Report:
+              timings: dict[str, float], t_start: float, conf: ReconstructConfig,
+              method: str | None = None) -> Report:
     """Mapping (with the silhouette model check when there are masks), optional pose
     refinement, export and ``report.json`` from a verified ``database``; ``verified`` =
-    inliers per pair. Raises ReconstructionError when no model was produced."""
+    inliers per pair; ``method`` names the run in the report (None: from ``conf``).
+    Raises ReconstructionError when no model was produced."""
     best_inliers: dict[str, int] = {}
     for (a, b), k in verified.items():
         for n in (a, b):
@@ -592,7 +594,8 @@ def map_stage(database: Path, images_dir: Path, out_dir: Path, names: list[str],
     timings["total"] = time.perf_counter() - t_start
     report = write_run_report(out_dir, recs, len(names), timings,
                               masks if masks_dir is not None else None,
-                              f"{conf.matcher}_{conf.verification}_{conf.mapper}", extra)
+                              method or f"{conf.matcher}_{conf.verification}_{conf.mapper}",
+                              extra)
     logger.info(
         "reconstruct: %d/%d images registered, %d points, object fraction %s, %.1f s (%s)",
         report.num_registered,
