@@ -296,7 +296,8 @@ def calibrate(model, root: str | Path, names: Sequence[str], device: str = "cpu"
     k = classes.index("person")
     probs, gts = [], []
     for im in load_images(root, names, ("ir",)):
-        probs.append(sam_probabilities(model, im.grey, device)[k])
+        probs.append(sam_probabilities(model, im.grey if model.conf.in_channels == 1 else im.rgb,
+                                       device)[k])
         gts.append(_person_boxes(im))
     table = []
     for t in thresholds:

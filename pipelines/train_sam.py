@@ -1,16 +1,20 @@
 """Train the infrared/visible SAM network (``sadnet_sfm.models.sam``) on msrs_seg.
 
-Pseudo-labels from the human boxes (``datasets/msrs_seg.py``: hot region inside each box in
-infrared, GrabCut inside each box in visible, background elsewhere; cached next to the
+Pseudo-labels from the human boxes (``datasets/msrs_seg.py``: hot region inside each
+infrared box, background elsewhere; the registered visible image takes its infrared
+partner's label, ``--vi-labels grabcut`` for GrabCut in its own boxes; cached next to the
 output), one grey input channel, both modalities, the training part of the name split
-(validation: ``python pipelines/bench_sam.py validate --weights W``). Random crops at the
-native resolution of the standardised image (half of them centred on a labelled pixel)
-with scale 0.8-1.25, horizontal flips and contrast 0.8-1.25 / brightness +-0.1; targets
-are the labels averaged over each 8 x 8 cell; weighted BCE (w = 0.7), Adam with cosine
-decay. The defaults (width 8, d 24, 700 steps of 6 crops of 160 px) are sized for a shared
-2-core CPU. Checkpoints every
-``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` continues from it), the loss
-every ``--log-every`` steps to ``OUT.log.jsonl``.
+(validation: ``python pipelines/bench_sam.py validate --weights W``). Each image is resized
+by ``--input-scale`` (default 2, stored in the weights: the network's 1/8 grid is then 1/4
+of the original pixels, which small people need), random crops of the standardised image
+(half of them centred on a labelled pixel) with scale 0.8-1.25, horizontal flips and
+contrast 0.8-1.25 / brightness +-0.1; targets are the labels averaged over each 8 x 8
+cell; weighted BCE (w = 0.7), Adam with cosine decay. At the end the decision threshold
+and minimum component area are chosen on the training infrared images (best person box
+F1) and stored in the weights (``--no-calibrate``: 0.5 / none). Checkpoints every
+``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` continues from it;
+``--snapshots`` also writes ``OUT.stepN.pt``), the loss every ``--log-every`` steps to
+``OUT.log.jsonl``.
 
     python pipelines/train_sam.py --data ../shared/data/ir_vis/msrs_seg --out W.pt \
         [--classes person,car] [--attention both|lws|aesp]
@@ -47,15 +51,16 @@ from datasets.msrs_seg import (  # noqa: E402
 from sadnet_sfm.models.sam import SAM, SamConfig, save_sam, standardise, weighted_bce  # noqa: E402
 
 
-def sample(grey: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
+def sample(image: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
            rng: np.random.Generator, input_scale: float = 1.0
            ) -> tuple[np.ndarray, np.ndarray]:
-    """One augmented crop of the image resized by ``input_scale`` x U(0.8, 1.25): float32
-    (1, h, w) image, float32 (K, h / 8, w / 8) cell targets."""
+    """One augmented crop of the uint8 (H, W) grey or (H, W, 3) RGB image resized by
+    ``input_scale`` x U(0.8, 1.25): float32 (C, h, w) image, float32 (K, h / 8, w / 8)
+    cell targets."""
     s = input_scale * rng.uniform(0.8, 1.25)
-    h0, w0 = grey.shape
+    h0, w0 = image.shape[:2]
     hs, ws = max(crop[0], round(h0 * s)), max(crop[1], round(w0 * s))
-    img = cv2.resize(standardise(grey.astype(np.float32) / 255.0), (ws, hs),
+    img = cv2.resize(standardise(image.astype(np.float32) / 255.0), (ws, hs),
                      interpolation=cv2.INTER_LINEAR)
     lab_s = np.stack([cv2.resize(c.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
                       for c in lab])
@@ -73,7 +78,8 @@ def sample(grey: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
         img, lab_s = img[:, ::-1], lab_s[:, :, ::-1]
     img = (img - 0.5) * rng.uniform(0.8, 1.25) + 0.5 + rng.uniform(-0.1, 0.1)
     cells = lab_s.reshape(lab_s.shape[0], ch // 8, 8, cw // 8, 8).mean(axis=(2, 4))
-    return np.ascontiguousarray(img[None]), np.ascontiguousarray(cells)
+    img = img[None] if img.ndim == 2 else img.transpose(2, 0, 1)
+    return np.ascontiguousarray(img), np.ascontiguousarray(cells)
 
 
 def main() -> None:
@@ -82,21 +88,23 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True, help="weights file to write")
     ap.add_argument("--classes", default="person", help="comma separated: person,bicycle,car")
     ap.add_argument("--attention", choices=["both", "lws", "aesp"], default="both")
+    ap.add_argument("--in-channels", type=int, choices=[1, 3], default=1,
+                    help="1: grey input (the paper); 3: RGB (infrared as R = G = B)")
     ap.add_argument("--width", type=int, default=8, help="backbone width")
     ap.add_argument("--dim", type=int, default=24, help="attention width d")
-    ap.add_argument("--steps", type=int, default=700)
+    ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--batch", type=int, default=6)
-    ap.add_argument("--crop", default="160,160", help="crop height,width (multiples of 8)")
+    ap.add_argument("--crop", default="256,256", help="crop height,width (multiples of 8)")
     ap.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (paper: 1e-3)")
     ap.add_argument("--w", type=float, default=0.7, help="positive weight of the BCE")
     ap.add_argument("--modalities", default="ir,vi")
-    ap.add_argument("--input-scale", type=float, default=1.0,
+    ap.add_argument("--input-scale", type=float, default=2.0,
                     help="images are resized by this factor before the network")
     ap.add_argument("--vi-labels", choices=["ir", "grabcut"], default="ir",
                     help="visible labels: the infrared partner's (registered pairs) or "
                          "GrabCut in the visible boxes")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--checkpoint-every", type=int, default=200)
+    ap.add_argument("--checkpoint-every", type=int, default=500)
     ap.add_argument("--log-every", type=int, default=20)
     ap.add_argument("--snapshots", action="store_true",
                     help="also write the weights at every checkpoint to OUT.stepN.pt")
@@ -115,7 +123,7 @@ def main() -> None:
         crop = tuple(int(v) for v in args.crop.split(","))
         if len(crop) != 2 or any(c % 8 or c < 64 for c in crop):
             raise ValueError(f"--crop {args.crop!r} must be two multiples of 8, >= 64")
-        conf = SamConfig(in_channels=1, width=args.width, dim=args.dim,
+        conf = SamConfig(in_channels=args.in_channels, width=args.width, dim=args.dim,
                          attention=args.attention, classes=classes,
                          input_scale=args.input_scale)
         names = list_names(args.data)
@@ -165,7 +173,8 @@ def main() -> None:
     t0 = time.perf_counter()
     bar = tqdm(range(start + 1, args.steps + 1), initial=start, total=args.steps, unit="step")
     for step in bar:
-        xs, ys = zip(*(sample(images[i].grey, labels[i], crop, rng, args.input_scale)
+        xs, ys = zip(*(sample(images[i].grey if args.in_channels == 1 else images[i].rgb,
+                              labels[i], crop, rng, args.input_scale)
                        for i in rng.integers(len(images), size=args.batch)), strict=True)
         x = torch.from_numpy(np.stack(xs)).to(device)
         y = torch.from_numpy(np.stack(ys)).to(device)
