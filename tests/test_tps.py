@@ -136,3 +136,15 @@ def test_tps_reg_rules_smooth_noisy_points():
         fit_tps(src, src, "ubre")
     with pytest.raises(ValueError, match="reg must be"):
         fit_tps(src, src, "loo")
+
+
+def test_fit_homography_turns_an_opencv_failure_into_value_error(monkeypatch):
+    import cv2
+
+    def failing(*args, **kwargs):
+        raise cv2.error("OpenCV: (-215:Assertion failed) !model.empty()")
+
+    monkeypatch.setattr(cv2, "findHomography", failing)
+    pts = np.array([[5, 5], [40, 5], [5, 30], [40, 30], [20, 15]], float)
+    with pytest.raises(ValueError, match="no homography found from 5 matches"):
+        fit_homography(pts, pts + [3, 2])

@@ -67,8 +67,12 @@ def fit_homography(
     ir_pts = np.asarray(ir_pts, dtype=np.float64).reshape(-1, 2)
     if vis_pts.shape[0] < 4:
         raise ValueError(f"a homography needs >= 4 matches, got {vis_pts.shape[0]}")
-    hom, inl = cv2.findHomography(vis_pts, ir_pts, cv2.USAC_MAGSAC, float(threshold))
-    if hom is None:
+    try:
+        hom, inl = cv2.findHomography(vis_pts, ir_pts, cv2.USAC_MAGSAC, float(threshold))
+    except cv2.error as exc:  # USAC asserts on some degenerate sets instead of no model
+        raise ValueError(f"no homography found from {vis_pts.shape[0]} matches "
+                         f"(OpenCV: {str(exc).strip().splitlines()[-1]})") from exc
+    if hom is None or inl is None:
         raise ValueError(f"no homography found from {vis_pts.shape[0]} matches")
     return hom, inl.reshape(-1).astype(bool)
 

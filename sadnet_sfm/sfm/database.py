@@ -222,6 +222,12 @@ def _pinhole_pixels(camera: pycolmap.Camera, xy_colmap: np.ndarray) -> np.ndarra
     return n @ K[:2, :2].T + K[:2, 2]
 
 
+def _line_spread(pts: np.ndarray) -> float:
+    """RMS distance (px) of points (N, 2) to their best-fit line (0 when collinear)."""
+    centred = pts - pts.mean(axis=0)
+    return float(np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred / len(pts))[0], 0.0)))
+
+
 def estimate_two_view_geometry(
     kps0: np.ndarray,
     kps1: np.ndarray,
@@ -229,6 +235,7 @@ def estimate_two_view_geometry(
     camera0: pycolmap.Camera,
     camera1: pycolmap.Camera,
     conf: VerificationConfig = VerificationConfig(),
+    pair: Pair | None = None,
 ) -> pycolmap.TwoViewGeometry:
     """Verify one pair with OpenCV's MAGSAC++ and return a ``pycolmap.TwoViewGeometry``.
 
@@ -241,8 +248,11 @@ def estimate_two_view_geometry(
         CALIBRATED when both cameras have a focal prior and ``conf.use_essential``: F is
         fitted (MAGSAC++, ``max_error_px``) on undistorted pinhole pixels and
         E = K1^T F K0; else UNCALIBRATED (F on the raw COLMAP pixels). DEGENERATE with no
-        inliers when fewer than ``conf.min_num_inliers`` survive. F maps (pinhole) pixels
-        of image 0 to image 1 (x1^T F x0 = 0), and ``inlier_matches`` index kps0 / kps1.
+        inliers when fewer than ``conf.min_num_inliers`` survive, when the inliers of
+        either image lie within ``conf.max_error_px`` of one line (F is then
+        unconstrained), or when OpenCV finds no model or fails on the match set (logged
+        with ``pair``, the images' names, if given). F maps (pinhole) pixels of image 0
+        to image 1 (x1^T F x0 = 0), and ``inlier_matches`` index kps0 / kps1.
     """
     matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
     degenerate = pycolmap.TwoViewGeometry(
@@ -258,19 +268,32 @@ def estimate_two_view_geometry(
     )
     if calibrated:
         p0, p1 = _pinhole_pixels(camera0, p0), _pinhole_pixels(camera1, p1)
-    F, mask = cv2.findFundamentalMat(
-        p0,
-        p1,
-        method=cv2.USAC_MAGSAC,
-        ransacReprojThreshold=conf.max_error_px,
-        confidence=conf.confidence,
-        maxIters=conf.max_iters,
-    )
+    try:
+        F, mask = cv2.findFundamentalMat(
+            p0,
+            p1,
+            method=cv2.USAC_MAGSAC,
+            ransacReprojThreshold=conf.max_error_px,
+            confidence=conf.confidence,
+            maxIters=conf.max_iters,
+        )
+    except cv2.error as exc:
+        # USAC asserts (e.g. ``!model.empty()``) on some near-degenerate match sets
+        # instead of returning no model.
+        logger.info("verification: pair %s not verified, OpenCV failed on its %d matches: %s",
+                    pair, len(matches), str(exc).strip().splitlines()[-1])
+        return degenerate
     if F is None or F.shape != (3, 3) or mask is None:
         return degenerate
     E = _K(camera1).T @ F @ _K(camera0) if calibrated else None
-    inliers = matches[mask.ravel().astype(bool)]
+    keep = mask.ravel().astype(bool)
+    inliers = matches[keep]
     if len(inliers) < conf.min_num_inliers:
+        return degenerate
+    spread = min(_line_spread(p0[keep]), _line_spread(p1[keep]))
+    if spread <= conf.max_error_px:
+        logger.debug("verification: pair %s not verified, its %d inliers lie %.2f px from "
+                     "one line", pair, len(inliers), spread)
         return degenerate
     kwargs = {"F": F, "inlier_matches": inliers.astype(np.uint32)}
     if calibrated:
@@ -299,7 +322,7 @@ def estimate_two_view_geometries(
     def verify(item: tuple[Pair, np.ndarray]) -> pycolmap.TwoViewGeometry:
         (n0, n1), m = item
         return estimate_two_view_geometry(
-            keypoints[n0], keypoints[n1], m, cameras[n0], cameras[n1], conf
+            keypoints[n0], keypoints[n1], m, cameras[n0], cameras[n1], conf, pair=(n0, n1)
         )
 
     tvgs = parallel_map(verify, items, num_workers, "verify" if progress else None)
