@@ -133,9 +133,7 @@ def run_demo(
     sections: dict[str, dict[str, Any]] = {}
     logger.info("object-only SfM (HDM), %s masks", "automatic" if masks == "auto" else "exact")
     reconstruct(images, "auto" if masks == "auto" else exact, out_dir / "object",
-                ReconstructConfig(orientation="auto" if roll_deg or distance_range != 1.0
-                                  else "upright",
-                                  pose_refine=PoseRefineConfig(method=pose_refine)),
+                ReconstructConfig(pose_refine=PoseRefineConfig(method=pose_refine)),
                 overwrite=True)
     masks_info = {"source": masks}
     if masks == "auto":

@@ -76,8 +76,8 @@ def test_lego_every_camera_right(lego: dict) -> None:
     # on the mirrored side (rotation errors ~180 deg). With it and the robust final BA,
     # three full runs: median 0.170-0.190 deg, max 0.546-0.674 deg (before the robust BA the
     # max was 0.84-1.18 over 7 runs; multi-threaded BA is not bit-repeatable). After the
-    # rotation-aware alignment: --orientation upright (the default) 0.138 / 0.339 deg,
-    # relative rotation 0.200 deg; --orientation auto (pair frames) 0.102 / 0.230, 0.153.
+    # rotation-aware alignment: --orientation upright 0.138 / 0.339 deg, relative rotation
+    # 0.200 deg; --orientation auto (the default: pair frames) 0.102 / 0.230, 0.153.
     assert lego["extra"]["silhouette_check"]["misplaced"] == []
     assert lego["pose_error"]["num_compared"] == 50
     assert lego["pose_error"]["rotation_deg_max"] <= 1.0

@@ -149,14 +149,12 @@ class ReconstructConfig:
             grid keypoint to the nearest fixed-scale |DoG| maximum of the original image
             (same physical scale) before it is written to the database
             (:func:`sadnet_sfm.sroi.grid.refine_keypoints`).
-        orientation: HDM matcher: "auto" brings each view to a canonical
+        orientation: HDM matcher: "auto" (the default) brings each view to a canonical
             in-plane rotation and scale before its sROI grid, descriptors and HOL are
             computed, and matches the pairs those frames leave apart once more in a frame
             of their own (:mod:`sadnet_sfm.sroi.canonical`: a coarse SIFT pass, pair
             similarities, rotation / scale averaging, pair frames); a set most of whose
-            pairs agree with no rotation is left unturned. "upright" (the default) skips
-            the stage: with "auto", GLOMAP on fox placed four cameras 13 deg off in one of
-            two runs (BENCHMARKS.md).
+            pairs agree with no rotation is left unturned. "upright" skips the stage.
             ``timings["canonical"]`` (also counted in ``timings["features"]``) is its cost;
             ``extra["canonical"]`` lists the warped views and the pair frames. The search
             window ``hdm.window_px`` assumes "upright".
@@ -210,7 +208,7 @@ class ReconstructConfig:
     min_coverage: float = 0.5
     refine_original: bool = False
     keypoint_fraction: float = 1.0
-    orientation: str = "upright"
+    orientation: str = "auto"
     canonical: CanonicalConfig = field(default_factory=CanonicalConfig)
     hdm: HDMConfig = field(default_factory=lambda: SFM_HDM)
     sift_max_features: int = 4096
