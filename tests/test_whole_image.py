@@ -109,12 +109,42 @@ def _map_error(bmap: np.ndarray, truth, centre=None, radius: float = 0.0) -> flo
     return float(np.median(err))
 
 
+def _strong_bump(p: np.ndarray) -> np.ndarray:
+    """A non-rigid map whose bump (12 px) a 5-px homography gate cuts away."""
+    d = 12.0 * np.exp(-np.sum((p - [420.0, 260.0]) ** 2, 1) / (2 * 70.0**2))
+    return p + np.stack([6.0 + d, -4.0 - 0.5 * d], 1)
+
+
+def test_tps_rejection_drops_scattered_wrong_controls_and_keeps_the_bend():
+    rng = np.random.default_rng(2)
+    vis = np.stack([rng.uniform(0, 640, 800), rng.uniform(0, 480, 800)], 1)
+    ir = _strong_bump(vis) + rng.normal(0, 1.0, vis.shape)
+    # 15 % scattered wrong dense matches, 8-20 px off in any direction
+    wrong = rng.random(len(vis)) < 0.15
+    ang = rng.uniform(0, 2 * np.pi, wrong.sum())
+    ir[wrong] += rng.uniform(8, 20, wrong.sum())[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    shape = (480, 640)
+    tps_map, _, _, _ = fit_control_transform(vis, ir, shape, "tps", 4.0)
+    auto_map, auto_name, _, info = fit_control_transform(vis, ir, shape, "auto", 4.0,
+                                                         gate_px=0.0, reject_k=2.0)
+    gate_map, _, _, _ = fit_control_transform(vis, ir, shape, "auto", 4.0)  # the default
+    e_tps, e_auto, e_gate = (_map_error(m, _strong_bump) for m in (tps_map, auto_map, gate_map))
+    c_auto, c_gate = (_map_error(m, _strong_bump, (420.0, 260.0), 60.0)
+                      for m in (auto_map, gate_map))
+    assert auto_name == "tps" and info["gated"] >= 0.9 * wrong.sum(), info
+    assert e_auto < 0.8 and e_auto < e_tps, (e_auto, e_tps)
+    # the homography gate drops the right controls of the bend with the wrong ones (near
+    # the bend the rest of the error is the smoothing the noise level asks for)
+    assert c_auto < 0.5 * c_gate and c_gate > 6.0, (c_auto, c_gate)
+
+
 def test_auto_transform_rejects_wrong_cluster_and_keeps_tps():
     rng = np.random.default_rng(1)
     vis = np.stack([rng.uniform(0, 640, 700), rng.uniform(0, 480, 700)], 1)
     ir = _bump(vis) + rng.normal(0, 1.0, vis.shape)
     # a cluster of self-consistent wrong matches (a wrong grid prediction the dense stage
-    # followed): 20 % of the controls, 12 px off
+    # followed): 20 % of the controls, 12 px off. The TPS residual rejection cannot tell
+    # it from a bend; the homography gate of the default can.
     cluster = np.linalg.norm(vis - [520.0, 380.0], axis=1) < 110
     ir[cluster] += [12.0, 7.0]
     shape = (480, 640)

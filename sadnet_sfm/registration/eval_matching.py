@@ -256,7 +256,8 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
                     vis_pts, irp, vi_mask.shape,
                     reg_conf.whole_image_transform if whole else reg_conf.transform, noise,
                     reg_conf.tps_reg, reg_conf.tps_step, reg_conf.tps_max_points,
-                    reg_conf.homography_threshold, reg_conf.auto_gate_px)
+                    reg_conf.homography_threshold, reg_conf.auto_gate_px,
+                    reject_k=reg_conf.auto_reject_k)
                 out["epe_registered"] = float(epe(bmap, inv_gt, vi_mask)["median"])
                 out["registered_transform"] = name
             except ValueError as exc:

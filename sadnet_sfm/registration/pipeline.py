@@ -98,7 +98,11 @@ class RegisterConfig:
         whole_image_dense_max_dist_px: whole-image configuration: dense samples only
             within this distance (working px) of a grid inlier (``registration.dense``); 0 =
             everywhere.
-        auto_gate_px: gate of ``"auto"`` (original px).
+        auto_gate_px: homography gate of ``"auto"`` (original px; 0 = off).
+        auto_reject_k: ``"auto"``, after the gate: controls farther than this many robust
+            standard deviations from the TPS of the kept ones are dropped, three rounds
+            (``registration.select.reject_by_tps``); 0 = off (the default: no consistent
+            gain on the dev set, BENCHMARKS.md).
         tps_reg: TPS regularisation lambda (K + lambda I, eq. 24) in normalised units
             (scale-invariant, see ``registration.tps``); 0 interpolates every inlier;
             ``"ubre"`` (default) chooses it per pair by the unbiased risk estimate with the
@@ -166,6 +170,7 @@ class RegisterConfig:
     whole_image_transform: str = "auto"
     whole_image_dense_max_dist_px: float = 40.0
     auto_gate_px: float = 5.0
+    auto_reject_k: float = 0.0
     tps_reg: float | str = "ubre"
     tps_step: int = 4
     tps_max_points: int = 1000
@@ -198,9 +203,10 @@ class RegisterConfig:
             if getattr(self, name) not in TRANSFORMS:
                 raise ValueError(f"{name} must be one of {TRANSFORMS}, got "
                                  f"{getattr(self, name)!r}")
-        if self.whole_image_dense_max_dist_px < 0 or not self.auto_gate_px > 0:
-            raise ValueError(f"whole_image_dense_max_dist_px must be >= 0 and auto_gate_px > 0, "
-                             f"got {self.whole_image_dense_max_dist_px}, {self.auto_gate_px}")
+        if min(self.whole_image_dense_max_dist_px, self.auto_gate_px, self.auto_reject_k) < 0:
+            raise ValueError(f"whole_image_dense_max_dist_px, auto_gate_px and auto_reject_k "
+                             f"must be >= 0, got {self.whole_image_dense_max_dist_px}, "
+                             f"{self.auto_gate_px}, {self.auto_reject_k}")
         if self.resize not in RESIZE_POLICIES:
             raise ValueError(f"resize must be one of {RESIZE_POLICIES}, got {self.resize!r}")
         if self.working_height < 16:
@@ -528,7 +534,7 @@ def register_images(
     bmap, transform, tps_used, _info = fit_control_transform(
         c_vis, c_ir, vis.shape, conf.whole_image_transform if whole else conf.transform, noise,
         conf.tps_reg, conf.tps_step, conf.tps_max_points, conf.homography_threshold,
-        conf.auto_gate_px, conf.tps_fallback)
+        conf.auto_gate_px, conf.tps_fallback, conf.auto_reject_k)
     warped = warp_image(ir, bmap)
     valid = valid_region(bmap, ir.shape)
     t["transform"] = time.perf_counter() - t0

@@ -21,7 +21,7 @@ from sadnet_sfm.registration.tps import fit_tps
 logger = logging.getLogger("sadnet_sfm")
 
 __all__ = ["sroi_coverage", "subsample_controls", "block_folds", "cv_errors",
-           "select_transform", "fit_control_transform", "CANDIDATES"]
+           "select_transform", "reject_by_tps", "fit_control_transform", "CANDIDATES"]
 
 #: transforms :func:`select_transform` chooses from
 CANDIDATES = ("tps", "homography")
@@ -96,6 +96,30 @@ def cv_errors(src: np.ndarray, dst: np.ndarray, noise_std: float, hom_threshold:
     return out
 
 
+def reject_by_tps(src: np.ndarray, dst: np.ndarray, noise_std: float, k: float = 2.0,
+                  rounds: int = 3, max_points: int = 1000,
+                  floor_px: float = 1.0) -> np.ndarray:
+    """bool (N,) controls kept by iterated TPS residual rejection: fit the TPS (UBRE) on the
+    kept controls, keep those whose residual is below ``k`` robust standard deviations
+    (1.4826 x the median residual of all controls, at least ``floor_px``), ``rounds`` times. Unlike a
+    homography gate it keeps the controls of a non-rigid deformation. src, dst: float (N, 2)."""
+    src = np.asarray(src, np.float64).reshape(-1, 2)
+    dst = np.asarray(dst, np.float64).reshape(-1, 2)
+    keep = np.ones(len(src), bool)
+    for _ in range(rounds):
+        if keep.sum() < 8:
+            break
+        tps = fit_tps(*subsample_controls(src[keep], dst[keep], max_points), reg="ubre",
+                      noise_std=noise_std)
+        res = np.linalg.norm(tps(src) - dst, axis=1)
+        new = res < max(k * 1.4826 * float(np.median(res)), floor_px)
+        if new.sum() < 8 or np.array_equal(new, keep):
+            keep = keep if new.sum() < 8 else new
+            break
+        keep = new
+    return keep
+
+
 def select_transform(src: np.ndarray, dst: np.ndarray, noise_std: float,
                      hom_threshold: float = 3.0, margin: float = 0.0) -> tuple[str, dict]:
     """The candidate (``"tps"`` or ``"homography"``) with the lower blocked-CV error
@@ -114,15 +138,17 @@ def fit_control_transform(
     vis_pts: np.ndarray, ir_pts: np.ndarray, vis_shape: tuple[int, ...], transform: str,
     noise_std: float, tps_reg: float | str = "ubre", tps_step: int = 4,
     tps_max_points: int = 1000, homography_threshold: float = 3.0, gate_px: float = 5.0,
-    tps_fallback: bool = True,
+    tps_fallback: bool = True, reject_k: float = 0.0,
 ) -> tuple[np.ndarray, str, float | None, dict]:
     """Backward map visible -> infrared from control points by ``transform``.
 
     ``"tps"``: TPS (eq. 24) on at most ``tps_max_points`` controls; ``"homography"``:
-    MAGSAC homography (``homography_threshold`` px); ``"auto"``: the controls are first gated
-    by a MAGSAC homography with the looser ``gate_px`` (drops clusters of wrong dense
-    matches that a TPS would follow), then the TPS on the gated controls and the homography
-    are compared by blocked cross-validation on them (:func:`cv_errors`) and the lower wins.
+    MAGSAC homography (``homography_threshold`` px); ``"auto"``: the wrong dense controls a
+    TPS would follow are dropped first (``gate_px`` > 0: a MAGSAC homography gate, which drops
+    a coherent cluster of wrong matches but also the right controls of a strong non-rigid
+    bend; then ``reject_k`` > 0: :func:`reject_by_tps`, which keeps the bend but follows a
+    coherent cluster), then the TPS on the kept controls and the homography are compared by
+    blocked cross-validation on them (:func:`cv_errors`) and the lower wins.
 
     Args:
         vis_pts, ir_pts: float (N, 2) control points (visible, infrared), pixels.
@@ -154,10 +180,15 @@ def fit_control_transform(
         name = "tps"
         if len(vis_pts) >= 8:
             try:
-                cv2.setRNGSeed(0)
-                _, gate = fit_homography(vis_pts, ir_pts, gate_px)
-                if gate.sum() >= 8:
-                    t_vis, t_ir = vis_pts[gate], ir_pts[gate]
+                if gate_px > 0:
+                    cv2.setRNGSeed(0)
+                    _, gate = fit_homography(vis_pts, ir_pts, gate_px)
+                    if gate.sum() >= 8:
+                        t_vis, t_ir = vis_pts[gate], ir_pts[gate]
+                if reject_k > 0:
+                    keep = reject_by_tps(t_vis, t_ir, noise_std, reject_k,
+                                         max_points=tps_max_points)
+                    t_vis, t_ir = t_vis[keep], t_ir[keep]
                 info["gated"] = int(len(vis_pts) - len(t_vis))
                 name, errs = select_transform(t_vis, t_ir, noise_std, homography_threshold)
                 info["cv_px"] = errs
