@@ -101,8 +101,9 @@ def reject_by_tps(src: np.ndarray, dst: np.ndarray, noise_std: float, k: float =
                   floor_px: float = 1.0) -> np.ndarray:
     """bool (N,) controls kept by iterated TPS residual rejection: fit the TPS (UBRE) on the
     kept controls, keep those whose residual is below ``k`` robust standard deviations
-    (1.4826 x the median residual of all controls, at least ``floor_px``), ``rounds`` times. Unlike a
-    homography gate it keeps the controls of a non-rigid deformation. src, dst: float (N, 2)."""
+    (1.4826 x the median residual of all controls, at least ``floor_px``), ``rounds``
+    times. Unlike a homography gate it keeps the controls of a non-rigid deformation.
+    src, dst: float (N, 2)."""
     src = np.asarray(src, np.float64).reshape(-1, 2)
     dst = np.asarray(dst, np.float64).reshape(-1, 2)
     keep = np.ones(len(src), bool)
