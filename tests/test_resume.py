@@ -172,7 +172,16 @@ def test_hloc_layout_round_trip(reference, scene):
             got = np.stack([idx, matches0[idx]], -1)
             if reverse:
                 got = np.flip(got, -1)
-            assert sorted(map(tuple, got)) == sorted(map(tuple, m)), (a, b)
+            truth = sorted(map(tuple, m))
+            if "matches" in fd[pair]:
+                # a keypoint of image 0 matched twice (a pair frame of orientation "auto"):
+                # matches0 holds one of them, the exact list is in our extra dataset
+                exact = fd[pair]["matches"].__array__().astype(np.int64)
+                exact = np.flip(exact, -1) if reverse else exact
+                assert sorted(map(tuple, exact)) == truth, (a, b)
+                assert set(map(tuple, got)) <= set(truth), (a, b)
+            else:
+                assert sorted(map(tuple, got)) == truth, (a, b)
 
 
 def test_resume_with_other_options_names_the_file_and_touches_nothing(reference, scene,
