@@ -92,7 +92,7 @@ def test_reconstruct_viz_flag_writes_the_page(run, monkeypatch, tmp_path):
     from sadnet_sfm.sfm import pipeline
     from sadnet_sfm.sfm.report import report_from_reconstruction
 
-    def fake_reconstruct(images, masks, out, conf, overwrite=False):
+    def fake_reconstruct(images, masks, out, conf, overwrite=False, resume=False):
         shutil.copytree(run["out"], out, dirs_exist_ok=True)
         return report_from_reconstruction(run["rec"], 4, {"total": 1.0}, None)
 
