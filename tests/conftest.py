@@ -285,36 +285,36 @@ def _synthetic_run(root: Path, num_views: int = 4, width: int = 160, height: int
 # ---- fixtures --------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def pinhole_camera() -> Callable[[], pycolmap.Camera]:
     return _pinhole_camera
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def point_scene() -> Callable[..., tuple]:
     return _point_scene
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def point_database() -> Callable[..., tuple[Path, list[str], np.ndarray]]:
     return _point_database
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def centre_error() -> Callable[[pycolmap.Reconstruction, list[str], np.ndarray], float]:
     return _centre_error
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def grey_texture() -> Callable[..., np.ndarray]:
     return _grey_texture
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def corner_scene() -> Callable[..., dict]:
     return _corner_scene
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def synthetic_run() -> Callable[..., dict[str, Any]]:
     return _synthetic_run
