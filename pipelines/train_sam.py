@@ -6,10 +6,14 @@ partner's label, ``--vi-labels grabcut`` for GrabCut in its own boxes; cached ne
 output), one grey input channel, both modalities, the training part of the name split
 (validation: ``python pipelines/bench_sam.py validate --weights W``). Each image is resized
 by ``--input-scale`` (default 2, stored in the weights: the network's 1/8 grid is then 1/4
-of the original pixels, which small people need), random crops of the standardised image
-(half of them centred on a labelled pixel) with scale 0.8-1.25, horizontal flips and
-contrast 0.8-1.25 / brightness +-0.1; targets are the labels averaged over each 8 x 8
-cell; weighted BCE (w = 0.7), Adam with cosine decay. At the end the decision threshold
+of the original pixels, which small people need); ``--out-stride 4`` (default; 8 = the
+paper's head) adds a skip from the backbone's 1/4 features before the sigmoid
+(``models/sam.py``), so the output is at 1/2 of the original pixels. Random crops of the
+standardised image (half of them near a labelled object, each object equally likely, so
+small people count as much as large ones; ``--sample pixels``: a random labelled pixel)
+with scale 0.8-1.25, horizontal flips and contrast 0.8-1.25 / brightness +-0.1; targets
+are the labels averaged over each output cell; weighted BCE (w = 0.7), Adam with cosine
+decay. At the end the decision threshold
 and minimum component area are chosen on the training infrared images (best person box
 F1) and stored in the weights (``--no-calibrate``: 0.5 / none). Checkpoints every
 ``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` continues from it;
@@ -51,12 +55,26 @@ from datasets.msrs_seg import (  # noqa: E402
 from sadnet_sfm.models.sam import SAM, SamConfig, save_sam, standardise, weighted_bce  # noqa: E402
 
 
+def object_centres(lab: np.ndarray) -> np.ndarray:
+    """(N, 2) float (row, col) centres of the 8-connected components of the union of the
+    bool (K, H, W) labels (one per labelled object, whatever its size)."""
+    from scipy import ndimage
+
+    comps, n = ndimage.label(lab.any(axis=0), structure=np.ones((3, 3), bool))
+    if n == 0:
+        return np.zeros((0, 2))
+    return np.asarray(ndimage.center_of_mass(np.ones_like(comps), comps, range(1, n + 1)))
+
+
 def sample(image: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
-           rng: np.random.Generator, input_scale: float = 1.0
-           ) -> tuple[np.ndarray, np.ndarray]:
+           rng: np.random.Generator, input_scale: float = 1.0, stride: int = 8,
+           centres: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """One augmented crop of the uint8 (H, W) grey or (H, W, 3) RGB image resized by
-    ``input_scale`` x U(0.8, 1.25): float32 (C, h, w) image, float32 (K, h / 8, w / 8)
-    cell targets."""
+    ``input_scale`` x U(0.8, 1.25): float32 (C, h, w) image, float32 (K, h / stride,
+    w / stride) cell targets. Half of the crops are centred (+- a third of the crop) near
+    a labelled object: one of ``centres`` ((N, 2) original-pixel (row, col), each object
+    equally likely, so small people are seen as often as large ones) when given, else a
+    random labelled pixel."""
     s = input_scale * rng.uniform(0.8, 1.25)
     h0, w0 = image.shape[:2]
     hs, ws = max(crop[0], round(h0 * s)), max(crop[1], round(w0 * s))
@@ -65,7 +83,11 @@ def sample(image: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
     lab_s = np.stack([cv2.resize(c.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
                       for c in lab])
     ch, cw = crop
-    pos = np.argwhere(lab_s.max(axis=0) > 0.5)
+    if centres is not None:
+        pos = np.rint(np.asarray(centres, np.float64).reshape(-1, 2) * [hs / h0, ws / w0])
+        pos = pos.astype(int)
+    else:
+        pos = np.argwhere(lab_s.max(axis=0) > 0.5)
     if len(pos) and rng.random() < 0.5:
         cy, cx = pos[rng.integers(len(pos))] + rng.integers(-cw // 3, cw // 3 + 1, 2)
         y0 = int(np.clip(cy - ch // 2, 0, hs - ch))
@@ -77,7 +99,8 @@ def sample(image: np.ndarray, lab: np.ndarray, crop: tuple[int, int],
     if rng.random() < 0.5:
         img, lab_s = img[:, ::-1], lab_s[:, :, ::-1]
     img = (img - 0.5) * rng.uniform(0.8, 1.25) + 0.5 + rng.uniform(-0.1, 0.1)
-    cells = lab_s.reshape(lab_s.shape[0], ch // 8, 8, cw // 8, 8).mean(axis=(2, 4))
+    cells = lab_s.reshape(lab_s.shape[0], ch // stride, stride, cw // stride,
+                          stride).mean(axis=(2, 4))
     img = img[None] if img.ndim == 2 else img.transpose(2, 0, 1)
     return np.ascontiguousarray(img), np.ascontiguousarray(cells)
 
@@ -90,9 +113,15 @@ def main() -> None:
     ap.add_argument("--attention", choices=["both", "lws", "aesp"], default="both")
     ap.add_argument("--in-channels", type=int, choices=[1, 3], default=1,
                     help="1: grey input (the paper); 3: RGB (infrared as R = G = B)")
-    ap.add_argument("--width", type=int, default=8, help="backbone width")
-    ap.add_argument("--dim", type=int, default=24, help="attention width d")
-    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--width", type=int, default=16, help="backbone width")
+    ap.add_argument("--out-stride", type=int, choices=[8, 4, 2], default=4,
+                    help="output stride: 8 = the paper's 1/8 head; 4 / 2 = skips from the "
+                         "backbone's 1/4 / 1/2 features before the sigmoid")
+    ap.add_argument("--sample", choices=["objects", "pixels"], default="objects",
+                    help="crops near a labelled object: each object equally likely "
+                         "(objects) or each labelled pixel (pixels, the old behaviour)")
+    ap.add_argument("--dim", type=int, default=32, help="attention width d")
+    ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=6)
     ap.add_argument("--crop", default="256,256", help="crop height,width (multiples of 8)")
     ap.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (paper: 1e-3)")
@@ -125,7 +154,7 @@ def main() -> None:
             raise ValueError(f"--crop {args.crop!r} must be two multiples of 8, >= 64")
         conf = SamConfig(in_channels=args.in_channels, width=args.width, dim=args.dim,
                          attention=args.attention, classes=classes,
-                         input_scale=args.input_scale)
+                         input_scale=args.input_scale, out_stride=args.out_stride)
         names = list_names(args.data)
     except (ValueError, FileNotFoundError) as exc:
         sys.exit(f"error: {exc}")
@@ -145,6 +174,8 @@ def main() -> None:
     labels = cached_labels(args.data, images, classes, args.label_cache
                            or args.out.with_name(args.out.name + ".labels.npz"),
                            args.vi_labels)
+    centres = ([object_centres(lab) for lab in labels] if args.sample == "objects"
+               else [None] * len(labels))
     print(f"{len(train_names)} train pairs ({len(images)} images), {len(val_names)} validation "
           f"pairs; classes {classes}; device {device}", flush=True)
     model = SAM(conf).to(device)
@@ -174,7 +205,8 @@ def main() -> None:
     bar = tqdm(range(start + 1, args.steps + 1), initial=start, total=args.steps, unit="step")
     for step in bar:
         xs, ys = zip(*(sample(images[i].grey if args.in_channels == 1 else images[i].rgb,
-                              labels[i], crop, rng, args.input_scale)
+                              labels[i], crop, rng, args.input_scale, conf.out_stride,
+                              centres[i])
                        for i in rng.integers(len(images), size=args.batch)), strict=True)
         x = torch.from_numpy(np.stack(xs)).to(device)
         y = torch.from_numpy(np.stack(ys)).to(device)
@@ -204,7 +236,7 @@ def main() -> None:
     model.eval()
     meta = {"data": str(args.data), "steps": args.steps, "batch": args.batch, "crop": crop,
             "lr": args.lr, "w": args.w, "seed": args.seed, "modalities": args.modalities,
-            "vi_labels": args.vi_labels,
+            "vi_labels": args.vi_labels, "sample": args.sample,
             "train_pairs": len(train_names), "validation_pairs": len(val_names),
             "seconds": time.perf_counter() - t0, "device": device}
     model = model.cpu()

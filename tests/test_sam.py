@@ -402,3 +402,51 @@ def test_train_sam_script_checkpoints_resumes_and_logs(tmp_path: Path):
     (tmp_path / "msrs_flow" / "vi" / "00003D.png").write_bytes(b"")
     with pytest.raises(ValueError, match="never trained on"):
         list_names(root)
+
+
+def test_out_stride_skips_keep_the_paper_head_and_old_checkpoints(tmp_path: Path):
+    from sadnet_sfm.models.sam import CHECKPOINT_FORMAT
+
+    torch.manual_seed(0)
+    paper = SAM(SamConfig(width=4, dim=8)).eval()
+    x = torch.rand(1, 1, 100, 132)
+    for stride, shape in ((4, (25, 33)), (2, (50, 66))):
+        model = SAM(SamConfig(width=4, dim=8, out_stride=stride)).eval()
+        with torch.no_grad():
+            assert model(x).shape[2:] == shape
+            assert model.probabilities(x).shape == (1, 1, 100, 132)
+        # the paper's modules are all there, with the same parameter shapes; only skips added
+        extra = set(model.state_dict()) - set(paper.state_dict())
+        assert extra and all(k.split(".")[0] in ("up4", "up2", "fine") for k in extra)
+        assert all(model.state_dict()[k].shape == v.shape for k, v in paper.state_dict().items())
+    # a checkpoint written before out_stride existed loads as the paper's 1/8 head
+    conf = {k: v for k, v in paper.conf.__dict__.items() if k != "out_stride"}
+    old = tmp_path / "old.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "config": conf, "state_dict": paper.state_dict(),
+                "meta": {}}, old)
+    loaded = load_sam(old)
+    assert loaded.conf.out_stride == 8
+    with torch.no_grad():
+        assert torch.equal(loaded(x), paper(x))
+    with pytest.raises(ValueError, match="out_stride"):
+        SamConfig(out_stride=3)
+
+
+def test_train_sample_targets_at_the_output_stride_and_object_centres():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "train_sam", Path(__file__).resolve().parents[1] / "pipelines" / "train_sam.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    lab = np.zeros((1, 120, 160), bool)
+    lab[0, 10:60, 20:40] = True  # a large person
+    lab[0, 100:106, 140:143] = True  # a small one
+    centres = mod.object_centres(lab)
+    assert centres.shape == (2, 2)
+    assert np.allclose(sorted(centres.tolist()), [[34.5, 29.5], [102.5, 141.0]])
+    img = (lab[0] * 200 + 20).astype(np.uint8)
+    rng = np.random.default_rng(0)
+    x, y = mod.sample(img, lab, (64, 64), rng, 1.0, 4, centres)
+    assert x.shape == (1, 64, 64) and y.shape == (1, 16, 16)
+    assert 0.0 <= y.min() and y.max() <= 1.0

@@ -13,11 +13,18 @@ as in Fig. 4:
    h x 1 / 1 x w map to h x w) and summed (eq. 6) -> F^strip;
 4. R = sigmoid(Conv(Concat(F^window, F^strip))) (eqs. 7-8), one map per class.
 
+Deviation from the paper (``out_stride`` < 8, our default for infrared/visible people):
+the features of step 4 before the last 1x1 convolution are upsampled x2 and concatenated
+with the backbone's 1/4 features (and, for ``out_stride`` 2, once more with its 1/2
+features), each followed by a conv block (an FPN / U-Net style skip); the sigmoid is then
+taken at 1/4 (1/2) of the input. Attention stays on the 1/8 grid. ``out_stride`` 8 is the
+paper's head exactly.
+
 Ablation (i) (``attention``): ``"both"`` (the paper), ``"lws"`` or ``"aesp"``; the missing
 branch is replaced by F itself, so the prediction head is the same in all three. Windows at
 the border are zero-padded and the padded tokens are masked out of the attention.
 Loss: the weighted BCE of Sec. III-D with w = 0.7 (:func:`weighted_bce`). Masks are
-``R > conf.threshold`` after bilinear upsampling of the 1/8 logits, on the image resized by
+``R > conf.threshold`` after bilinear upsampling of the 1/``out_stride`` logits, on the image resized by
 ``conf.input_scale``, without components under ``conf.min_area`` pixels
 (``segment.learned.sam_masks``).
 """
@@ -38,11 +45,12 @@ from sadnet_sfm.models.checkpoint import load_checkpoint, save_checkpoint
 
 __all__ = ["SamConfig", "SAM", "window_attention", "strip_means", "weighted_bce", "standardise",
            "save_sam", "load_sam", "ATTENTION_MODES", "CHECKPOINT_FORMAT",
-           "DECISION_THRESHOLD"]
+           "DECISION_THRESHOLD", "OUT_STRIDES"]
 
 CHECKPOINT_FORMAT = "sadnet_sfm.sam.v1"
 ATTENTION_MODES = ("both", "lws", "aesp")
 STRIDE = 8
+OUT_STRIDES = (8, 4, 2)
 #: default threshold of the upsampled sROI probability R (``SamConfig.threshold``)
 DECISION_THRESHOLD = 0.5
 
@@ -65,6 +73,8 @@ class SamConfig:
             scaled image is the output grid; 2 gives a 1/4 grid of the original pixels).
         threshold: decision threshold of the upsampled R (chosen on training images).
         min_area: predicted components smaller than this (original pixels) are dropped.
+        out_stride: stride of the output map: 8 (the paper) or 4 / 2 (skips from the
+            backbone's 1/4 / 1/2 features before the sigmoid; module docstring).
     """
 
     in_channels: int = 1
@@ -78,6 +88,7 @@ class SamConfig:
     input_scale: float = 1.0
     threshold: float = 0.5
     min_area: int = 0
+    out_stride: int = 8
 
     def __post_init__(self) -> None:
         if self.in_channels not in (1, 3):
@@ -96,6 +107,8 @@ class SamConfig:
         if not 0.0 < self.threshold < 1.0 or self.min_area < 0:
             raise ValueError(f"threshold must be in (0, 1) and min_area >= 0, got "
                              f"{self.threshold}, {self.min_area}")
+        if self.out_stride not in OUT_STRIDES:
+            raise ValueError(f"out_stride must be one of {OUT_STRIDES}, got {self.out_stride}")
         object.__setattr__(self, "classes", tuple(str(c) for c in self.classes))
 
 
@@ -229,7 +242,7 @@ class AttentionStripPool(nn.Module):
 
 class SAM(nn.Module):
     """Image (B, in_channels, H, W), standardised (:func:`standardise`) -> sROI logits
-    (B, K, ceil(H/8), ceil(W/8)),
+    (B, K, ceil(H/s), ceil(W/s)), s = conf.out_stride (8: the paper),
     K = len(conf.classes); R = sigmoid(logits) (eqs. 7-8). Any H, W >= 8."""
 
     def __init__(self, conf: SamConfig = SamConfig()) -> None:
@@ -246,8 +259,12 @@ class SAM(nn.Module):
                     if conf.attention in ("both", "lws") else None)
         self.aesp = (AttentionStripPool(d, conf.heads)
                      if conf.attention in ("both", "aesp") else None)
-        self.head = nn.Sequential(conv_block(2 * d, d), conv_block(d, d),
-                                  nn.Conv2d(d, len(conf.classes), 1))
+        k = len(conf.classes)
+        self.head = nn.Sequential(conv_block(2 * d, d), conv_block(d, d), nn.Conv2d(d, k, 1))
+        # skips (out_stride < 8): 1/8 head features + backbone 1/4 (2 w) [+ 1/2 (w)] features
+        self.up4 = conv_block(d + 2 * w, d) if conf.out_stride <= 4 else None
+        self.up2 = conv_block(d + w, d) if conf.out_stride <= 2 else None
+        self.fine = nn.Conv2d(d, k, 1) if conf.out_stride < 8 else None
 
     @staticmethod
     def normalise(x: torch.Tensor) -> torch.Tensor:
@@ -259,15 +276,31 @@ class SAM(nn.Module):
         if x.ndim != 4 or x.shape[1] != self.conf.in_channels or min(x.shape[2:]) < STRIDE:
             raise ValueError(f"SAM expects (B, {self.conf.in_channels}, H, W) with H, W >= "
                              f"{STRIDE}, got {tuple(x.shape)}")
-        f = self.reduce(self.backbone(self.normalise(x)))  # F: (B, d, h, w)
+        t = self.normalise(x)
+        skips = []
+        for i, layer in enumerate(self.backbone):
+            t = layer(t)
+            if i in (0, 2):  # 1/2 (w channels), 1/4 (2 w channels)
+                skips.append(t)
+        f = self.reduce(t)  # F: (B, d, h, w)
         f_window = self.lws(f) if self.lws is not None else f
         f_strip = self.aesp(f) if self.aesp is not None else f
-        return self.head(torch.cat([f_window, f_strip], dim=1))
+        g = torch.cat([f_window, f_strip], dim=1)
+        if self.fine is None:
+            return self.head(g)
+        g = self.head[:-1](g)  # (B, d, h, w) before the 1x1 of eq. 7
+        for skip, up in ((skips[1], self.up4), (skips[0], self.up2)):
+            if up is None:
+                break
+            g = F.interpolate(g, size=skip.shape[2:], mode="bilinear", align_corners=False)
+            g = up(torch.cat([g, skip], dim=1))
+        return self.fine(g)
 
     def probabilities(self, x: torch.Tensor) -> torch.Tensor:
         """sigmoid(logits) bilinearly upsampled to the input size: (B, K, H, W) in [0, 1]."""
         logits = self(x)
-        up = F.interpolate(logits, scale_factor=STRIDE, mode="bilinear", align_corners=False)
+        up = F.interpolate(logits, scale_factor=self.conf.out_stride, mode="bilinear",
+                           align_corners=False)
         return torch.sigmoid(up[:, :, : x.shape[2], : x.shape[3]])
 
 
