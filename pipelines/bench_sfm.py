@@ -25,14 +25,18 @@ sys.path.insert(0, str(REPO))
 
 
 def run_timed(cmd: list[str], log_path: Path) -> dict:
-    """Run ``cmd``; return wall time, peak RSS (MiB) and the exit code."""
+    """Run ``cmd``; return wall and CPU time (user + system), peak RSS (MiB), the exit code
+    and the load average before and after (CPU time shifts less than wall time with the load)."""
+    load_before = os.getloadavg()[0]
     start = time.perf_counter()
     with open(log_path, "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
         _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
-    return {"cmd": " ".join(cmd), "wall_s": wall, "peak_rss_mib": usage.ru_maxrss / 1024.0,
-            "exit_code": os.waitstatus_to_exitcode(status)}
+    return {"cmd": " ".join(cmd), "wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime,
+            "peak_rss_mib": usage.ru_maxrss / 1024.0,
+            "exit_code": os.waitstatus_to_exitcode(status),
+            "load_avg_1min": [load_before, os.getloadavg()[0]]}
 
 
 def _fmt(value: float | None) -> str:
@@ -41,8 +45,20 @@ def _fmt(value: float | None) -> str:
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()}"
+    """CPU model (as ``lscpu`` names it), matrix/bfloat16 extensions, cores, system."""
+    cpu, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                cpu = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+    except OSError:
+        pass
+    ext = [f for f in ("amx_tile", "avx512_bf16", "avx512f", "avx2") if f in flags]
+    ext_text = " ".join(ext) or "extensions unknown"
+    return f"{cpu} ({ext_text}), {os.cpu_count()} cores, {platform.system()}"
 
 
 def main() -> None:
@@ -109,10 +125,11 @@ def main() -> None:
         results[name] = res
 
     print(f"\nMachine: {machine()}\n")
-    print("| run | exit | wall (s) | peak RSS (MiB) | registered | points | object points | "
+    print("| run | exit | wall (s) | CPU (s) | load before / after | peak RSS (MiB) | "
+          "registered | points | object points | "
           "rot. err. median / max (deg), rotation-aware | rel. rot. median (deg) | "
           "AUC@2deg | rot. median (deg), centre-aligned |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, res in results.items():
         rep = res.get("report", {})
         pe = rep.get("pose_error", {})
@@ -121,17 +138,22 @@ def main() -> None:
         obj = int(round(frac * pts)) if frac is not None and pts is not None else None
         rot = (f"{_fmt(pe.get('rotation_deg_median'))} / {_fmt(pe.get('rotation_deg_max'))}"
                if pe else "–")
-        print(f"| {name} | {res['exit_code']} | {res['wall_s']:.1f} | {res['peak_rss_mib']:.0f} | "
+        load = " / ".join(f"{v:.1f}" for v in res["load_avg_1min"])
+        print(f"| {name} | {res['exit_code']} | {res['wall_s']:.1f} | {res['cpu_s']:.1f} | "
+              f"{load} | "
+              f"{res['peak_rss_mib']:.0f} | "
               f"{rep.get('num_registered', '–')}/{rep.get('num_images', '–')} | {pts} | {obj} | "
               f"{rot} | {_fmt(pe.get('relative_rotation_deg_median'))} | "
               f"{_fmt(pe.get('pose_auc_2deg'))} | "
               f"{_fmt(pe.get('rotation_deg_median_center_aligned'))} |")
     if "colmap_full" in results:
         ratio = results["ours"]["wall_s"] / results["colmap_full"]["wall_s"]
+        cpu_ratio = results["ours"]["cpu_s"] / results["colmap_full"]["cpu_s"]
         mem = results["ours"]["peak_rss_mib"] / results["colmap_full"]["peak_rss_mib"]
         print(f"\nwall-time ratio ours / COLMAP full-scene SIFT: {ratio:.3f}; "
-              f"peak-memory ratio: {mem:.3f}")
+              f"CPU-time ratio: {cpu_ratio:.3f}; peak-memory ratio: {mem:.3f}")
         results["ratio_wall"] = ratio
+        results["ratio_cpu"] = cpu_ratio
         results["ratio_peak_rss"] = mem
     results["machine"] = machine()
     (args.out / "bench_sfm.json").write_text(json.dumps(results, indent=2, default=float))

@@ -269,13 +269,14 @@ def test_pipeline_features_in_canonical_frame_map_back_to_original_pixels() -> N
     from pathlib import Path
 
     from sadnet_sfm.features.base import get_descriptor
-    from sadnet_sfm.sfm.pipeline import ReconstructConfig, _hdm_features
+    from sadnet_sfm.sfm.backends import hdm_image_features
+    from sadnet_sfm.sfm.config import ReconstructConfig
 
     img, mask = _textured(4, 160)
     img = np.rint(img * 255.0).astype(np.float32) / 255.0
     conf = ReconstructConfig()
     desc = get_descriptor("rootsift")
-    f, kps, d = _hdm_features(Path("."), "x.png", img, 1.0, mask, mask, desc, 128, conf,
+    f, kps, d = hdm_image_features(Path("."), "x.png", img, 1.0, mask, mask, desc, 128, conf,
                               Canonical(90.0, 1.0))
     assert len(kps) > 100 and np.isfinite(kps).all()
     rows = np.clip(np.rint(kps[:, 1]).astype(int), 0, 159)

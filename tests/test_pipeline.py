@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -70,8 +71,13 @@ def test_config_from_dict():
     assert conf.mapping.min_num_matches == 20 and conf.verify.max_error_px == 3
     with pytest.raises(ValueError, match="unknown option"):
         reconstruct_config_from_dict({"matchr": "sift"})
-    with pytest.raises(ValueError, match="unknown option"):
+    with pytest.raises(ValueError, match="unknown option.*'dleta'.*at 'hdm'"):
         reconstruct_config_from_dict({"hdm": {"dleta": 1}})
+    # one recursive from_dict builds every nested stage option, at any depth
+    assert reconstruct_config_from_dict({"canonical": {"max_features": 99},
+                                         "pose_refine": {"method": "sift"}}) == ReconstructConfig(
+        canonical=dataclasses.replace(ReconstructConfig().canonical, max_features=99),
+        pose_refine=dataclasses.replace(ReconstructConfig().pose_refine, method="sift"))
     with pytest.raises(ValueError, match="matcher"):
         ReconstructConfig(matcher="loftr")
 
@@ -103,27 +109,27 @@ def test_fox_first_12_views(tmp_path, matcher, centre_error):
 
 
 def test_given_intrinsics_are_kept_fixed_unless_asked():
-    from sadnet_sfm.sfm.pipeline import ReconstructConfig, _mapping_options
+    from sadnet_sfm.sfm.config import ReconstructConfig, mapping_options
 
-    free = _mapping_options(ReconstructConfig())
+    free = mapping_options(ReconstructConfig())
     assert free.ba_refine_focal_length and free.ba_refine_extra_params
     known = {"model": "PINHOLE", "params": [500.0, 500.0, 320.0, 240.0]}
-    fixed = _mapping_options(ReconstructConfig(intrinsics=known))
+    fixed = mapping_options(ReconstructConfig(intrinsics=known))
     assert not (fixed.ba_refine_focal_length or fixed.ba_refine_extra_params
                 or fixed.ba_refine_principal_point)
-    asked = _mapping_options(ReconstructConfig(intrinsics=known, refine_intrinsics=True))
+    asked = mapping_options(ReconstructConfig(intrinsics=known, refine_intrinsics=True))
     assert asked.ba_refine_focal_length and asked.ba_refine_extra_params
-    assert not _mapping_options(ReconstructConfig(refine_intrinsics=False)).ba_refine_focal_length
+    assert not mapping_options(ReconstructConfig(refine_intrinsics=False)).ba_refine_focal_length
 
 
 def test_strongest_keeps_the_top_fraction_of_candidates():
-    from sadnet_sfm.sfm.pipeline import _strongest
+    from sadnet_sfm.sfm.backends import strongest
 
     scores = np.array([0.5, 0.9, 0.1, 0.7, 0.3, 0.8], np.float32)
     cand = np.array([True, True, True, True, True, False])  # the 0.8 point is off the mask
-    keep = _strongest(scores, cand, 0.6)  # ceil(0.6 * 5) = 3 of the 5 candidates
+    keep = strongest(scores, cand, 0.6)  # ceil(0.6 * 5) = 3 of the 5 candidates
     np.testing.assert_array_equal(keep, [True, True, False, True, False, False])
-    assert not _strongest(scores, np.zeros(6, bool), 0.5).any()
+    assert not strongest(scores, np.zeros(6, bool), 0.5).any()
     with pytest.raises(ValueError, match="keypoint_fraction"):
         ReconstructConfig(keypoint_fraction=0.0)
 
@@ -133,7 +139,7 @@ def test_empty_mask_is_reported(tmp_path, caplog):
 
     import cv2
 
-    from sadnet_sfm.sfm.pipeline import _load_masks
+    from sadnet_sfm.io.masks import load_masks
 
     (tmp_path / "images").mkdir()
     (tmp_path / "masks").mkdir()
@@ -141,7 +147,7 @@ def test_empty_mask_is_reported(tmp_path, caplog):
         cv2.imwrite(str(tmp_path / "images" / name), np.full((20, 30), 128, np.uint8))
         cv2.imwrite(str(tmp_path / "masks" / name), np.full((20, 30), value, np.uint8))
     with caplog.at_level(logging.WARNING, logger="sadnet_sfm"):
-        masks, sizes = _load_masks(tmp_path / "images", tmp_path / "masks", ["a.png", "b.png"])
+        masks, sizes = load_masks(tmp_path / "images", tmp_path / "masks", ["a.png", "b.png"])
     assert masks["a.png"].all() and not masks["b.png"].any() and sizes["a.png"] == (30, 20)
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warned) == 1 and "b.png" in warned[0] and "empty" in warned[0]

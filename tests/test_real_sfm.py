@@ -121,17 +121,18 @@ def test_fox_global_mapper_places_every_camera(fox: dict, tmp_path: Path) -> Non
     # most of whose pairs do not fit them. Measured: 50/50, 0.383 / 1.20-1.23 deg.
     import shutil
 
+    from sadnet_sfm.io.masks import load_masks
     from sadnet_sfm.io.reference import load_reference
+    from sadnet_sfm.sfm.config import mapping_options
     from sadnet_sfm.sfm.evaluate import pose_error
-    from sadnet_sfm.sfm.pipeline import _load_masks, _mapping_options
     from sadnet_sfm.sfm.silhouette import map_with_silhouette_check
 
     data = fox["data"]
     shutil.copy(fox["database"], tmp_path / "database.db")
     names = sorted(p.name for p in data.images_dir.iterdir())
-    masks, _ = _load_masks(data.images_dir, data.masks_dir, names)
+    masks, _ = load_masks(data.images_dir, data.masks_dir, names)
     recs, info = map_with_silhouette_check(tmp_path / "database.db", data.images_dir, tmp_path,
-                                           masks, "global", _mapping_options(fox["conf"]))
+                                           masks, "global", mapping_options(fox["conf"]))
     err = pose_error(recs[0], load_reference(data.reference))
     assert recs[0].num_reg_images() == 50, info
     assert err["num_compared"] == 50

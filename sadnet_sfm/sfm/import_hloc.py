@@ -18,16 +18,12 @@ import numpy as np
 from sadnet_sfm.config import to_dict, write_config
 from sadnet_sfm.io.hloc import read_pair_matches
 from sadnet_sfm.io.images import camera_for_image, list_images
+from sadnet_sfm.io.masks import inside_mask, load_masks
 from sadnet_sfm.io.outputs import prepare_output_dir
 from sadnet_sfm.matching.pairs import read_pairs_txt, write_pairs_txt
-from sadnet_sfm.sfm.pipeline import (
-    ReconstructConfig,
-    _inside,
-    _load_masks,
-    map_stage,
-    verify_stage,
-)
+from sadnet_sfm.sfm.config import ReconstructConfig
 from sadnet_sfm.sfm.report import Report
+from sadnet_sfm.sfm.stages import map_stage, verify_stage
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -44,7 +40,7 @@ def masked_matches(features_h5: Path, matches_h5: Path, pairs: list[tuple[str, s
                 raise ValueError(f"{features_h5} has no keypoints for image {n!r}; extract "
                                  "features for every image of --images")
             kps = np.asarray(fd[n]["keypoints"], np.float32).reshape(-1, 2)
-            keep = _inside(mask, kps)
+            keep = inside_mask(mask, kps)
             keypoints[n] = kps[keep]
             index[n] = np.where(keep, np.cumsum(keep) - 1, -1)
     matches = {}
@@ -94,7 +90,7 @@ def import_hloc(features_h5: str | Path, matches_h5: str | Path, pairs_txt: str 
                 features_h5, matches_h5, to_dict(conf))
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    masks, sizes = _load_masks(images_dir, masks_dir, names)
+    masks, sizes = load_masks(images_dir, masks_dir, names)
     cameras = {n: camera_for_image(images_dir / n, sizes[n][0], sizes[n][1], conf.intrinsics)
                for n in names}
     shared = conf.shared_camera

@@ -1,0 +1,172 @@
+"""Options of :func:`sadnet_sfm.sfm.pipeline.reconstruct`, one frozen dataclass with the
+options of each stage nested in it (:func:`reconstruct_config_from_dict` builds it from a
+nested dict, as ``config.json`` holds it)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from sadnet_sfm.config import from_dict
+from sadnet_sfm.matching.hdm import HDMConfig
+from sadnet_sfm.matching.pairs import ScreenConfig
+from sadnet_sfm.sfm.database import VerificationConfig
+from sadnet_sfm.sfm.mapping import MappingConfig
+from sadnet_sfm.sfm.pose_refine import PoseRefineConfig
+from sadnet_sfm.sroi.canonical import CanonicalConfig
+
+MATCHERS = ("hdm", "sift")
+VERIFICATIONS = ("ours", "colmap")
+ORIENTATIONS = ("auto", "upright")
+
+
+# HDM preset for multi-view SfM: HOL (eqs. 9-11) describes the sROI's shape, which changes
+# between views, so it is a tie-breaker only (delta 1e-4); a Lowe ratio of 0.9 drops the
+# ambiguous grid points; the shortlist search scores 8 S_deep candidates per point (picked
+# in bfloat16 where this CPU multiplies it faster). Measurements: BENCHMARKS.md.
+SFM_HDM = HDMConfig(delta=1e-4, ratio=0.9, search="shortlist", candidates=8,
+                    shortlist_precision="auto")
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """Options of :func:`reconstruct`.
+
+    Attributes:
+        matcher: "hdm" (sROI grid + HOL-Deep matching, the paper's matcher) or "sift"
+            (classical: OpenCV SIFT inside the mask, RootSIFT, mutual NN + ratio).
+        mapper: "incremental" (COLMAP) or "global" (GLOMAP).
+        max_image_size: features are computed with max(W, H) <= this (None = full size);
+            keypoints are written in original-image pixels.
+        stride, descriptor, refine, min_coverage: sROI grid options (HDM matcher).
+        keypoint_fraction: share of each image's sROI grid points kept for matching, the
+            strongest by |DoG| peak (``refine="dog"``); the sROI itself (HOL, eq. 15 areas)
+            stays the whole mask. On fox, grid points in the weakest |DoG| decile are 3x
+            less often in a track than those of the strongest (15% vs 44%) and have a
+            larger reprojection error (1.30 vs 0.99 px median); matching cost grows with
+            the square of the number of points.
+        refine_original: when features are computed on a downscaled image, move each
+            grid keypoint to the nearest fixed-scale |DoG| maximum of the original image
+            (same physical scale) before it is written to the database
+            (:func:`sadnet_sfm.sroi.grid.refine_keypoints`).
+        orientation: HDM matcher: "auto" (the default) brings each view to a canonical
+            in-plane rotation and scale before its sROI grid, descriptors and HOL are
+            computed, and matches the pairs those frames leave apart once more in a frame
+            of their own (:mod:`sadnet_sfm.sroi.canonical`: a coarse SIFT pass, pair
+            similarities, rotation / scale averaging, pair frames); a set most of whose
+            pairs agree with no rotation is left unturned. "upright" skips the stage.
+            ``timings["canonical"]`` (also counted in ``timings["features"]``) is its cost;
+            ``extra["canonical"]`` lists the warped views and the pair frames. The search
+            window ``hdm.window_px`` assumes "upright".
+        canonical: options of that stage.
+        hdm: HOL-Deep matching options (eqs. 13-16).
+        sift_max_features, sift_ratio: SIFT matcher options.
+        pairs, max_exhaustive, num_neighbors: pair selection ("auto": exhaustive up to
+            ``max_exhaustive`` images, else ``num_neighbors`` retrieval pairs per image;
+            "exhaustive", "retrieval", "sequential"; see ``matching.pairs.select_pairs``).
+        screen: HDM matcher: match the selected pairs first on a subsample of every
+            image's grid points, verify those coarse matches, and match in full only the
+            pairs with enough coarse inliers (``matching.pairs.screen_pairs``; options in
+            ``screening``). Ignored by the SIFT matcher. ``pairs.txt`` lists the screened
+            pairs; ``timings["screen"]`` is also counted in ``timings["matching"]``. Off by
+            default: it drops pairs that verify with few inliers (on lego a threshold of 12
+            put 14 of 50 cameras on the mirrored side), and at the threshold that keeps
+            lego right (10) it saves little on fox.
+        verification: "ours" (OpenCV MAGSAC++, E with a focal prior else F) or "colmap".
+        verify: options of our verification; ``verify.max_error_px`` and
+            ``verify.min_num_inliers`` are also used for COLMAP's.
+        shared_camera: None = one shared camera when all images have the same size.
+        intrinsics: optional known intrinsics for every image (see ``camera_for_image``).
+        refine_intrinsics: refine focal length and distortion in bundle adjustment (as
+            ``mapping`` says). None = refine unless ``intrinsics`` gives full parameters:
+            given intrinsics are then trusted and kept fixed. Measured on fox with the true
+            OPENCV intrinsics: median rotation error 0.31 deg fixed, 0.44 deg refined.
+        mapping: mapper options.
+        num_workers: image pairs matched at once, each with one torch thread (None = one
+            per CPU core). Small per-pair tensors scale badly with intra-op threads: on the
+            2-core machine one fox pair takes 0.34 s with 2 torch threads under load and
+            0.11 s with one.
+        remove_outliers, outlier_nb_neighbors, outlier_std_ratio: export filtering.
+        silhouette_check: with masks, check the largest model against the silhouettes
+            (epipolar tangency of every pair of registered cameras,
+            :func:`sadnet_sfm.sfm.silhouette.map_with_silhouette_check`) and, while some
+            cameras disagree with the consistent group (lego: 23 of 50 placed on the
+            mirrored side), delete the verified pairs that support their placement and map
+            again (the check itself takes about a second for 50 cameras).
+        pose_refine: HDM matcher: after mapping, SIFT keypoints inside the masks matched
+            along the model's epipolar geometry are added to the tracks, which are
+            re-triangulated and adjusted with the grid's (:mod:`sadnet_sfm.sfm.pose_refine`;
+            ``method="sift"``; off by default). ``timings["pose_refine"]`` is its cost.
+    """
+
+    matcher: str = "hdm"
+    mapper: str = "incremental"
+    max_image_size: int | None = 1024
+    stride: int = 8
+    descriptor: str = "rootsift"
+    refine: str = "dog"
+    min_coverage: float = 0.5
+    refine_original: bool = False
+    keypoint_fraction: float = 1.0
+    orientation: str = "auto"
+    canonical: CanonicalConfig = field(default_factory=CanonicalConfig)
+    hdm: HDMConfig = field(default_factory=lambda: SFM_HDM)
+    sift_max_features: int = 4096
+    sift_ratio: float = 0.8
+    pairs: str = "auto"
+    max_exhaustive: int = 60
+    num_neighbors: int = 20
+    screen: bool = False
+    screening: ScreenConfig = field(default_factory=ScreenConfig)
+    verification: str = "ours"
+    verify: VerificationConfig = field(default_factory=VerificationConfig)
+    shared_camera: bool | None = None
+    intrinsics: dict[str, Any] | None = None
+    refine_intrinsics: bool | None = None
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    num_workers: int | None = None
+    remove_outliers: bool = False
+    outlier_nb_neighbors: int = 20
+    outlier_std_ratio: float = 2.0
+    silhouette_check: bool = True
+    pose_refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
+
+    def __post_init__(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
+        if self.verification not in VERIFICATIONS:
+            raise ValueError(
+                f"verification must be one of {VERIFICATIONS}, got {self.verification!r}"
+            )
+        if self.mapper not in ("incremental", "global"):
+            raise ValueError(f"mapper must be 'incremental' or 'global', got {self.mapper!r}")
+        if self.orientation not in ORIENTATIONS:
+            raise ValueError(f"orientation must be one of {ORIENTATIONS}, got "
+                             f"{self.orientation!r}")
+        if not 0.0 < self.keypoint_fraction <= 1.0:
+            raise ValueError(f"keypoint_fraction must be in (0, 1], got {self.keypoint_fraction}")
+        if self.max_image_size is not None and self.max_image_size < 16:
+            raise ValueError(f"max_image_size must be >= 16 or None, got {self.max_image_size}")
+        if not isinstance(self.screening, ScreenConfig):
+            raise ValueError(
+                f"screening must be a ScreenConfig (a dict only through "
+                f"reconstruct_config_from_dict), got {type(self.screening).__name__}"
+            )
+
+
+def mapping_options(conf: ReconstructConfig) -> MappingConfig:
+    """``conf.mapping`` with the intrinsics refinement that ``conf.refine_intrinsics`` asks."""
+    refine = conf.refine_intrinsics
+    if refine is None:
+        refine = not (conf.intrinsics and "params" in conf.intrinsics)
+    if refine:
+        return conf.mapping
+    return dataclasses.replace(conf.mapping, ba_refine_focal_length=False,
+                               ba_refine_principal_point=False, ba_refine_extra_params=False)
+
+
+def reconstruct_config_from_dict(values: dict[str, Any] | None) -> ReconstructConfig:
+    """:class:`ReconstructConfig` from a (nested) dict; unknown keys raise ValueError at any
+    depth."""
+    return from_dict(ReconstructConfig, values)
