@@ -373,6 +373,11 @@ class ModelCheckConfig:
             over 10 RANSAC seeds of one state (after three ghost similarities and noise
             ones of 16-20 inliers, whose silhouette agreement was at most 0.33), so 10
             leave room; the silhouette agreement, not the count, decides.
+        cluster_split: a sub-model that no similarity places as a whole is checked
+            itself (:func:`check_model`) and its consistent group placed alone: a sub-model
+            can hold cameras mirrored against its own majority, which spoil every
+            hypothesis's agreement (lego on automatic masks: 2 of 17 cameras; best
+            agreement 0.38 whole, 0.88 without them).
         recheck_support: global mapper only: after the rounds, a camera of the returned
             model most of whose verified pairs (kept or deleted, with at least
             ``pair_min_correspondences`` 2D-3D correspondences to the other cameras'
@@ -413,6 +418,7 @@ class ModelCheckConfig:
     cluster_max_error_rel: float = 0.02
     cluster_min_inliers: int = 15
     cluster_max_hypotheses: int = 10
+    cluster_split: bool = True
     recheck_support: bool = True
     min_pair_support: float = 1.0 / 3.0
     support_min_pairs: int = 3
@@ -1207,19 +1213,33 @@ def _place_clusters(
         if sub.num_reg_images() < 2:
             continue
         placed = place_cluster(sub, rec, group, candidates, outlines, conf)
-        logger.info("silhouette model check: sub-model of %d images outside the group: %s",
-                    sub.num_reg_images(),
-                    f"placed (agreement {placed.agreement:.2f}, {placed.num_inliers} of "
-                    f"{placed.num_correspondences} 3D-3D inliers, similarity "
-                    f"{placed.num_hypotheses})" if placed.poses else
-                    f"not placed ({placed.num_correspondences} 3D-3D correspondences, "
-                    f"{placed.num_hypotheses} similarities rejected)")
+        _log_placement(sub.num_reg_images(), placed)
+        if not placed.poses and conf.cluster_split:
+            # the sub-model can hold cameras mirrored against its own majority (lego, auto
+            # masks: 2 of 17), which no similarity fits: place its consistent group alone
+            inner = check_model(sub, st.masks, conf)
+            if inner.misplaced and len(inner.group) >= 2:
+                placed = place_cluster(_without(sub, set(inner.misplaced)), rec, group,
+                                       candidates, outlines, conf)
+                _log_placement(len(inner.group), placed,
+                               f" (its consistent group; {len(inner.misplaced)} left out)")
         poses.update(placed.poses)
     if not poses:
         return recs, check
     # the misplaced cameras that were not placed leave the model (resection may place them)
     return _insert_and_check(recs, check, poses, contents, candidates, st,
                              drop=set(check.misplaced) - set(poses))
+
+
+def _log_placement(num_images: int, placed: ClusterPlacement, what: str = "") -> None:
+    """One log line for what :func:`place_cluster` did with a sub-model."""
+    logger.info("silhouette model check: sub-model of %d images outside the group%s: %s",
+                num_images, what,
+                f"placed (agreement {placed.agreement:.2f}, {placed.num_inliers} of "
+                f"{placed.num_correspondences} 3D-3D inliers, similarity "
+                f"{placed.num_hypotheses})" if placed.poses else
+                f"not placed ({placed.num_correspondences} 3D-3D correspondences, "
+                f"{placed.num_hypotheses} similarities rejected)")
 
 
 def _insert_and_check(
