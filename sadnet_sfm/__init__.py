@@ -5,6 +5,7 @@ The public API, imported on first use (so that ``import sadnet_sfm`` stays light
     from sadnet_sfm import reconstruct, segment_images, evaluate_output, register
     from sadnet_sfm import run_colmap_sift, export_model, ReconstructConfig
     from sadnet_sfm import ReconstructionError  # raised by reconstruct when no model is made
+    from sadnet_sfm import reconstruct_conf, register_conf  # named presets (confs.py)
 """
 
 import importlib
@@ -27,6 +28,8 @@ _API = {
     "SegmentConfig": "sadnet_sfm.segment",
     "register": "sadnet_sfm.registration.pipeline",
     "export_model": "sadnet_sfm.handoff.export",
+    "reconstruct_conf": "sadnet_sfm.confs",
+    "register_conf": "sadnet_sfm.confs",
 }
 
 __all__ = ["__version__", *_API]

@@ -40,8 +40,16 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
         "'auto': segment the images first into OUT/masks (as `sadnet-sfm segment`)"
     )
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--matcher", choices=["hdm", "sift"], default="hdm")
-    p.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
+    p.add_argument("--preset", default="hdm",
+                   help="named configuration (sadnet_sfm/confs.py: hdm (default), "
+                   "hdm-upright, hdm-global, sift); flags and --config override it")
+    p.add_argument("--config", type=Path, default=None,
+                   help="JSON file of options (nested as in a run's config.json); "
+                   "flags override it")
+    p.add_argument("--matcher", choices=["hdm", "sift"], default=None,
+                   help="hdm (default) or sift")
+    p.add_argument("--mapper", choices=["incremental", "global"], default=None,
+                   help="incremental (default) or global (GLOMAP)")
     p.add_argument("--max-image-size", type=int, default=None, help="working resolution (px)")
     p.add_argument("--descriptor", default=None, help="dense descriptor backend (default rootsift)")
     p.add_argument("--pairs", choices=["auto", "exhaustive", "retrieval", "sequential"],
@@ -50,7 +58,7 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--orientation", choices=["auto", "upright"], default=None,
                    help="auto: bring rotated / rescaled views to a canonical in-plane "
                    "rotation and scale before describing them, and match pairs left apart "
-                   "once more in a frame of their own; upright (default): skip that stage")
+                   "once more in a frame of their own (default); upright: skip that stage")
     p.add_argument("--pose-refine", choices=["sift", "none"], default=None,
                    help="sift: add SIFT tracks the model's epipolar geometry confirms and "
                    "adjust again (more accurate on the demo and lego, not on fox); none "
@@ -318,6 +326,7 @@ def _sam_classes(text: str | None) -> tuple[str, ...] | None:
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from .confs import merge, preset_values, read_config_file
     from .sfm.pipeline import reconstruct, reconstruct_config_from_dict
 
     values = _options(args, {
@@ -340,7 +349,10 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     model, params = _camera(args)
     if params is not None:
         values["intrinsics"] = {"model": model or "PINHOLE", "params": params}
-    conf = reconstruct_config_from_dict(values)
+    base = preset_values("reconstruct", args.preset)
+    if args.config is not None:
+        base = merge(base, read_config_file(args.config))
+    conf = reconstruct_config_from_dict(merge(base, values))
     report = reconstruct(args.images, args.masks, args.out, conf, overwrite=args.overwrite,
                          resume=args.resume)
     _print_summary(report)

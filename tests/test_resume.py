@@ -345,3 +345,15 @@ def test_import_hloc_of_our_own_files_gives_the_same_model(reference, scene, tmp
         assert np.all(kps[n][:, 0] < 319.5) and 0 < len(kps[n]) < len(full[n])
     for (p, q), m in matches.items():
         assert m[:, 0].max() < len(kps[p]) and m[:, 1].max() < len(kps[q])
+
+
+def test_stage_hash_holds_the_package_version(monkeypatch):
+    """Another release of the package never resumes this one's stages."""
+    from sadnet_sfm.config import to_dict
+    from sadnet_sfm.sfm import resume
+
+    conf = to_dict(ReconstructConfig())
+    before = resume.stage_values(conf, {"images": []})
+    monkeypatch.setattr(resume, "__version__", "999.0")
+    after = resume.stage_values(conf, {"images": []})
+    assert all(resume.stage_hash(before[k]) != resume.stage_hash(after[k]) for k in before)

@@ -29,6 +29,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from sadnet_sfm import __version__
 from sadnet_sfm.io.hloc import read_pair_matches, write_image_features, write_pair_matches
 from sadnet_sfm.io.images import mask_path_for
 from sadnet_sfm.io.outputs import prepare_output_dir
@@ -93,12 +94,15 @@ def input_fingerprint(images_dir: Path, names: list[str],
 
 def stage_values(conf: dict[str, Any], fingerprint: dict[str, Any]) -> dict[str, dict]:
     """The hashed values of the four stages (features, matches, database, mapping), each
-    holding the previous one's hash; ``conf`` = the resolved ReconstructConfig as a dict."""
+    holding the previous one's hash (the first the package version and the inputs);
+    ``conf`` = the resolved ReconstructConfig as a dict."""
     hdm = conf["matcher"] == "hdm"
     feats = {k: conf[k] for k in _FEATURE_KEYS[conf["matcher"]]}
     if hdm and conf["orientation"] == "auto":
         feats["canonical"] = conf["canonical"]
-    features = {"stage": "features", "inputs": fingerprint, "options": feats}
+    # the package version: a run resumed by another release of this code starts afresh
+    features = {"stage": "features", "version": __version__, "inputs": fingerprint,
+                "options": feats}
     match = {k: conf[k] for k in _MATCH_KEYS}
     if hdm:
         match.update(hdm=conf["hdm"], screen=conf["screen"])
