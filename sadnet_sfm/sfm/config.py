@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 from sadnet_sfm.config import from_dict
@@ -16,9 +17,56 @@ from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pose_refine import PoseRefineConfig
 from sadnet_sfm.sroi.canonical import CanonicalConfig
 
-MATCHERS = ("hdm", "sift")
-VERIFICATIONS = ("ours", "colmap")
-ORIENTATIONS = ("auto", "upright")
+
+class Matcher(StrEnum):
+    """Feature backend (:mod:`sadnet_sfm.sfm.backends`)."""
+
+    HDM = "hdm"
+    SIFT = "sift"
+
+
+class Mapper(StrEnum):
+    """COLMAP's incremental mapper or GLOMAP's global one."""
+
+    INCREMENTAL = "incremental"
+    GLOBAL = "global"
+
+
+class Orientation(StrEnum):
+    """Canonical and pair frames (auto) or views as they are (upright)."""
+
+    AUTO = "auto"
+    UPRIGHT = "upright"
+
+
+class Verification(StrEnum):
+    """Two-view verification: ours (OpenCV MAGSAC++) or pycolmap's."""
+
+    OURS = "ours"
+    COLMAP = "colmap"
+
+
+class PairSelection(StrEnum):
+    """Which pairs are matched (:func:`sadnet_sfm.matching.pairs.select_pairs`)."""
+
+    AUTO = "auto"
+    EXHAUSTIVE = "exhaustive"
+    RETRIEVAL = "retrieval"
+    SEQUENTIAL = "sequential"
+
+
+MATCHERS = tuple(m.value for m in Matcher)
+VERIFICATIONS = tuple(m.value for m in Verification)
+ORIENTATIONS = tuple(m.value for m in Orientation)
+
+
+def _mode(enum: type[StrEnum], value: Any, name: str) -> StrEnum:
+    """``value`` as a member of ``enum``; anything else raises ValueError naming ``name``."""
+    try:
+        return enum(value)
+    except ValueError:
+        raise ValueError(f"{name} must be one of {tuple(m.value for m in enum)}, got "
+                         f"{value!r}") from None
 
 
 # HDM preset for multi-view SfM: HOL (eqs. 9-11) describes the sROI's shape, which changes
@@ -100,8 +148,8 @@ class ReconstructConfig:
             ``method="sift"``; off by default). ``timings["pose_refine"]`` is its cost.
     """
 
-    matcher: str = "hdm"
-    mapper: str = "incremental"
+    matcher: Matcher = Matcher.HDM
+    mapper: Mapper = Mapper.INCREMENTAL
     max_image_size: int | None = 1024
     stride: int = 8
     descriptor: str = "rootsift"
@@ -109,17 +157,17 @@ class ReconstructConfig:
     min_coverage: float = 0.5
     refine_original: bool = False
     keypoint_fraction: float = 1.0
-    orientation: str = "auto"
+    orientation: Orientation = Orientation.AUTO
     canonical: CanonicalConfig = field(default_factory=CanonicalConfig)
     hdm: HDMConfig = field(default_factory=lambda: SFM_HDM)
     sift_max_features: int = 4096
     sift_ratio: float = 0.8
-    pairs: str = "auto"
+    pairs: PairSelection = PairSelection.AUTO
     max_exhaustive: int = 60
     num_neighbors: int = 20
     screen: bool = False
     screening: ScreenConfig = field(default_factory=ScreenConfig)
-    verification: str = "ours"
+    verification: Verification = Verification.OURS
     verify: VerificationConfig = field(default_factory=VerificationConfig)
     shared_camera: bool | None = None
     intrinsics: dict[str, Any] | None = None
@@ -133,17 +181,10 @@ class ReconstructConfig:
     pose_refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
 
     def __post_init__(self) -> None:
-        if self.matcher not in MATCHERS:
-            raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
-        if self.verification not in VERIFICATIONS:
-            raise ValueError(
-                f"verification must be one of {VERIFICATIONS}, got {self.verification!r}"
-            )
-        if self.mapper not in ("incremental", "global"):
-            raise ValueError(f"mapper must be 'incremental' or 'global', got {self.mapper!r}")
-        if self.orientation not in ORIENTATIONS:
-            raise ValueError(f"orientation must be one of {ORIENTATIONS}, got "
-                             f"{self.orientation!r}")
+        for name, enum in (("matcher", Matcher), ("mapper", Mapper),
+                           ("orientation", Orientation), ("verification", Verification),
+                           ("pairs", PairSelection)):
+            object.__setattr__(self, name, _mode(enum, getattr(self, name), name))
         if not 0.0 < self.keypoint_fraction <= 1.0:
             raise ValueError(f"keypoint_fraction must be in (0, 1], got {self.keypoint_fraction}")
         if self.max_image_size is not None and self.max_image_size < 16:
