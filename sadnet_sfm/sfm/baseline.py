@@ -66,6 +66,52 @@ def _stage_masks(
     return masks
 
 
+def _extract_and_match(conf: SiftBaselineConfig, images_dir: Path, names: list[str],
+                       camera_mode: pycolmap.CameraMode, database: Path, out_dir: Path,
+                       timings: dict[str, float]) -> dict[str, np.ndarray] | None:
+    """COLMAP's SIFT extraction (inside the masks, staged in ``out_dir/colmap_masks``) and
+    exhaustive matching + verification into ``database``; the masks read (None without)."""
+    camera_model, camera_params = conf.camera_model, conf.camera_params
+    max_image_size, num_threads = conf.max_image_size, conf.num_threads
+    masks_dir = conf.masks_dir
+    reader = pycolmap.ImageReaderOptions()
+    if camera_model is not None:
+        reader.camera_model = camera_model
+    if camera_params:
+        reader.camera_params = ",".join(f"{p:.10g}" for p in camera_params)
+    masks = None
+    if masks_dir is not None:
+        t = time.perf_counter()
+        staged = out_dir / "colmap_masks"
+        masks = _stage_masks(images_dir, Path(masks_dir), names, staged)
+        reader.mask_path = str(staged)
+        timings["masks"] = time.perf_counter() - t
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = int(max_image_size) if max_image_size else -1
+    extraction.num_threads = num_threads
+    extraction.use_gpu = pycolmap.has_cuda
+    extraction.sift.max_num_features = conf.max_num_features
+    t = time.perf_counter()
+    pycolmap.extract_features(
+        database,
+        images_dir,
+        image_names=names,
+        camera_mode=camera_mode,
+        reader_options=reader,
+        extraction_options=extraction,
+    )
+    timings["extract"] = time.perf_counter() - t
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    matching.use_gpu = pycolmap.has_cuda
+    t = time.perf_counter()
+    pycolmap.match_exhaustive(database, matching_options=matching)
+    timings["match"] = time.perf_counter() - t
+    return masks
+
+
 def run_colmap_sift(
     images_dir: str | Path,
     out_dir: str | Path,
@@ -121,42 +167,9 @@ def run_colmap_sift(
     write_config(conf, out_dir / "config.json")
     logger.info("COLMAP SIFT baseline: %s", conf)
 
-    reader = pycolmap.ImageReaderOptions()
-    if camera_model is not None:
-        reader.camera_model = camera_model
-    if camera_params:
-        reader.camera_params = ",".join(f"{p:.10g}" for p in camera_params)
-    masks = None
-    if masks_dir is not None:
-        t = time.perf_counter()
-        staged = out_dir / "colmap_masks"
-        masks = _stage_masks(images_dir, Path(masks_dir), names, staged)
-        reader.mask_path = str(staged)
-        timings["masks"] = time.perf_counter() - t
-
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = int(max_image_size) if max_image_size else -1
-    extraction.num_threads = num_threads
-    extraction.use_gpu = pycolmap.has_cuda
-    extraction.sift.max_num_features = conf.max_num_features
     database = out_dir / "database.db"
-    t = time.perf_counter()
-    pycolmap.extract_features(
-        database,
-        images_dir,
-        image_names=names,
-        camera_mode=camera_mode,
-        reader_options=reader,
-        extraction_options=extraction,
-    )
-    timings["extract"] = time.perf_counter() - t
-
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = num_threads
-    matching.use_gpu = pycolmap.has_cuda
-    t = time.perf_counter()
-    pycolmap.match_exhaustive(database, matching_options=matching)
-    timings["match"] = time.perf_counter() - t
+    masks = _extract_and_match(conf, images_dir, names, camera_mode, database, out_dir,
+                               timings)
 
     t = time.perf_counter()
     extra: dict = {"max_image_size": max_image_size}
