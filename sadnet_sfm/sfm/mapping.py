@@ -429,6 +429,52 @@ def map_subset(
     return sorted(recs, key=_model_key, reverse=True)
 
 
+def _run_mapper(database_path: Path, image_dir: Path, tmp: Path, mapper: str,
+                options: MappingConfig, input_model: pycolmap.Reconstruction | None
+                ) -> dict[int, pycolmap.Reconstruction]:
+    """pycolmap's incremental mapper (from ``input_model`` when given) or GLOMAP (on a
+    view-graph-calibrated copy of the database when it needs one), writing into ``tmp``."""
+    if mapper == "incremental":
+        input_path = ""
+        if input_model is not None:
+            input_path = str(tmp / "input")
+            Path(input_path).mkdir()
+            input_model.write(input_path)
+            logger.info("mapping: starting from a model with %d registered images",
+                        input_model.num_reg_images())
+        models = pycolmap.incremental_mapping(
+            database_path, image_dir, tmp, incremental_options(options, image_dir),
+            input_path=input_path,
+        )
+    else:
+        mapper_db = database_path
+        if options.calibrate_view_graph and needs_view_graph_calibration(database_path):
+            # on a copy: the calibration rewrites the geometries, and the database's own
+            # (as verified) are what the re-triangulation and the silhouette check use
+            mapper_db = tmp / "calibrated.db"
+            shutil.copy(database_path, mapper_db)
+            maybe_calibrate_view_graph(mapper_db, options.random_seed)
+        models = pycolmap.global_mapping(
+            mapper_db, image_dir, tmp, global_options(options, image_dir)
+        )
+    return models
+
+
+def _polish(recs: list[pycolmap.Reconstruction], database_path: Path, image_dir: Path,
+            mapper: str, options: MappingConfig) -> list[pycolmap.Reconstruction]:
+    """The models after GLOMAP's re-triangulation, or the incremental mapper's final BA and
+    re-triangulation, as ``options`` asks."""
+    if mapper == "global" and options.global_retriangulate:
+        for k, rec in enumerate(recs):
+            recs[k] = retriangulate(rec, database_path, options, image_dir)
+    if mapper == "incremental" and options.final_ba:
+        for k, rec in enumerate(recs):
+            final_bundle_adjustment(rec, options, image_dir)
+            if options.final_retriangulate:
+                recs[k] = retriangulate(rec, database_path, options, image_dir)
+    return recs
+
+
 def run_mapping_models(
     database_path: str | Path,
     image_dir: str | Path,
@@ -468,40 +514,11 @@ def run_mapping_models(
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     logger.info("mapping (%s): %s", mapper, options)
-    if mapper == "incremental":
-        input_path = ""
-        if input_model is not None:
-            input_path = str(tmp / "input")
-            Path(input_path).mkdir()
-            input_model.write(input_path)
-            logger.info("mapping: starting from a model with %d registered images",
-                        input_model.num_reg_images())
-        models = pycolmap.incremental_mapping(
-            database_path, image_dir, tmp, incremental_options(options, image_dir),
-            input_path=input_path,
-        )
-    else:
-        mapper_db = database_path
-        if options.calibrate_view_graph and needs_view_graph_calibration(database_path):
-            # on a copy: the calibration rewrites the geometries, and the database's own
-            # (as verified) are what the re-triangulation and the silhouette check use
-            mapper_db = tmp / "calibrated.db"
-            shutil.copy(database_path, mapper_db)
-            maybe_calibrate_view_graph(mapper_db, options.random_seed)
-        models = pycolmap.global_mapping(
-            mapper_db, image_dir, tmp, global_options(options, image_dir)
-        )
+    models = _run_mapper(database_path, image_dir, tmp, mapper, options, input_model)
     shutil.rmtree(tmp, ignore_errors=True)
     recs = sorted(models.values(), key=_model_key, reverse=True)
     recs = [r for r in recs if r.num_reg_images() > 0]
-    if mapper == "global" and options.global_retriangulate:
-        for k, rec in enumerate(recs):
-            recs[k] = retriangulate(rec, database_path, options, image_dir)
-    if mapper == "incremental" and options.final_ba:
-        for k, rec in enumerate(recs):
-            final_bundle_adjustment(rec, options, image_dir)
-            if options.final_retriangulate:
-                recs[k] = retriangulate(rec, database_path, options, image_dir)
+    recs = _polish(recs, database_path, image_dir, mapper, options)
     if not recs:
         with pycolmap.Database.open(database_path) as db:
             n_img, n_ver = db.num_images(), db.num_verified_image_pairs()
