@@ -81,6 +81,58 @@ def _mask_ious(images: Path, auto: Path, exact: Path) -> dict[str, Any]:
             "iou": ious}
 
 
+def _run_all(images: Path, exact: Path, reference: Path, out_dir: Path, masks: str,
+             pose_refine: str, masked_baseline: bool
+             ) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """(the report of each run, evaluated against the exact masks; what masks were used):
+    ours (``OUT/object``), COLMAP SIFT full scene (``OUT/baseline``) and masked
+    (``OUT/baseline_masked``)."""
+    from .sfm.baseline import run_colmap_sift
+    from .sfm.evaluate import evaluate_output
+    from .sfm.pipeline import ReconstructConfig, reconstruct
+    from .sfm.pose_refine import PoseRefineConfig
+
+    sections: dict[str, dict[str, Any]] = {}
+    logger.info("object-only SfM (HDM), %s masks", "automatic" if masks == "auto" else "exact")
+    reconstruct(images, "auto" if masks == "auto" else exact, out_dir / "object",
+                ReconstructConfig(pose_refine=PoseRefineConfig(method=pose_refine)),
+                overwrite=True)
+    masks_info = {"source": masks}
+    if masks == "auto":
+        masks_info.update(_mask_ious(images, out_dir / "object" / "masks", exact))
+    masks = out_dir / "object" / "masks" if masks == "auto" else exact
+    logger.info("COLMAP SIFT, full scene")
+    run_colmap_sift(images, out_dir / "baseline", overwrite=True)
+    runs = ["object", "baseline"]
+    if masked_baseline:
+        logger.info("COLMAP SIFT, masked")
+        try:
+            run_colmap_sift(images, out_dir / "baseline_masked", masks_dir=masks, overwrite=True)
+            runs.append("baseline_masked")
+        except RuntimeError as exc:  # masked SIFT may produce no model: report it, go on
+            logger.warning("masked COLMAP SIFT produced no model: %s", exc)
+            sections["baseline_masked"] = {"failed": str(exc)}
+    for name in runs:
+        evaluate_output(out_dir / name, reference, masks_dir=exact)
+        sections[name] = json.loads((out_dir / name / "report.json").read_text())
+    return sections, masks_info
+
+
+def _write_comparison(path: Path, sections: dict[str, dict[str, Any]], conf: Any, seed: int,
+                      masked_baseline: bool) -> None:
+    """``comparison.md``: the side-by-side table of the runs that produced a model."""
+    table = comparison_table({k: v for k, v in sections.items() if "failed" not in v})
+    header = (
+        "# sadnet-sfm demo: object-only SfM vs COLMAP SIFT\n\n"
+        f"Synthetic scene: {conf.num_views} views, {conf.width}x{conf.height}, seed {seed}; "
+        "metrics against the rendered ground truth. `object` = sROI grid + HOL-Deep matching "
+        "inside the masks; `baseline` = COLMAP's SIFT on the full images"
+        + ("; `baseline_masked` = COLMAP's SIFT restricted to the masks" if masked_baseline
+           else "") + ". The surface error counts every point, so for the full-scene run it "
+        "measures the room, not the object.\n\n")
+    path.write_text(header + table)
+
+
 def run_demo(
     out_dir: Path,
     num_views: int | None = None,
@@ -110,11 +162,6 @@ def run_demo(
     """
     from sadnet_sfm.scenes.synthetic import render_scene, scene_config, write_scene
 
-    from .sfm.baseline import run_colmap_sift
-    from .sfm.evaluate import evaluate_output
-    from .sfm.pipeline import ReconstructConfig, reconstruct
-    from .sfm.pose_refine import PoseRefineConfig
-
     out_dir = prepare_output_dir(out_dir, overwrite)
     start = time.perf_counter()
     options: dict[str, Any] = {"seed": seed, "roll_deg": roll_deg,
@@ -130,45 +177,15 @@ def run_demo(
     if masks not in ("given", "auto"):
         raise ValueError(f"masks must be 'given' or 'auto', got {masks!r}")
     exact = scene_dir / "masks"
-    sections: dict[str, dict[str, Any]] = {}
-    logger.info("object-only SfM (HDM), %s masks", "automatic" if masks == "auto" else "exact")
-    reconstruct(images, "auto" if masks == "auto" else exact, out_dir / "object",
-                ReconstructConfig(pose_refine=PoseRefineConfig(method=pose_refine)),
-                overwrite=True)
-    masks_info = {"source": masks}
-    if masks == "auto":
-        masks_info.update(_mask_ious(images, out_dir / "object" / "masks", exact))
-    masks = out_dir / "object" / "masks" if masks == "auto" else exact
-    logger.info("COLMAP SIFT, full scene")
-    run_colmap_sift(images, out_dir / "baseline", overwrite=True)
-    runs = ["object", "baseline"]
-    if masked_baseline:
-        logger.info("COLMAP SIFT, masked")
-        try:
-            run_colmap_sift(images, out_dir / "baseline_masked", masks_dir=masks, overwrite=True)
-            runs.append("baseline_masked")
-        except RuntimeError as exc:  # masked SIFT may produce no model: report it, go on
-            logger.warning("masked COLMAP SIFT produced no model: %s", exc)
-            sections["baseline_masked"] = {"failed": str(exc)}
-    for name in runs:
-        evaluate_output(out_dir / name, reference, masks_dir=exact)
-        sections[name] = json.loads((out_dir / name / "report.json").read_text())
+    sections, masks_info = _run_all(images, exact, reference, out_dir, masks, pose_refine,
+                                    masked_baseline)
 
     report = {"scene": {"num_views": conf.num_views, "seed": seed,
                         "width": conf.width, "height": conf.height,
                         "roll_deg": roll_deg, "distance_range": distance_range},
               "masks": masks_info, **sections, "demo_total_s": time.perf_counter() - start}
     (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
-    table = comparison_table({k: v for k, v in sections.items() if "failed" not in v})
-    header = (
-        "# sadnet-sfm demo: object-only SfM vs COLMAP SIFT\n\n"
-        f"Synthetic scene: {conf.num_views} views, {conf.width}x{conf.height}, seed {seed}; "
-        "metrics against the rendered ground truth. `object` = sROI grid + HOL-Deep matching "
-        "inside the masks; `baseline` = COLMAP's SIFT on the full images"
-        + ("; `baseline_masked` = COLMAP's SIFT restricted to the masks" if masked_baseline
-           else "") + ". The surface error counts every point, so for the full-scene run it "
-        "measures the room, not the object.\n\n")
-    (out_dir / "comparison.md").write_text(header + table)
+    _write_comparison(out_dir / "comparison.md", sections, conf, seed, masked_baseline)
     from .handoff.viewer import write_viewer
 
     viewer = write_viewer(out_dir / "object", baseline_dir=out_dir / "baseline")

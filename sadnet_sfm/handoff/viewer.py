@@ -309,6 +309,106 @@ st.textContent='plot: '+pts+' points, '+cams+' cameras';
 """
 
 
+def _image_table(names: list[str], stats: dict[str, ImageStats],
+                 bstats: dict[str, ImageStats], per_image: dict[str, Any],
+                 bper_image: dict[str, Any], with_baseline: bool) -> str:
+    """HTML table: one row per image, ours (and the baseline's) registration and errors."""
+    rows = []
+    for n in names:
+        s = stats.get(n, ImageStats(False, None, None))
+        pe = per_image.get(n, {})
+        cells = [html.escape(n), _fmt(s.registered), _fmt(s.num_observations),
+                 _fmt(s.reprojection_error_px), _fmt(pe.get("rotation_deg")),
+                 _fmt(pe.get("center_rel"), ".4f")]
+        if with_baseline:
+            b = bstats.get(n, ImageStats(False, None, None))
+            bpe = bper_image.get(n, {})
+            cells += [_fmt(b.registered), _fmt(b.num_observations),
+                      _fmt(b.reprojection_error_px), _fmt(bpe.get("rotation_deg"))]
+        cls = "" if s.registered else ' class="unreg"'
+        rows.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    head = ["image", "registered", "observations", "reproj. error (px)", "rotation error (deg)",
+            "centre error / radius"]
+    if with_baseline:
+        head += ["baseline registered", "baseline obs.", "baseline reproj. (px)",
+                 "baseline rotation error (deg)"]
+    table = ("<table><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>"
+             + "".join(rows) + "</table>")
+    return table
+
+
+def _summary_table(report: dict[str, Any], base_report: dict[str, Any],
+                   with_baseline: bool) -> str:
+    """HTML table of the run's (and the baseline's) headline figures."""
+    summary_keys = ["num_images", "num_registered", "num_points3d",
+                    "mean_reprojection_error_px", "mean_track_length", "object_fraction",
+                    "surface_error_rel_median", "mesh_surface_error_rel_median",
+                    "mesh_completeness"]
+    srows = []
+    for k in summary_keys:
+        if k not in report and k not in base_report:
+            continue
+        cells = [k, _fmt(report.get(k))] + ([_fmt(base_report.get(k))] if with_baseline else [])
+        srows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    pose = report.get("pose_error") or {}
+    for k in ("rotation_deg_median", "rotation_deg_max", "center_rel_median"):
+        if k in pose:
+            bpose = base_report.get("pose_error") or {}
+            cells = [f"pose {k}", _fmt(pose.get(k))] + (
+                [_fmt(bpose.get(k))] if with_baseline else [])
+            srows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    summary = ("<table><tr><th>metric</th><th>this run</th>"
+               + ("<th>baseline</th>" if with_baseline else "") + "</tr>" + "".join(srows)
+               + "</table>")
+    return summary
+
+
+def _thumbnails(rec: Any, stats: dict[str, ImageStats], names: list[str], images: Path,
+                masks: Path | None) -> list[str]:
+    """One HTML figure per image: its mask and the observations of 3D points drawn on it."""
+    from sadnet_sfm.io.images import mask_path_for, read_image, read_mask
+
+    thumbs = []
+    for n in names:
+        path = images / n
+        if not path.is_file():
+            continue
+        img = read_image(path)
+        mask = None
+        if masks is not None:
+            try:
+                mask = read_mask(mask_path_for(masks, n), img.shape[:2])
+            except FileNotFoundError:
+                mask = None
+        obs = None
+        image = rec.find_image_with_name(n)
+        if image is not None and stats.get(n, ImageStats(False, 0, None)).registered:
+            obs = np.array([p.xy for p in image.points2D if p.has_point3D()]).reshape(-1, 2)
+        cap = "registered" if n in stats else "NOT registered"
+        thumbs.append(f'<figure><img src="{mask_thumbnail(img, mask, obs)}" '
+                      f'alt="{html.escape(n)}"><figcaption>{html.escape(n)} '
+                      f"({cap})</figcaption></figure>")
+    return thumbs
+
+
+def _match_figures(db: Any, stats: dict[str, ImageStats], images: Path,
+                   num_pairs: int) -> list[str]:
+    """HTML figures of the matches of ``num_pairs`` verified pairs (inliers green)."""
+    from sadnet_sfm.io.images import read_image
+
+    match_html = []
+    for a, b in _choose_pairs(db, set(stats), num_pairs):
+        m = db.matches[(a, b)]
+        inl = np.asarray(db.two_view_geometries[(a, b)].inlier_matches).reshape(-1, 2)
+        src = match_plot(read_image(images / a), read_image(images / b),
+                         db.keypoints[a], db.keypoints[b], m, inl)
+        match_html.append(
+            f'<figure><img src="{src}" alt="matches {html.escape(a)} {html.escape(b)}">'
+            f"<figcaption>{html.escape(a)} – {html.escape(b)}: {len(inl)} inliers "
+            f"(green), {len(m) - len(inl)} rejected (red)</figcaption></figure>")
+    return match_html
+
+
 def write_viewer(
     out_dir: str | Path,
     baseline_dir: str | Path | None = None,
@@ -325,7 +425,7 @@ def write_viewer(
     import plotly.io as pio
 
     from sadnet_sfm.handoff.export import resolve_inputs
-    from sadnet_sfm.io.images import list_images, mask_path_for, read_image, read_mask
+    from sadnet_sfm.io.images import list_images
 
     out_dir = Path(out_dir)
     model = out_dir / "sparse" / "0"
@@ -362,79 +462,15 @@ def write_viewer(
     names = sorted(set(stats) | (set(db.image_ids) if db else set())
                    | (set(list_images(images)) if images else set()))
 
-    rows = []
-    for n in names:
-        s = stats.get(n, ImageStats(False, None, None))
-        pe = per_image.get(n, {})
-        cells = [html.escape(n), _fmt(s.registered), _fmt(s.num_observations),
-                 _fmt(s.reprojection_error_px), _fmt(pe.get("rotation_deg")),
-                 _fmt(pe.get("center_rel"), ".4f")]
-        if baseline is not None:
-            b = bstats.get(n, ImageStats(False, None, None))
-            bpe = bper_image.get(n, {})
-            cells += [_fmt(b.registered), _fmt(b.num_observations),
-                      _fmt(b.reprojection_error_px), _fmt(bpe.get("rotation_deg"))]
-        cls = "" if s.registered else ' class="unreg"'
-        rows.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-    head = ["image", "registered", "observations", "reproj. error (px)", "rotation error (deg)",
-            "centre error / radius"]
-    if baseline is not None:
-        head += ["baseline registered", "baseline obs.", "baseline reproj. (px)",
-                 "baseline rotation error (deg)"]
-    table = ("<table><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>"
-             + "".join(rows) + "</table>")
+    table = _image_table(names, stats, bstats, per_image, bper_image, baseline is not None)
 
-    summary_keys = ["num_images", "num_registered", "num_points3d",
-                    "mean_reprojection_error_px", "mean_track_length", "object_fraction",
-                    "surface_error_rel_median", "mesh_surface_error_rel_median",
-                    "mesh_completeness"]
-    srows = []
-    for k in summary_keys:
-        if k not in report and k not in base_report:
-            continue
-        cells = [k, _fmt(report.get(k))] + ([_fmt(base_report.get(k))] if baseline else [])
-        srows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-    pose = report.get("pose_error") or {}
-    for k in ("rotation_deg_median", "rotation_deg_max", "center_rel_median"):
-        if k in pose:
-            bpose = base_report.get("pose_error") or {}
-            cells = [f"pose {k}", _fmt(pose.get(k))] + ([_fmt(bpose.get(k))] if baseline else [])
-            srows.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-    summary = ("<table><tr><th>metric</th><th>this run</th>"
-               + ("<th>baseline</th>" if baseline else "") + "</tr>" + "".join(srows)
-               + "</table>")
+    summary = _summary_table(report, base_report, baseline is not None)
 
     thumbs, match_html = [], []
     if images is not None:
-        for n in names:
-            path = images / n
-            if not path.is_file():
-                continue
-            img = read_image(path)
-            mask = None
-            if masks is not None:
-                try:
-                    mask = read_mask(mask_path_for(masks, n), img.shape[:2])
-                except FileNotFoundError:
-                    mask = None
-            obs = None
-            image = rec.find_image_with_name(n)
-            if image is not None and stats.get(n, ImageStats(False, 0, None)).registered:
-                obs = np.array([p.xy for p in image.points2D if p.has_point3D()]).reshape(-1, 2)
-            cap = "registered" if n in stats else "NOT registered"
-            thumbs.append(f'<figure><img src="{mask_thumbnail(img, mask, obs)}" '
-                          f'alt="{html.escape(n)}"><figcaption>{html.escape(n)} '
-                          f"({cap})</figcaption></figure>")
+        thumbs = _thumbnails(rec, stats, names, images, masks)
         if db is not None:
-            for a, b in _choose_pairs(db, set(stats), num_pairs):
-                m = db.matches[(a, b)]
-                inl = np.asarray(db.two_view_geometries[(a, b)].inlier_matches).reshape(-1, 2)
-                src = match_plot(read_image(images / a), read_image(images / b),
-                                 db.keypoints[a], db.keypoints[b], m, inl)
-                match_html.append(
-                    f'<figure><img src="{src}" alt="matches {html.escape(a)} {html.escape(b)}">'
-                    f"<figcaption>{html.escape(a)} – {html.escape(b)}: {len(inl)} inliers "
-                    f"(green), {len(m) - len(inl)} rejected (red)</figcaption></figure>")
+            match_html = _match_figures(db, stats, images, num_pairs)
 
     title = f"sadnet-sfm: {out_dir.name}"
     page = f"""<!DOCTYPE html>
