@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
 import types
 import typing
@@ -10,6 +11,16 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+
+if hasattr(enum, "StrEnum"):
+    StrEnum = enum.StrEnum
+else:  # Python 3.10
+
+    class StrEnum(str, enum.Enum):  # type: ignore[no-redef]
+        """A mode whose members are their string values (``enum.StrEnum`` of 3.11)."""
+
+        def __str__(self) -> str:
+            return str(self.value)
 
 
 def _dataclass_in(annotation: Any) -> type | None:

@@ -6,10 +6,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import Any
 
-from sadnet_sfm.config import from_dict
+from sadnet_sfm.config import StrEnum, from_dict
 from sadnet_sfm.matching.hdm import HDMConfig
 from sadnet_sfm.matching.pairs import ScreenConfig
 from sadnet_sfm.sfm.database import VerificationConfig
