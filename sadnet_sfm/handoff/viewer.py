@@ -409,6 +409,21 @@ def _match_figures(db: Any, stats: dict[str, ImageStats], images: Path,
     return match_html
 
 
+def _load_models(out_dir: Path, baseline_dir: str | Path | None) -> tuple[Any, Any]:
+    """(the run's largest model, the baseline's or None); a missing one raises
+    FileNotFoundError naming its folder."""
+    model = out_dir / "sparse" / "0"
+    if not model.is_dir():
+        raise FileNotFoundError(f"no model at {model}; run `sadnet-sfm reconstruct` first")
+    baseline = None
+    if baseline_dir is not None:
+        bmodel = Path(baseline_dir) / "sparse" / "0"
+        if not bmodel.is_dir():
+            raise FileNotFoundError(f"no baseline model at {bmodel}")
+        baseline = pycolmap.Reconstruction(str(bmodel))
+    return pycolmap.Reconstruction(str(model)), baseline
+
+
 def write_viewer(
     out_dir: str | Path,
     baseline_dir: str | Path | None = None,
@@ -428,16 +443,7 @@ def write_viewer(
     from sadnet_sfm.io.images import list_images
 
     out_dir = Path(out_dir)
-    model = out_dir / "sparse" / "0"
-    if not model.is_dir():
-        raise FileNotFoundError(f"no model at {model}; run `sadnet-sfm reconstruct` first")
-    rec = pycolmap.Reconstruction(str(model))
-    baseline = None
-    if baseline_dir is not None:
-        bmodel = Path(baseline_dir) / "sparse" / "0"
-        if not bmodel.is_dir():
-            raise FileNotFoundError(f"no baseline model at {bmodel}")
-        baseline = pycolmap.Reconstruction(str(bmodel))
+    rec, baseline = _load_models(out_dir, baseline_dir)
     try:
         images, masks = resolve_inputs(out_dir, None if images_dir is None else Path(images_dir),
                                        None if masks_dir is None else Path(masks_dir))

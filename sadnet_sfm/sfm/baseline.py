@@ -16,7 +16,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pycolmap
@@ -112,6 +112,33 @@ def _extract_and_match(conf: SiftBaselineConfig, images_dir: Path, names: list[s
     return masks
 
 
+def _map_and_export(database: Path, images_dir: Path, out_dir: Path, conf: SiftBaselineConfig,
+                    num_images: int, timings: dict[str, float]
+                    ) -> tuple[list[pycolmap.Reconstruction], dict[str, Any]]:
+    """(models, largest first; the report's ``extra``): mapping (a failure is logged and
+    recorded in ``extra["error"]``) and the export of the largest model."""
+    max_image_size, mapper, mapping = conf.max_image_size, conf.mapper, conf.mapping
+    t = time.perf_counter()
+    extra: dict[str, Any] = {"max_image_size": max_image_size}
+    with pycolmap.Database.open(database) as db:
+        extra["num_verified_pairs"] = int(db.num_verified_image_pairs())
+        extra["mean_num_features"] = float(db.num_keypoints()) / max(num_images, 1)
+    recs: list[pycolmap.Reconstruction] = []
+    try:
+        recs = run_mapping_models(database, images_dir, out_dir, mapper, mapping)
+    except RuntimeError as exc:
+        logger.error("%s", exc)
+        extra["error"] = str(exc)
+    timings["mapping"] = time.perf_counter() - t
+
+    if recs:
+        t = time.perf_counter()
+        info = export_points(recs[0], out_dir)
+        extra["num_exported_points"] = info["num_points"]
+        timings["export"] = time.perf_counter() - t
+    return recs, extra
+
+
 def run_colmap_sift(
     images_dir: str | Path,
     out_dir: str | Path,
@@ -171,32 +198,11 @@ def run_colmap_sift(
     masks = _extract_and_match(conf, images_dir, names, camera_mode, database, out_dir,
                                timings)
 
-    t = time.perf_counter()
-    extra: dict = {"max_image_size": max_image_size}
-    with pycolmap.Database.open(database) as db:
-        extra["num_verified_pairs"] = int(db.num_verified_image_pairs())
-        extra["mean_num_features"] = float(db.num_keypoints()) / max(len(names), 1)
-    recs: list[pycolmap.Reconstruction] = []
-    try:
-        recs = run_mapping_models(database, images_dir, out_dir, mapper, mapping)
-    except RuntimeError as exc:
-        logger.error("%s", exc)
-        extra["error"] = str(exc)
-    timings["mapping"] = time.perf_counter() - t
-
-    if recs:
-        t = time.perf_counter()
-        info = export_points(recs[0], out_dir)
-        extra["num_exported_points"] = info["num_points"]
-        timings["export"] = time.perf_counter() - t
+    recs, extra = _map_and_export(database, images_dir, out_dir, conf, len(names), timings)
     timings["total"] = time.perf_counter() - t_start
     report = write_run_report(out_dir, recs, len(names), timings, masks,
                               f"colmap_sift_{mapper}", extra)
-    logger.info(
-        "COLMAP SIFT: %d/%d images registered, %d points, %.1f s",
-        report.num_registered,
-        report.num_images,
-        report.num_points3d,
-        timings["total"],
-    )
+    logger.info("COLMAP SIFT: %d/%d images registered, %d points, %.1f s",
+                report.num_registered, report.num_images, report.num_points3d,
+                timings["total"])
     return report

@@ -85,6 +85,16 @@ def _inputs(images_dir: Path, masks_dir: str | Path | None, out_dir: Path, overw
     return names, masks, auto
 
 
+def _cameras(images_dir: Path, names: list[str], sizes: dict[str, tuple[int, int]],
+             conf: ReconstructConfig) -> tuple[dict[str, Any], bool]:
+    """(one camera per image, whether they are shared: ``conf.shared_camera``, else when
+    every image has the same size)."""
+    cameras = {n: camera_for_image(images_dir / n, sizes[n][0], sizes[n][1], conf.intrinsics)
+               for n in names}
+    shared = len(set(sizes.values())) == 1 if conf.shared_camera is None else conf.shared_camera
+    return cameras, bool(shared)
+
+
 def _features(images_dir: Path, names: list[str], masks: dict[str, np.ndarray],
               sizes: dict[str, tuple[int, int]], out_dir: Path, stage: dict[str, Any],
               conf: ReconstructConfig, resume: bool,
@@ -172,9 +182,7 @@ def reconstruct(
 
     t = time.perf_counter()
     masks, sizes = load_masks(images_dir, masks_dir, names)
-    cameras = {n: camera_for_image(images_dir / n, sizes[n][0], sizes[n][1], conf.intrinsics)
-               for n in names}
-    shared = len(set(sizes.values())) == 1 if conf.shared_camera is None else conf.shared_camera
+    cameras, shared = _cameras(images_dir, names, sizes, conf)
     timings["load"] = time.perf_counter() - t
 
     t = time.perf_counter()

@@ -89,6 +89,45 @@ def _abs_dog(img: np.ndarray, sigma: float) -> np.ndarray:
     return np.abs(g1 - g2)
 
 
+def _centre_keypoints(cells: np.ndarray, mblk: np.ndarray, stride: int, oy: np.ndarray,
+                      ox: np.ndarray) -> np.ndarray:
+    """float (N, 2): each cell's centre, or its in-mask pixel nearest the centre when the
+    centre pixel is outside the mask (``mblk`` bool (N, stride^2): in-mask pixels)."""
+    rows, cols = cells[:, 1], cells[:, 0]
+    centre = cell_centers(cells, stride)
+    cidx = (stride // 2) * stride + stride // 2
+    d2 = (oy - (stride - 1) / 2.0) ** 2 + (ox - (stride - 1) / 2.0) ** 2
+    near = np.argmin(np.where(mblk, d2[None], np.inf), axis=1)  # in-mask pixel nearest centre
+    off_centre = ~mblk[:, cidx]
+    centre[off_centre, 0] = cols[off_centre] * stride + ox[near[off_centre]]
+    centre[off_centre, 1] = rows[off_centre] * stride + oy[near[off_centre]]
+    return centre
+
+
+def _dog_keypoints(image: np.ndarray, mblk: np.ndarray, cells: np.ndarray, stride: int,
+                   oy: np.ndarray, ox: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoints float32 (N, 2), |DoG| peak (N,)): each cell's strongest in-mask local
+    maximum of the |DoG| (else its strongest in-mask pixel), refined to sub-pixel."""
+    rows, cols = cells[:, 1], cells[:, 0]
+    n = len(cells)
+    resp = dog_response(image, stride)
+    local_max = resp >= cv2.dilate(resp, np.ones((3, 3), np.uint8))
+    rblk = _cell_blocks(resp, stride)[rows, cols]
+    lblk = _cell_blocks(local_max, stride)[rows, cols] & mblk
+    score = np.where(mblk, rblk, -np.inf)
+    best_any = np.argmax(score, axis=1)
+    best_lm = np.argmax(np.where(lblk, rblk, -np.inf), axis=1)
+    has_lm = lblk.any(axis=1)
+    best = np.where(has_lm, best_lm, best_any)
+    peak = rblk[np.arange(n), best]
+    px = cols * stride + ox[best]
+    py = rows * stride + oy[best]
+    # 2-D quadratic (Newton) step on the 3 x 3 neighbourhood, as in SIFT: H d = -g
+    # (separable 1-D fits where the 2-D fit is degenerate or leaves the pixel).
+    dx, dy = _quadratic_offsets(resp, px, py)
+    return np.stack([px + dx, py + dy], axis=1).astype(np.float32), peak
+
+
 def sroi_grid_keypoints(
     image: np.ndarray,
     mask: np.ndarray,
@@ -151,34 +190,12 @@ def sroi_grid_keypoints(
     # In-cell pixel offsets (dy, dx) of the flattened stride*stride block.
     oy, ox = np.divmod(np.arange(s2), stride)
     mblk = _cell_blocks(mask, stride)[rows, cols]  # (N, s2) bool
-
-    # Centre keypoints (also the texture-less fallback of "dog").
-    centre = cell_centers(cells, stride)
-    cidx = (stride // 2) * stride + stride // 2
-    d2 = (oy - (stride - 1) / 2.0) ** 2 + (ox - (stride - 1) / 2.0) ** 2
-    near = np.argmin(np.where(mblk, d2[None], np.inf), axis=1)  # in-mask pixel nearest centre
-    off_centre = ~mblk[:, cidx]
-    centre[off_centre, 0] = cols[off_centre] * stride + ox[near[off_centre]]
-    centre[off_centre, 1] = rows[off_centre] * stride + oy[near[off_centre]]
+    centre = _centre_keypoints(cells, mblk, stride, oy, ox)
+    peak = None
     if refine == "center":
         kps = centre
     else:
-        resp = dog_response(image, stride)
-        local_max = resp >= cv2.dilate(resp, np.ones((3, 3), np.uint8))
-        rblk = _cell_blocks(resp, stride)[rows, cols]
-        lblk = _cell_blocks(local_max, stride)[rows, cols] & mblk
-        score = np.where(mblk, rblk, -np.inf)
-        best_any = np.argmax(score, axis=1)
-        best_lm = np.argmax(np.where(lblk, rblk, -np.inf), axis=1)
-        has_lm = lblk.any(axis=1)
-        best = np.where(has_lm, best_lm, best_any)
-        peak = rblk[np.arange(n), best]
-        px = cols * stride + ox[best]
-        py = rows * stride + oy[best]
-        # 2-D quadratic (Newton) step on the 3 x 3 neighbourhood, as in SIFT: H d = -g
-        # (separable 1-D fits where the 2-D fit is degenerate or leaves the pixel).
-        dx, dy = _quadratic_offsets(resp, px, py)
-        kps = np.stack([px + dx, py + dy], axis=1).astype(np.float32)
+        kps, peak = _dog_keypoints(image, mblk, cells, stride, oy, ox)
         flat = peak < contrast_threshold
         kps[flat] = centre[flat]
     return ImageFeatures(
@@ -186,7 +203,7 @@ def sroi_grid_keypoints(
         cells=cells,
         cell_mask=cell_mask,
         stride=stride,
-        scores=peak.astype(np.float32) if refine == "dog" else None,
+        scores=peak.astype(np.float32) if peak is not None else None,
     )
 
 
