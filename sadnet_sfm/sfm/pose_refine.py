@@ -125,6 +125,53 @@ def _essential(rec: pycolmap.Reconstruction, a: Any, b: Any) -> np.ndarray:
     return tx @ np.asarray(rel.rotation.matrix(), np.float64)
 
 
+def _sift_in_mask(path: Path, mask: np.ndarray, conf: PoseRefineConfig
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoints float32 (N, 2) in original pixels, RootSIFT (N, 128)) of one image, inside
+    its original-resolution ``mask``."""
+    grey, scale = read_grey(path, conf.max_image_size)
+    small = mask
+    if small.shape != grey.shape:
+        small = cv2.resize(mask.astype(np.uint8), grey.shape[::-1],
+                           interpolation=cv2.INTER_NEAREST).astype(bool)
+    found = detect_rootsift(grey, small, conf.max_features, min_keypoints=2)
+    xy, desc = found.keypoints, found.descriptors
+    xy = ((xy + 0.5) / scale - 0.5).astype(np.float32)  # original pixels
+    h, w = mask.shape
+    r = np.clip(np.rint(xy[:, 1]).astype(int), 0, h - 1)
+    c = np.clip(np.rint(xy[:, 0]).astype(int), 0, w - 1)
+    inside = mask[r, c]
+    return xy[inside], desc[inside]
+
+
+def _rewrite_database(database_path: Path, dbc: Any, names: list[str],
+                      sift: dict[str, tuple[np.ndarray, np.ndarray]],
+                      found: dict[tuple[str, str], np.ndarray], keep_grid: bool
+                      ) -> dict[str, int]:
+    """Rewrite the database with each image's keypoints followed by its SIFT keypoints and
+    each verified pair's inliers followed by its guided SIFT matches (the grid's dropped
+    when not ``keep_grid``); returns where each image's SIFT keypoints start."""
+    offset = {n: len(dbc.keypoints[n]) if keep_grid else 0 for n in names}
+    keypoints = {n: np.concatenate([dbc.keypoints[n], sift[n][0]]) if keep_grid
+                 else sift[n][0] for n in names}
+    tvgs = {}
+    for pair, g in dbc.two_view_geometries.items():
+        parts = [np.asarray(g.inlier_matches, np.int64)] if keep_grid else []
+        if pair in found and len(found[pair]):
+            parts.append(found[pair] + np.array([offset[pair[0]], offset[pair[1]]]))
+        if not parts or not sum(len(p) for p in parts):
+            continue
+        new = pycolmap.TwoViewGeometry()
+        new.config, new.F, new.E, new.H = g.config, g.F, g.E, g.H
+        new.inlier_matches = np.concatenate(parts).astype(np.uint32)
+        tvgs[pair] = new
+    shared = len({c.camera_id for c in dbc.cameras.values()}) == 1
+    raw = dbc.matches if keep_grid else {}
+    write_database(database_path, [(n, dbc.cameras[n]) for n in names], keypoints, raw,
+                   shared, tvgs, overwrite=True)
+    return offset
+
+
 def refine_with_sift(rec: pycolmap.Reconstruction, database_path: Path, images_dir: Path,
                      masks: dict[str, np.ndarray], conf: PoseRefineConfig,
                      mapping: MappingConfig, num_workers: int | None = None
@@ -149,19 +196,7 @@ def refine_with_sift(rec: pycolmap.Reconstruction, database_path: Path, images_d
     def extract(n: str) -> tuple[np.ndarray, np.ndarray]:
         if n not in posed:
             return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
-        grey, scale = read_grey(images_dir / n, conf.max_image_size)
-        mask = masks[n]
-        if mask.shape != grey.shape:
-            mask = cv2.resize(mask.astype(np.uint8), grey.shape[::-1],
-                              interpolation=cv2.INTER_NEAREST).astype(bool)
-        found = detect_rootsift(grey, mask, conf.max_features, min_keypoints=2)
-        xy, desc = found.keypoints, found.descriptors
-        xy = ((xy + 0.5) / scale - 0.5).astype(np.float32)  # original pixels
-        h, w = masks[n].shape
-        r = np.clip(np.rint(xy[:, 1]).astype(int), 0, h - 1)
-        c = np.clip(np.rint(xy[:, 0]).astype(int), 0, w - 1)
-        inside = masks[n][r, c]
-        return xy[inside], desc[inside]
+        return _sift_in_mask(images_dir / n, masks[n], conf)
 
     sift = dict(zip(names, parallel_map(extract, names, num_workers, "sift", "img"),
                     strict=True))
@@ -180,24 +215,7 @@ def refine_with_sift(rec: pycolmap.Reconstruction, database_path: Path, images_d
     found = dict(zip(pairs, parallel_map(match, pairs, num_workers, "sift matching"),
                      strict=True))
     keep_grid = conf.grid_tracks != "none"
-    offset = {n: len(dbc.keypoints[n]) if keep_grid else 0 for n in names}
-    keypoints = {n: np.concatenate([dbc.keypoints[n], sift[n][0]]) if keep_grid
-                 else sift[n][0] for n in names}
-    tvgs = {}
-    for pair, g in dbc.two_view_geometries.items():
-        parts = [np.asarray(g.inlier_matches, np.int64)] if keep_grid else []
-        if pair in found and len(found[pair]):
-            parts.append(found[pair] + np.array([offset[pair[0]], offset[pair[1]]]))
-        if not parts or not sum(len(p) for p in parts):
-            continue
-        new = pycolmap.TwoViewGeometry()
-        new.config, new.F, new.E, new.H = g.config, g.F, g.E, g.H
-        new.inlier_matches = np.concatenate(parts).astype(np.uint32)
-        tvgs[pair] = new
-    shared = len({c.camera_id for c in dbc.cameras.values()}) == 1
-    raw = dbc.matches if keep_grid else {}
-    write_database(database_path, [(n, dbc.cameras[n]) for n in names], keypoints, raw,
-                   shared, tvgs, overwrite=True)
+    offset = _rewrite_database(database_path, dbc, names, sift, found, keep_grid)
     options = incremental_options(mapping, images_dir)
     before = rec.num_points3D()
     with tempfile.TemporaryDirectory() as tmp:
