@@ -89,10 +89,8 @@ class ReconstructConfig:
         stride, descriptor, refine, min_coverage: sROI grid options (HDM matcher).
         keypoint_fraction: share of each image's sROI grid points kept for matching, the
             strongest by |DoG| peak (``refine="dog"``); the sROI itself (HOL, eq. 15 areas)
-            stays the whole mask. On fox, grid points in the weakest |DoG| decile are 3x
-            less often in a track than those of the strongest (15% vs 44%) and have a
-            larger reprojection error (1.30 vs 0.99 px median); matching cost grows with
-            the square of the number of points.
+            stays the whole mask; matching cost grows with the square of the number of
+            points (weak points are also less often in a track: BENCHMARKS.md).
         refine_original: when features are computed on a downscaled image, move each
             grid keypoint to the nearest fixed-scale |DoG| maximum of the original image
             (same physical scale) before it is written to the database
@@ -117,9 +115,8 @@ class ReconstructConfig:
             pairs with enough coarse inliers (``matching.pairs.screen_pairs``; options in
             ``screening``). Ignored by the SIFT matcher. ``pairs.txt`` lists the screened
             pairs; ``timings["screen"]`` is also counted in ``timings["matching"]``. Off by
-            default: it drops pairs that verify with few inliers (on lego a threshold of 12
-            put 14 of 50 cameras on the mirrored side), and at the threshold that keeps
-            lego right (10) it saves little on fox.
+            default: it drops pairs that verify with few inliers, and at a threshold safe
+            for symmetric objects it saves little (BENCHMARKS.md).
         verification: "ours" (OpenCV MAGSAC++, E with a focal prior else F) or "colmap".
         verify: options of our verification; ``verify.max_error_px`` and
             ``verify.min_num_inliers`` are also used for COLMAP's.
@@ -127,20 +124,18 @@ class ReconstructConfig:
         intrinsics: optional known intrinsics for every image (see ``camera_for_image``).
         refine_intrinsics: refine focal length and distortion in bundle adjustment (as
             ``mapping`` says). None = refine unless ``intrinsics`` gives full parameters:
-            given intrinsics are then trusted and kept fixed. Measured on fox with the true
-            OPENCV intrinsics: median rotation error 0.31 deg fixed, 0.44 deg refined.
+            given intrinsics are then trusted and kept fixed (more accurate on fox:
+            BENCHMARKS.md).
         mapping: mapper options.
         num_workers: image pairs matched at once, each with one torch thread (None = one
-            per CPU core). Small per-pair tensors scale badly with intra-op threads: on the
-            2-core machine one fox pair takes 0.34 s with 2 torch threads under load and
-            0.11 s with one.
+            per CPU core): small per-pair tensors scale badly with intra-op threads.
         remove_outliers, outlier_nb_neighbors, outlier_std_ratio: export filtering.
         silhouette_check: with masks, check the largest model against the silhouettes
             (epipolar tangency of every pair of registered cameras,
             :func:`sadnet_sfm.sfm.silhouette.map_with_silhouette_check`) and, while some
-            cameras disagree with the consistent group (lego: 23 of 50 placed on the
-            mirrored side), delete the verified pairs that support their placement and map
-            again (the check itself takes about a second for 50 cameras).
+            cameras disagree with the consistent group (a symmetric object's mirrored
+            placements), delete the verified pairs that support their placement and map
+            again.
         pose_refine: HDM matcher: after mapping, SIFT keypoints inside the masks matched
             along the model's epipolar geometry are added to the tracks, which are
             re-triangulated and adjusted with the grid's (:mod:`sadnet_sfm.sfm.pose_refine`;

@@ -35,73 +35,22 @@ _LOSSES = {
 class MappingConfig:
     """Options of the mapper (mapped onto pycolmap's option objects).
 
-    ``ba_global_function_tolerance`` (incremental; pycolmap's default 0 runs each global BA
-    to its iteration limit): Ceres stops a global BA when the cost changes by less than
-    this fraction. 1e-4 cut the mapping CPU time on fox (50 images, fixed intrinsics)
-    from 26-29 s to 16-20 s with rotation error median 0.30 / max 0.8-1.0 deg (two runs;
-    0 gave 0.28-0.34 / 1.5-2.4, the max varying between multi-threaded runs); 1e-3 saved
-    little more (17.5 s, 0.35 / 1.3). Raising ``ba_global_frames_ratio`` /
-    ``points_ratio`` to 1.3 saved another ~2 s but raised the median to 0.33-0.38.
-    NOT the default (0, pycolmap's): with 1e-4 the multi-threaded mapper on a loaded machine
-    registered only 2 of the 6 views of the small synthetic scene of
-    ``tests/test_pipeline.py`` in 7 of 10 runs (tolerance 0: 6 of 6 in 12 of 12).
-    ``ba_global_max_refinements`` (incremental; pycolmap's default 5): each of the mapper's
-    global BAs repeats BA + observation filter up to this many times while the model still
-    changes. The intermediate global BAs of a growing model need not be polished: every
-    model gets the final BA, re-triangulation and filter below. 1 instead of 5, mapping
-    stage only (silhouette check included), quiet machine: fox (one verified database,
-    true intrinsics, two runs each) 28.6-29.7 s, 0.332 / 0.854 deg -> 20.0-21.4 s,
-    0.318 / 1.037; 2 gave 25.6-26.1 s, 0.356-0.370 / 0.97-1.01. Lego, four verified
-    databases, one run each: 50/50 and every camera right in all four, rotation median
-    0.137-0.165, max 0.32-0.35 deg, 20.7-30.7 s (5: 12 of 12 right, 0.133-0.195 /
-    0.26-0.48, 30-55 s). The synthetic scene of ``tests/test_pipeline.py``: 6/6 in 10 of
-    10 runs of its four configurations, two runs at once.
-    ``final_ba`` then runs one more global BA to convergence (tolerance 0) on every
-    incremental model: 0.2-0.5 s for 50 images; lego (silhouette check, cold rounds)
-    0.306 / 1.18 -> 0.297 / 1.00 deg, fox 0.305 / 1.00 -> 0.293 / 0.91.
-    ``final_ba_loss``: COLMAP's global BA uses a squared loss, so the residual ghost matches
-    of a symmetric object pull on the cameras. A Cauchy loss (scale 1.5 px) in the final BA,
-    measured on finished models (rotation median / max, deg): lego, three models
-    0.235 / 1.12 -> 0.167 / 0.67, 0.306 / 1.18 -> 0.184 / 0.64, 0.310 / 0.99 -> 0.180 / 0.59;
-    fox with the true intrinsics 0.278 / 1.52 -> 0.252 / 1.10, 0.327 / 0.82 -> 0.285 / 0.78,
-    0.310 / 0.98 -> 0.268 / 1.11; fox with refined SIMPLE_RADIAL intrinsics
-    0.654 / 1.39 -> 0.678 / 2.29 (worse: the principal-point error dominates there).
-    Scale 1.0 px: lego better still (max 0.51-0.55) but fox max up to 2.8.
-    ``final_retriangulate``: the tracks of an incremental model are built while it grows,
-    from early poses; re-triangulating the finished model from every verified match of the
-    database with its final poses (``pycolmap.triangulate_points``, existing points kept)
-    and adjusting again (:func:`retriangulate`) links the views more stiffly. Lego models
-    of one verified database (rotation median / max, deg): 0.337 / 0.69 -> 0.164 / 0.34,
-    0.152 / 0.47 -> 0.133 / 0.39; fox (true intrinsics) 0.253 / 1.42 -> 0.238 / 0.65,
-    0.339 / 7.42 -> 0.316 / 7.45, 11.6k -> 12.7k points; 1.4-2.4 s plus one BA on fox.
-    ``final_filter_rel``: after that BA, observations whose reprojection error exceeds this
-    multiple of the model's median error are removed (:func:`filter_observations`; an
-    image keeps at least ``final_filter_min_obs`` observations) and the BA is run again,
-    ``final_filter_rounds`` times. The Cauchy loss only down-weights the ghost matches
-    left in the tracks; removing them changes the minimum. Three lego models of one
-    verified database (rotation median / max, deg; median error 0.61 px):
-    0.167 / 0.58 -> 0.156 / 0.48, 0.184 / 0.48 -> 0.140 / 0.38, 0.347 / 0.67 -> 0.215 / 0.38
-    (26% of the observations removed); fox with the true intrinsics (median error 0.93 px)
-    0.269 / 0.97 -> 0.265 / 1.07 and 0.298 / 8.28 -> 0.289 / 8.59, 12.2k -> 11.7k points.
-    0 = off. An absolute 1-px threshold helped lego as much but removed half of fox's.
-    With the silhouette model check it runs once, on the model the check returns
-    (:func:`filter_and_adjust`): its re-mapping rounds and the resection of the images
-    left out need the full tracks (filtered in every round, lego ended at 47/50 in 2 of 2
-    runs).
-    Global mapping (GLOMAP): ``calibrate_view_graph`` rewrites the two-view geometries it
-    calibrates (lego: 52,249 -> 41,078 inliers, configurations made CALIBRATED), so it runs
-    on a copy that only GLOMAP reads; the database keeps the geometries as verified.
-    GLOMAP's models are sparse (lego: 4,438 points for 50 images, the incremental mapper
-    ~7,500), too sparse for the silhouette check to place a mirrored cluster by its 3D-3D
-    correspondences (158 for lego's 14; 619 once the database kept its geometries, still
-    not placed). ``global_retriangulate`` re-builds the tracks of each GLOMAP model from
-    the database's verified matches with its poses and adjusts it (4,438 -> 7,722 points,
-    +1.4 s on lego); the check then placed lego's clusters of 14 and 5 and every camera
-    was right (50/50, 0.156 / 0.479 deg; before: 15 cameras mirrored).
-    One filter round instead of two (mapping-only, one verified database each, loaded
-    machine): fox 0.327 / 0.859 -> 0.332 / 0.854 and 0.336 / 0.974 deg with 6-8 s less
-    after the mapper (16.2 -> 8.2-9.8 s: two global BAs fewer); lego 0.143 / 0.302 and
-    0.135 / 0.316 -> 0.135 / 0.262 and 0.133 / 0.290. Hence 1.
+    Incremental mapper: ``ba_global_function_tolerance`` (0 = pycolmap's default, each
+    global BA to its iteration limit) and ``ba_global_max_refinements`` (BA + filter passes
+    per intermediate global BA: 1, since every model gets the final stage below) trade
+    time for polish of the growing model. The final stage of every incremental model:
+    ``final_ba`` (one more global BA to convergence, with a robust ``final_ba_loss`` so that
+    the ghost matches of a symmetric object pull less), ``final_retriangulate`` (the tracks
+    re-built from every verified match with the final poses, :func:`retriangulate`), and
+    ``final_filter_rel`` (observations over this multiple of the median reprojection error
+    removed, each image keeping ``final_filter_min_obs``, the BA run again,
+    ``final_filter_rounds`` times; 0 = off). With the silhouette model check the filter
+    runs once, on the model the check returns (:func:`filter_and_adjust`).
+    Global mapper (GLOMAP): ``calibrate_view_graph`` runs on a copy of the database (it
+    rewrites the geometries; the database keeps them as verified) and
+    ``global_retriangulate`` re-builds each model's tracks from the verified matches.
+    How each default was chosen (fox, lego, the synthetic scenes): BENCHMARKS.md, *Mapping
+    options*.
     """
 
     min_num_matches: int = 15  # min verified inliers for a pair to be used
@@ -115,10 +64,7 @@ class MappingConfig:
     ba_global_function_tolerance: float = 0.0  # incremental: relative cost change (above)
     ba_global_max_refinements: int = 1  # incremental: BA + filter passes per global BA (above)
     # incremental: the mapper's global BAs leave out points redundant for the image coverage
-    # (COLMAP's ba_global_ignore_redundant_points3D; the final BA adjusts every point).
-    # Off: fox mapping-only from four verified databases, 1-2.5 s faster (one 11 s, a noisy
-    # machine), rotation median / max 0.318 / 1.04 -> 0.383 / 2.36 (two databases),
-    # 0.341 / 0.67 -> 0.289 / 0.95, 0.307 / 1.21 -> 0.398 / 3.95 deg
+    # (COLMAP's ba_global_ignore_redundant_points3D); off (less accurate on fox, BENCHMARKS.md)
     ba_global_ignore_redundant_points: bool = False
     final_ba: bool = True  # incremental: a last global BA to convergence (above)
     # loss of that final BA: "cauchy" (robust, scale in px), "soft_l1", "huber" or "trivial"
