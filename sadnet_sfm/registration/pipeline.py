@@ -103,6 +103,16 @@ class RegisterConfig:
             standard deviations from the TPS of the kept ones are dropped, three rounds
             (``registration.select.reject_by_tps``); 0 = off (the default: no consistent
             gain on the dev set, BENCHMARKS.md).
+        whole_image_grow_rounds: whole-image configuration: seed-and-grow rounds of the
+            dense stage (``registration.dense.dense_control_points``): each round samples
+            within ``whole_image_dense_max_dist_px`` of the previous round's dense matches,
+            predicted by their TPS; 0 = samples near the grid inliers only.
+        whole_image_refine_radius, whole_image_refine_half_patch: whole-image
+            configuration: > 0: each dense match is re-measured after the infrared
+            orientation field is warped by the TPS of the dense matches, within +- radius px
+            with a window of this half side (0 = ``dense.half_patch``)
+            (``registration.dense.refine_controls_warped``); 0 = off (the default: no
+            consistent gain on the dev set, notes in BENCHMARKS.md).
         tps_reg: TPS regularisation lambda (K + lambda I, eq. 24) in normalised units
             (scale-invariant, see ``registration.tps``); 0 interpolates every inlier;
             ``"ubre"`` (default) chooses it per pair by the unbiased risk estimate with the
@@ -171,6 +181,9 @@ class RegisterConfig:
     whole_image_dense_max_dist_px: float = 40.0
     auto_gate_px: float = 5.0
     auto_reject_k: float = 0.0
+    whole_image_grow_rounds: int = 0
+    whole_image_refine_radius: int = 0
+    whole_image_refine_half_patch: int = 0
     tps_reg: float | str = "ubre"
     tps_step: int = 4
     tps_max_points: int = 1000
@@ -207,6 +220,13 @@ class RegisterConfig:
             raise ValueError(f"whole_image_dense_max_dist_px, auto_gate_px and auto_reject_k "
                              f"must be >= 0, got {self.whole_image_dense_max_dist_px}, "
                              f"{self.auto_gate_px}, {self.auto_reject_k}")
+        if min(self.whole_image_grow_rounds, self.whole_image_refine_radius,
+               self.whole_image_refine_half_patch) < 0:
+            raise ValueError(f"whole_image_grow_rounds, whole_image_refine_radius and "
+                             f"whole_image_refine_half_patch must be >= 0 (0 = off / "
+                             f"dense.half_patch), got {self.whole_image_grow_rounds}, "
+                             f"{self.whole_image_refine_radius}, "
+                             f"{self.whole_image_refine_half_patch}")
         if self.resize not in RESIZE_POLICIES:
             raise ValueError(f"resize must be one of {RESIZE_POLICIES}, got {self.resize!r}")
         if self.working_height < 16:
@@ -521,7 +541,10 @@ def register_images(
     t0 = time.perf_counter()
     c_vis, c_ir, dense_used = dense_control_points(
         g_ir, g_vis, m_vis, w_vis[inl], w_ir[inl], conf.dense, conf.stride / np.sqrt(12.0),
-        conf.tps_max_points, conf.whole_image_dense_max_dist_px if whole else 0.0)
+        conf.tps_max_points, conf.whole_image_dense_max_dist_px if whole else 0.0,
+        grow_rounds=conf.whole_image_grow_rounds if whole else 0,
+        refine_radius=conf.whole_image_refine_radius if whole else 0,
+        refine_half_patch=conf.whole_image_refine_half_patch)
     num_dense = len(c_vis) if dense_used else 0
     if dense_used:
         c_vis, c_ir = _to_original(c_vis, scales["vis"]), _to_original(c_ir, scales["ir"])
