@@ -378,6 +378,11 @@ class ModelCheckConfig:
             can hold cameras mirrored against its own majority, which spoil every
             hypothesis's agreement (lego on automatic masks: 2 of 17 cameras; best
             agreement 0.38 whole, 0.88 without them).
+        place_models: when the mapper returns several models, the cameras of the others
+            that the largest lacks are placed into it first, each model as a whole
+            (:func:`place_cluster`, split as ``cluster_split``). Fox on automatic masks:
+            the 11 views from above were registered only in a second model (31 cameras,
+            20 of them shared with the largest).
         recheck_support: global mapper only: after the rounds, a camera of the returned
             model most of whose verified pairs (kept or deleted, with at least
             ``pair_min_correspondences`` 2D-3D correspondences to the other cameras'
@@ -419,6 +424,7 @@ class ModelCheckConfig:
     cluster_min_inliers: int = 15
     cluster_max_hypotheses: int = 10
     cluster_split: bool = True
+    place_models: bool = True
     recheck_support: bool = True
     min_pair_support: float = 1.0 / 3.0
     support_min_pairs: int = 3
@@ -655,6 +661,8 @@ def map_with_silhouette_check(
     deleted = st.deleted
     logger.info("silhouette model check: %d consistent, %d misplaced cameras",
                 len(check.group), len(check.misplaced))
+    if conf.place_models and len(recs) > 1:
+        recs, check = _place_other_models(recs, check, st)
     resected: ModelCheck | None = None  # the state whose resection was tried and failed
     for _ in range(conf.max_rounds - 1):
         if not check.misplaced:
@@ -694,7 +702,9 @@ def map_with_silhouette_check(
             try:
                 new = run_mapping_models(database_path, image_dir, output_dir, mapper,
                                          _reseeded(options, attempt), start)
-            except RuntimeError as exc:
+            except (RuntimeError, IndexError) as exc:
+                # pycolmap's warm start can raise IndexError ("unordered_map::at") once
+                # pairs of its start model were deleted (fox, automatic masks)
                 logger.warning("silhouette model check: re-mapping failed (%s)", exc)
                 new = []
             new_check = check_model(new[0], masks, conf) if new else None
@@ -1199,31 +1209,19 @@ def _place_clusters(
     from sadnet_sfm.sfm.database import read_database
     from sadnet_sfm.sfm.mapping import map_subset
 
-    database_path, image_dir, options, conf = st.database_path, st.image_dir, st.options, st.conf
+    database_path, image_dir, options = st.database_path, st.image_dir, st.options
 
     contents = read_database(database_path)
     rec, group = recs[0], set(check.group)
     rest = sorted(n for n in contents.image_ids if n not in group)
     if len(rest) < 2:
         return recs, check
-    outlines = st.outlines
     candidates = st.candidates(contents)
     poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for sub in map_subset(database_path, image_dir, rest, options):
         if sub.num_reg_images() < 2:
             continue
-        placed = place_cluster(sub, rec, group, candidates, outlines, conf)
-        _log_placement(sub.num_reg_images(), placed)
-        if not placed.poses and conf.cluster_split:
-            # the sub-model can hold cameras mirrored against its own majority (lego, auto
-            # masks: 2 of 17), which no similarity fits: place its consistent group alone
-            inner = check_model(sub, st.masks, conf)
-            if inner.misplaced and len(inner.group) >= 2:
-                placed = place_cluster(_without(sub, set(inner.misplaced)), rec, group,
-                                       candidates, outlines, conf)
-                _log_placement(len(inner.group), placed,
-                               f" (its consistent group; {len(inner.misplaced)} left out)")
-        poses.update(placed.poses)
+        poses.update(_place_split(sub, rec, group, candidates, st).poses)
     if not poses:
         return recs, check
     # the misplaced cameras that were not placed leave the model (resection may place them)
@@ -1231,10 +1229,54 @@ def _place_clusters(
                              drop=set(check.misplaced) - set(poses))
 
 
+def _place_split(sub: pycolmap.Reconstruction, rec: pycolmap.Reconstruction, group: set[str],
+                 candidates: dict[Pair, pycolmap.TwoViewGeometry], st: _Rounds,
+                 what: str = "outside the group") -> ClusterPlacement:
+    """:func:`place_cluster`; when no similarity places the sub-model whole, its own
+    consistent group alone (``conf.cluster_split``)."""
+    conf = st.conf
+    placed = place_cluster(sub, rec, group, candidates, st.outlines, conf)
+    _log_placement(sub.num_reg_images(), placed, f" {what}")
+    if not placed.poses and conf.cluster_split:
+        # the sub-model can hold cameras mirrored against its own majority (lego, auto
+        # masks: 2 of 17), which no similarity fits: place its consistent group alone
+        inner = check_model(sub, st.masks, conf)
+        if inner.misplaced and len(inner.group) >= 2:
+            placed = place_cluster(_without(sub, set(inner.misplaced)), rec, group,
+                                   candidates, st.outlines, conf)
+            _log_placement(len(inner.group), placed,
+                           f" {what} (its consistent group; {len(inner.misplaced)} left out)")
+    return placed
+
+
+def _place_other_models(
+    recs: list[pycolmap.Reconstruction], check: ModelCheck, st: _Rounds
+) -> tuple[list[pycolmap.Reconstruction], ModelCheck]:
+    """Place the cameras of the mapper's other models that the largest lacks into it
+    (:func:`_place_split`, each model as a whole) and insert them
+    (:func:`_insert_and_check`)."""
+    from sadnet_sfm.sfm.database import read_database
+
+    contents = read_database(st.database_path)
+    rec, group = recs[0], set(check.group)
+    registered = {im.name for im in rec.images.values() if im.has_pose}
+    candidates = st.candidates(contents)
+    poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for k, sub in enumerate(recs[1:], start=1):
+        new = {im.name for im in sub.images.values() if im.has_pose} - registered - set(poses)
+        if not new or sub.num_reg_images() < 2:
+            continue
+        placed = _place_split(sub, rec, group, candidates, st,
+                              f"of model {k} ({len(new)} not in the largest)")
+        poses.update({n: p for n, p in placed.poses.items() if n in new})
+    if not poses:
+        return recs, check
+    return _insert_and_check(recs, check, poses, contents, candidates, st)
+
+
 def _log_placement(num_images: int, placed: ClusterPlacement, what: str = "") -> None:
     """One log line for what :func:`place_cluster` did with a sub-model."""
-    logger.info("silhouette model check: sub-model of %d images outside the group%s: %s",
-                num_images, what,
+    logger.info("silhouette model check: sub-model of %d images%s: %s", num_images, what,
                 f"placed (agreement {placed.agreement:.2f}, {placed.num_inliers} of "
                 f"{placed.num_correspondences} 3D-3D inliers, similarity "
                 f"{placed.num_hypotheses})" if placed.poses else
