@@ -6,11 +6,11 @@ partner's label, ``--vi-labels grabcut`` for GrabCut in its own boxes; cached ne
 output), one grey input channel, both modalities, the training part of the name split
 (validation: ``python pipelines/bench_sam.py validate --weights W``). Each image is resized
 by ``--input-scale`` (default 2, stored in the weights: the network's 1/8 grid is then 1/4
-of the original pixels, which small people need); ``--out-stride 4`` (default; 8 = the
-paper's head) adds a skip from the backbone's 1/4 features before the sigmoid
-(``models/sam.py``), so the output is at 1/2 of the original pixels. Random crops of the
-standardised image (half of them near a labelled object, each object equally likely, so
-small people count as much as large ones; ``--sample pixels``: a random labelled pixel)
+of the original pixels, which small people need); ``--out-stride 4`` / ``2`` (default 8 =
+the paper's head) adds skips from the backbone's 1/4 (/ 1/2) features before the sigmoid
+(``models/sam.py``). Random crops of the standardised image (half of them near a labelled
+object: a random labelled pixel, or with ``--sample objects`` each object equally likely,
+so small people count as much as large ones)
 with scale 0.8-1.25, horizontal flips and contrast 0.8-1.25 / brightness +-0.1; targets
 are the labels averaged over each output cell; weighted BCE (w = 0.7), Adam with cosine
 decay. At the end the decision threshold
@@ -113,15 +113,15 @@ def main() -> None:
     ap.add_argument("--attention", choices=["both", "lws", "aesp"], default="both")
     ap.add_argument("--in-channels", type=int, choices=[1, 3], default=1,
                     help="1: grey input (the paper); 3: RGB (infrared as R = G = B)")
-    ap.add_argument("--width", type=int, default=16, help="backbone width")
-    ap.add_argument("--out-stride", type=int, choices=[8, 4, 2], default=4,
+    ap.add_argument("--width", type=int, default=8, help="backbone width")
+    ap.add_argument("--out-stride", type=int, choices=[8, 4, 2], default=8,
                     help="output stride: 8 = the paper's 1/8 head; 4 / 2 = skips from the "
                          "backbone's 1/4 / 1/2 features before the sigmoid")
-    ap.add_argument("--sample", choices=["objects", "pixels"], default="objects",
-                    help="crops near a labelled object: each object equally likely "
-                         "(objects) or each labelled pixel (pixels, the old behaviour)")
-    ap.add_argument("--dim", type=int, default=32, help="attention width d")
-    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--sample", choices=["objects", "pixels"], default="pixels",
+                    help="crops near a labelled object: each labelled pixel equally likely "
+                         "(pixels) or each object (objects)")
+    ap.add_argument("--dim", type=int, default=24, help="attention width d")
+    ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--batch", type=int, default=6)
     ap.add_argument("--crop", default="256,256", help="crop height,width (multiples of 8)")
     ap.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (paper: 1e-3)")
