@@ -13,7 +13,7 @@ as in Fig. 4:
    h x 1 / 1 x w map to h x w) and summed (eq. 6) -> F^strip;
 4. R = sigmoid(Conv(Concat(F^window, F^strip))) (eqs. 7-8), one map per class.
 
-Deviation from the paper (``out_stride`` < 8, our default for infrared/visible people):
+Optional deviation from the paper (``out_stride`` < 8; default 8):
 the features of step 4 before the last 1x1 convolution are upsampled x2 and concatenated
 with the backbone's 1/4 features (and, for ``out_stride`` 2, once more with its 1/2
 features), each followed by a conv block (an FPN / U-Net style skip); the sigmoid is then
