@@ -229,7 +229,10 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     fine_ir = refine_matches(ir, vi, p0[inl], p1[inl], fine).astype(np.float64)
     d_vis, d_ir, used = dense_control_points(
         ir, vi, vi_mask, vis, fine_ir, dense, QUANT_STD, reg_conf.tps_max_points,
-        reg_conf.whole_image_dense_max_dist_px if whole else 0.0)
+        reg_conf.whole_image_dense_max_dist_px if whole else 0.0,
+        refine_radius=reg_conf.whole_image_refine_radius if whole else 0,
+        refine_half_patch=reg_conf.whole_image_refine_half_patch,
+        grow_rounds=reg_conf.whole_image_grow_rounds if whole else 0)
     out["num_dense"] = int(len(d_vis)) if used else 0
     sets = [("", vis, grid_ir, QUANT_STD), ("_fine", vis, fine_ir, QUANT_STD)]
     if dense.stride > 0:
