@@ -247,6 +247,9 @@ def _add_mesh(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trim-unseen", type=float, default=None,
                    help="remove surface no camera sees farther than this share of the "
                    "object's diagonal from every point (default 0: off)")
+    p.add_argument("--pictures", type=int, default=0,
+                   help="also write OUT/mesh_views.jpg: this many views, each photo beside "
+                   "the mesh rendered by its camera (default 0: none)")
     _add_recorded_inputs(p)
 
 
@@ -520,6 +523,10 @@ def cmd_mesh(args: argparse.Namespace) -> int:
         "trim_unseen": "trim_unseen"}))
     res = mesh_reconstruction(args.out, conf, images_dir=args.images, masks_dir=args.masks)
     write_mesh_report(Path(args.out), res)
+    if args.pictures > 0:
+        from .handoff.mesh import mesh_views
+
+        mesh_views(args.out, args.pictures, images_dir=args.images)
     print(json.dumps({"ply": str(res.ply), "glb": str(res.glb), "vertices": res.num_vertices,
                       "triangles": res.num_triangles, "seconds": round(res.seconds, 1)},
                      indent=2))

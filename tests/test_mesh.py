@@ -103,3 +103,23 @@ def test_rendered_mesh_covers_the_mask(meshed):
     mask = run["masks"][image.name]
     iou = (drawn & mask).sum() / (drawn | mask).sum()
     assert iou > 0.9
+
+
+def test_mesh_views_sheet_shows_photo_beside_the_mesh(meshed, tmp_path):
+    """`mesh --pictures N`: N rows of (photo | mesh rendered by that camera); the mesh half
+    covers the view's mask."""
+    import cv2
+
+    from sadnet_sfm.handoff.mesh import mesh_views
+
+    run, _ = meshed
+    path = mesh_views(run["out"], 2)
+    sheet = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+    assert sheet.shape == (2 * 240, 2 * 320, 3)
+    rec = run["rec"]
+    first = sorted(rec.images[i].name for i in rec.reg_image_ids())[0]
+    drawn = np.any(sheet[:240, 320:] < 235, axis=2)  # white background, JPEG noise
+    mask = run["masks"][first]
+    assert (drawn & mask).sum() / (drawn | mask).sum() > 0.85
+    with pytest.raises(FileNotFoundError, match="mesh.ply"):
+        mesh_views(tmp_path, 2)

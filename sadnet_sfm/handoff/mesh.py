@@ -558,3 +558,54 @@ def render_mesh(mesh, camera: pycolmap.Camera, R: np.ndarray, t: np.ndarray,
         shade = 0.35 + 0.65 * np.abs((n * d[ok]).sum(axis=1))
         out[ok] = np.clip(col * shade[:, None] * 255.0, 0, 255)
     return out.reshape(h, w, 3).astype(np.uint8)
+
+
+def mesh_views(out_dir: str | Path, num_views: int = 3, images_dir: str | Path | None = None,
+               max_side: int = 480) -> Path:
+    """``out_dir/mesh_views.jpg``: ``num_views`` registered views spread over the run, each
+    its photo beside the mesh of ``out_dir/mesh.ply`` rendered by that camera
+    (:func:`render_mesh`), to check the mesh at a glance."""
+    import open3d as o3d
+
+    from sadnet_sfm.handoff.export import resolve_inputs
+    from sadnet_sfm.io.images import read_image
+
+    out_dir = Path(out_dir)
+    ply = out_dir / "mesh.ply"
+    if not ply.is_file():
+        raise FileNotFoundError(f"no mesh at {ply}; run `sadnet-sfm mesh {out_dir}` first")
+    if num_views < 1:
+        raise ValueError(f"num_views must be >= 1, got {num_views}")
+    images, _ = resolve_inputs(out_dir, None if images_dir is None else Path(images_dir), None)
+    if images is None:
+        raise ValueError("mesh_views needs the images; pass images_dir")
+    mesh = o3d.io.read_triangle_mesh(str(ply))
+    mesh.compute_triangle_normals()
+    rec = pycolmap.Reconstruction(str(out_dir / "sparse" / "0"))
+    ids = sorted(rec.reg_image_ids(), key=lambda i: rec.images[i].name)
+    picks = [ids[k] for k in np.unique(np.linspace(0, len(ids) - 1, num_views).round()
+                                       .astype(int))]
+    rows = []
+    for image_id in picks:
+        image = rec.images[image_id]
+        cam = rec.cameras[image.camera_id]
+        scale = min(1.0, max_side / max(cam.width, cam.height))
+        small = pycolmap.Camera(model="PINHOLE", width=max(1, round(cam.width * scale)),
+                                height=max(1, round(cam.height * scale)),
+                                params=[cam.focal_length_x * scale, cam.focal_length_y * scale,
+                                        cam.principal_point_x * scale,
+                                        cam.principal_point_y * scale])
+        pose = image.cam_from_world()
+        picture = render_mesh(mesh, small, np.asarray(pose.rotation.matrix()),
+                              np.asarray(pose.translation))
+        photo = cv2.resize(read_image(images / image.name), (small.width, small.height),
+                           interpolation=cv2.INTER_AREA)
+        rows.append(np.concatenate([photo, picture], axis=1))
+    width = max(r.shape[1] for r in rows)
+    sheet = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)),
+                                   constant_values=255) for r in rows], axis=0)
+    path = out_dir / "mesh_views.jpg"
+    cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    logger.info("mesh: %d views (photo | mesh) -> %s", len(rows), path)
+    return path
+
