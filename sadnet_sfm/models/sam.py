@@ -24,8 +24,8 @@ Ablation (i) (``attention``): ``"both"`` (the paper), ``"lws"`` or ``"aesp"``; t
 branch is replaced by F itself, so the prediction head is the same in all three. Windows at
 the border are zero-padded and the padded tokens are masked out of the attention.
 Loss: the weighted BCE of Sec. III-D with w = 0.7 (:func:`weighted_bce`). Masks are
-``R > conf.threshold`` after bilinear upsampling of the 1/``out_stride`` logits, on the image resized by
-``conf.input_scale``, without components under ``conf.min_area`` pixels
+``R > conf.threshold`` after bilinear upsampling of the 1/``out_stride`` logits, on the
+image resized by ``conf.input_scale``, without components under ``conf.min_area`` pixels
 (``segment.learned.sam_masks``).
 """
 
