@@ -405,6 +405,131 @@ def _to_original(pts: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
     return ((np.asarray(pts, np.float64) + 0.5) / s - 0.5).astype(np.float32)
 
 
+@dataclass
+class MatchPass:
+    """One matching pass of :func:`register_images` at given working scales: the working
+    images (float grey) and visible sROI, the grid matches in working pixels (infrared,
+    visible: float32 (K, 2)), their RANSAC inliers bool (K,), the guided matcher's counts,
+    timings, and the working scales (x, y) of each image (working px per original px)."""
+
+    g_ir: np.ndarray
+    g_vis: np.ndarray
+    m_vis: np.ndarray
+    w_ir: np.ndarray
+    w_vis: np.ndarray
+    inliers: np.ndarray
+    stats: dict[str, int]
+    timings: dict[str, float]
+    scales: dict[str, tuple[float, float]]
+
+
+def _match_pass(ir: np.ndarray, vis: np.ndarray, ir_mask: np.ndarray, vis_mask: np.ndarray,
+                desc: Any, conf: RegisterConfig, ir_factor: float = 1.0,
+                vis_factor: float = 1.0) -> MatchPass:
+    """Working images, grid features, guided HDM and the RANSAC gate with the working
+    scales multiplied by ``ir_factor`` / ``vis_factor``."""
+    from sadnet_sfm.matching.hdm import extract_features
+
+    tm: dict[str, float] = {}
+    t1 = time.perf_counter()
+    size_ir, size_vis = _working_sizes(ir.shape, vis.shape, ir_mask, vis_mask, conf,
+                                       ir_factor, vis_factor)
+    g_ir = _resize(_grey01(ir), size_ir)
+    g_vis = _resize(_grey01(vis), size_vis)
+    if conf.clahe:
+        g_ir, g_vis = _clahe(g_ir), _clahe(g_vis)
+    m_ir = _resize_mask(ir_mask, size_ir)
+    m_vis = _resize_mask(vis_mask, size_vis)
+    tm["prepare"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    f_ir = extract_features(g_ir, m_ir, desc, stride=conf.stride, refine=conf.grid_refine)
+    f_vis = extract_features(g_vis, m_vis, desc, stride=conf.stride, refine=conf.grid_refine)
+    tm["features"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    stats: dict[str, int] = {}
+    if len(f_ir) == 0 or len(f_vis) == 0:
+        matches = np.zeros((0, 2), np.int64)
+    else:
+        matches, stats = guided_hdm_match(f_ir, f_vis, conf.guided)
+    w_ir = f_ir.keypoints[matches[:, 0]].astype(np.float32)
+    w_vis = f_vis.keypoints[matches[:, 1]].astype(np.float32)
+    tm["matching"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    inl = ransac_inliers(w_vis, w_ir, conf.ransac_model, conf.ransac_threshold)
+    tm["ransac"] = time.perf_counter() - t1
+    return MatchPass(g_ir, g_vis, m_vis, w_ir, w_vis, inl, stats, tm,
+                     {"ir": (size_ir[0] / ir.shape[1], size_ir[1] / ir.shape[0]),
+                      "vis": (size_vis[0] / vis.shape[1], size_vis[1] / vis.shape[0])})
+
+
+def _rescale_pass(run: MatchPass, ir: np.ndarray, vis: np.ndarray, ir_mask: np.ndarray,
+                  vis_mask: np.ndarray, desc: Any, conf: RegisterConfig
+                  ) -> tuple[MatchPass, dict[str, Any] | None]:
+    """(the pass to keep, what the rescale pass did or None): when the first pass's inliers
+    say the object's scale differs between the working images (different fields of view /
+    focal lengths), match again with the image showing it smaller enlarged by the ratio
+    (at most 2x: a larger ratio from a wrong first pass must not blow up the sizes; the
+    other image is never shrunk, its detail is kept)."""
+    ratio = inlier_scale_ratio(run.w_ir[run.inliers], run.w_vis[run.inliers])
+    if not (conf.rescale_tol > 0 and int(run.inliers.sum()) >= conf.rescale_min_inliers
+            and ratio is not None and abs(np.log(ratio)) > np.log1p(conf.rescale_tol)):
+        return run, None
+    f = float(np.clip(ratio if ratio > 1 else 1.0 / ratio, 1.0, 2.0))
+    ir_f, vis_f = (1.0, f) if ratio > 1 else (f, 1.0)
+    second = _match_pass(ir, vis, ir_mask, vis_mask, desc, conf, ir_f, vis_f)
+    n1, n2 = int(run.inliers.sum()), int(second.inliers.sum())
+    ratio2 = inlier_scale_ratio(second.w_ir[second.inliers], second.w_vis[second.inliers])
+    kept = (n2 >= max(conf.min_inliers, n1 // 2) and ratio2 is not None
+            and abs(np.log(ratio2)) < abs(np.log(ratio)))
+    logger.info("working scale ratio infrared/visible %.3f (%d inliers): rematched with "
+                "the working scales x (%.3f, %.3f) -> ratio %s, %d inliers; %s", ratio, n1,
+                ir_f, vis_f, None if ratio2 is None else round(ratio2, 3), n2,
+                "kept" if kept else "first pass kept")
+    info = {"ratio": ratio, "ir_factor": ir_f, "vis_factor": vis_f, "ratio_after": ratio2,
+            "inliers_before": n1, "inliers_after": n2, "kept": bool(kept)}
+    for k, v in second.timings.items():
+        run.timings[k] += v
+    if kept:
+        second.timings = run.timings
+        return second, info
+    return run, info
+
+
+def _checked_sroi(ir: np.ndarray, vis: np.ndarray, ir_mask: np.ndarray,
+                  vis_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two sROIs as bool arrays; a size mismatch or an empty one raises ValueError."""
+    ir_mask = np.asarray(ir_mask, bool)
+    vis_mask = np.asarray(vis_mask, bool)
+    if ir_mask.shape != ir.shape[:2] or vis_mask.shape != vis.shape[:2]:
+        raise ValueError(f"sROI sizes {ir_mask.shape}, {vis_mask.shape} differ from the images "
+                         f"{ir.shape[:2]}, {vis.shape[:2]}")
+    if not ir_mask.any() or not vis_mask.any():
+        raise ValueError(f"an sROI is empty (infrared: {int(ir_mask.sum())} px, visible: "
+                         f"{int(vis_mask.sum())} px); check the masks / boxes, or use the "
+                         "'full' source")
+    return ir_mask, vis_mask
+
+
+def _control_points(run: MatchPass, p_ir: np.ndarray, p_vis: np.ndarray, whole: bool,
+                    conf: RegisterConfig) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """(visible controls, infrared controls in original px, the number of dense controls
+    (0: the grid inliers are the controls), their noise std in original infrared px)."""
+    inl, scales = run.inliers, run.scales
+    s_ir = float(np.sqrt(np.prod(scales["ir"])))
+    noise = conf.stride / np.sqrt(12.0) / s_ir  # quantisation noise of a grid end
+    c_vis, c_ir, dense_used = dense_control_points(
+        run.g_ir, run.g_vis, run.m_vis, run.w_vis[inl], run.w_ir[inl], conf.dense,
+        conf.stride / np.sqrt(12.0), conf.tps_max_points,
+        conf.whole_image_dense_max_dist_px if whole else 0.0,
+        grow_rounds=conf.whole_image_grow_rounds if whole else 0,
+        refine_radius=conf.whole_image_refine_radius if whole else 0,
+        refine_half_patch=conf.whole_image_refine_half_patch)
+    if not dense_used:
+        return p_vis[inl], p_ir[inl], 0, noise
+    return (_to_original(c_vis, scales["vis"]), _to_original(c_ir, scales["ir"]), len(c_vis),
+            conf.dense.noise_std_px / s_ir)
+
+
 def register_images(
     ir: np.ndarray,
     vis: np.ndarray,
@@ -430,100 +555,26 @@ def register_images(
     import sadnet_sfm.features.crossmodal  # noqa: F401  (registers "dense_sift_folded")
     import sadnet_sfm.features.orient_ms  # noqa: F401  (registers "folded_orient_ms")
     from sadnet_sfm.features.base import get_descriptor
-    from sadnet_sfm.matching.hdm import extract_features
 
     t: dict[str, float] = {}
     t0 = time.perf_counter()
-    ir_mask = np.asarray(ir_mask, bool)
-    vis_mask = np.asarray(vis_mask, bool)
-    if ir_mask.shape != ir.shape[:2] or vis_mask.shape != vis.shape[:2]:
-        raise ValueError(f"sROI sizes {ir_mask.shape}, {vis_mask.shape} differ from the images "
-                         f"{ir.shape[:2]}, {vis.shape[:2]}")
-    if not ir_mask.any() or not vis_mask.any():
-        raise ValueError(f"an sROI is empty (infrared: {int(ir_mask.sum())} px, visible: "
-                         f"{int(vis_mask.sum())} px); check the masks / boxes, or use the "
-                         "'full' source")
+    ir_mask, vis_mask = _checked_sroi(ir, vis, ir_mask, vis_mask)
     opts = {} if conf.patch_size is None else {"patch_size": conf.patch_size}
     if conf.descriptor_weights is not None:
         opts["weights"] = conf.descriptor_weights
     desc = get_descriptor(conf.descriptor, **opts)
     t["prepare"] = time.perf_counter() - t0
 
-    def match_at(ir_factor: float, vis_factor: float) -> dict[str, Any]:
-        """Working images, grid features, guided HDM and the RANSAC gate with the working
-        scales multiplied by ``ir_factor`` / ``vis_factor``."""
-        tm: dict[str, float] = {}
-        t1 = time.perf_counter()
-        size_ir, size_vis = _working_sizes(ir.shape, vis.shape, ir_mask, vis_mask, conf,
-                                           ir_factor, vis_factor)
-        g_ir = _resize(_grey01(ir), size_ir)
-        g_vis = _resize(_grey01(vis), size_vis)
-        if conf.clahe:
-            g_ir, g_vis = _clahe(g_ir), _clahe(g_vis)
-        m_ir = _resize_mask(ir_mask, size_ir)
-        m_vis = _resize_mask(vis_mask, size_vis)
-        tm["prepare"] = time.perf_counter() - t1
-        t1 = time.perf_counter()
-        f_ir = extract_features(g_ir, m_ir, desc, stride=conf.stride, refine=conf.grid_refine)
-        f_vis = extract_features(g_vis, m_vis, desc, stride=conf.stride,
-                                 refine=conf.grid_refine)
-        tm["features"] = time.perf_counter() - t1
-        t1 = time.perf_counter()
-        stats: dict[str, int] = {}
-        if len(f_ir) == 0 or len(f_vis) == 0:
-            matches = np.zeros((0, 2), np.int64)
-        else:
-            matches, stats = guided_hdm_match(f_ir, f_vis, conf.guided)
-        w_ir = f_ir.keypoints[matches[:, 0]].astype(np.float32)
-        w_vis = f_vis.keypoints[matches[:, 1]].astype(np.float32)
-        tm["matching"] = time.perf_counter() - t1
-        t1 = time.perf_counter()
-        inl = ransac_inliers(w_vis, w_ir, conf.ransac_model, conf.ransac_threshold)
-        tm["ransac"] = time.perf_counter() - t1
-        return {"g_ir": g_ir, "g_vis": g_vis, "m_vis": m_vis, "w_ir": w_ir, "w_vis": w_vis,
-                "inl": inl, "stats": stats, "t": tm,
-                "scales": {"ir": (size_ir[0] / ir.shape[1], size_ir[1] / ir.shape[0]),
-                           "vis": (size_vis[0] / vis.shape[1], size_vis[1] / vis.shape[0])}}
-
-    run = match_at(1.0, 1.0)
-    ratio = inlier_scale_ratio(run["w_ir"][run["inl"]], run["w_vis"][run["inl"]])
-    rescale = None
-    if (conf.rescale_tol > 0 and int(run["inl"].sum()) >= conf.rescale_min_inliers
-            and ratio is not None and abs(np.log(ratio)) > np.log1p(conf.rescale_tol)):
-        # the object's scale differs between the working images (different fields of
-        # view / focal lengths): match again with the image showing it smaller enlarged by
-        # the ratio (never shrink the other one: its detail is kept)
-        # (at most 2x: a larger ratio from a wrong first pass must not blow up the sizes)
-        f = float(np.clip(ratio if ratio > 1 else 1.0 / ratio, 1.0, 2.0))
-        ir_f, vis_f = (1.0, f) if ratio > 1 else (f, 1.0)
-        second = match_at(ir_f, vis_f)
-        n1, n2 = int(run["inl"].sum()), int(second["inl"].sum())
-        ratio2 = inlier_scale_ratio(second["w_ir"][second["inl"]],
-                                    second["w_vis"][second["inl"]])
-        kept = (n2 >= max(conf.min_inliers, n1 // 2) and ratio2 is not None
-                and abs(np.log(ratio2)) < abs(np.log(ratio)))
-        logger.info("working scale ratio infrared/visible %.3f (%d inliers): rematched with "
-                    "the working scales x (%.3f, %.3f) -> ratio %s, %d inliers; %s", ratio, n1,
-                    ir_f, vis_f, None if ratio2 is None else round(ratio2, 3), n2,
-                    "kept" if kept else "first pass kept")
-        rescale = {"ratio": ratio, "ir_factor": ir_f, "vis_factor": vis_f,
-                   "ratio_after": ratio2, "inliers_before": n1, "inliers_after": n2,
-                   "kept": bool(kept)}
-        for k, v in second["t"].items():
-            run["t"][k] += v
-        if kept:
-            second["t"] = run["t"]
-            run = second
-    for k, v in run["t"].items():
+    run, rescale = _rescale_pass(_match_pass(ir, vis, ir_mask, vis_mask, desc, conf), ir, vis,
+                                 ir_mask, vis_mask, desc, conf)
+    for k, v in run.timings.items():
         t[k] = t.get(k, 0.0) + v
-    g_ir, g_vis, m_vis = run["g_ir"], run["g_vis"], run["m_vis"]
-    w_ir, w_vis, inl, match_stats = run["w_ir"], run["w_vis"], run["inl"], run["stats"]
-    scales = run["scales"]
+    w_ir, w_vis, inl, scales = run.w_ir, run.w_vis, run.inliers, run.scales
     grid_ir = w_ir.copy()
 
     t0 = time.perf_counter()
     if conf.fine.radius > 0 and inl.any():
-        w_ir[inl] = refine_matches(g_ir, g_vis, w_ir[inl], w_vis[inl], conf.fine, desc)
+        w_ir[inl] = refine_matches(run.g_ir, run.g_vis, w_ir[inl], w_vis[inl], conf.fine, desc)
     t["fine"] = time.perf_counter() - t0
     n_in = int(inl.sum())
     if n_in < conf.min_inliers:
@@ -533,24 +584,10 @@ def register_images(
             "sROI, or resize='roi' for different fields of view")
     p_ir = _to_original(w_ir, scales["ir"])
     p_vis = _to_original(w_vis, scales["vis"])
-    # quantisation noise of a grid end, working px -> original infrared px
-    s_ir = float(np.sqrt(np.prod(scales["ir"])))
-    noise = conf.stride / np.sqrt(12.0) / s_ir
 
     whole = is_whole_image(ir_mask, vis_mask, conf)
     t0 = time.perf_counter()
-    c_vis, c_ir, dense_used = dense_control_points(
-        g_ir, g_vis, m_vis, w_vis[inl], w_ir[inl], conf.dense, conf.stride / np.sqrt(12.0),
-        conf.tps_max_points, conf.whole_image_dense_max_dist_px if whole else 0.0,
-        grow_rounds=conf.whole_image_grow_rounds if whole else 0,
-        refine_radius=conf.whole_image_refine_radius if whole else 0,
-        refine_half_patch=conf.whole_image_refine_half_patch)
-    num_dense = len(c_vis) if dense_used else 0
-    if dense_used:
-        c_vis, c_ir = _to_original(c_vis, scales["vis"]), _to_original(c_ir, scales["ir"])
-        noise = conf.dense.noise_std_px / s_ir
-    else:
-        c_vis, c_ir = p_vis[inl], p_ir[inl]
+    c_vis, c_ir, num_dense, noise = _control_points(run, p_ir, p_vis, whole, conf)
     t["dense"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -564,9 +601,10 @@ def register_images(
     return RegistrationResult(
         backward_map=bmap, warped_ir=warped, valid=valid, pts_ir=p_ir, pts_vis=p_vis,
         inliers=inl, transform=transform, scales=scales, work_pts_ir=w_ir, work_pts_vis=w_vis,
-        work_ir=g_ir, work_vis=g_vis, timings_s=t, grid_pts_ir=_to_original(grid_ir, scales["ir"]),
-        match_stats=match_stats, tps_reg=tps_used, control_ir=c_ir, control_vis=c_vis,
-        num_dense=num_dense, rescale=rescale)
+        work_ir=run.g_ir, work_vis=run.g_vis, timings_s=t,
+        grid_pts_ir=_to_original(grid_ir, scales["ir"]), match_stats=run.stats,
+        tps_reg=tps_used, control_ir=c_ir, control_vis=c_vis, num_dense=num_dense,
+        rescale=rescale)
 
 
 def draw_matches(ir: np.ndarray, vis: np.ndarray, pts_ir: np.ndarray, pts_vis: np.ndarray,
@@ -710,6 +748,65 @@ def cli_sroi_specs(
             one("vis", vis_mask, vis_boxes, vis_tighten))
 
 
+def _sroi_specs(ir_roi: Any, vis_roi: Any, conf: RegisterConfig, ir_mask: Any, vis_mask: Any,
+                ir_boxes: Any, vis_boxes: Any, roi: str | None,
+                classes: tuple[int, ...] | None, sam_weights: Any,
+                sam_classes: tuple[str, ...] | None) -> tuple[Any, Any]:
+    """The two sROI specifications: the Python ones, or those the command line's
+    arguments name (:func:`cli_sroi_specs`); both kinds at once raise ValueError."""
+    cli_args = (ir_mask, vis_mask, ir_boxes, vis_boxes, roi, sam_weights)
+    if any(a is not None for a in cli_args):
+        if ir_roi is not None or vis_roi is not None:
+            raise ValueError("give the sROIs either as ir_roi/vis_roi or as ir_mask/vis_mask/"
+                             "ir_boxes/vis_boxes/roi, not both")
+    if ir_roi is None and vis_roi is None:
+        return cli_sroi_specs(roi, ir_mask, vis_mask, ir_boxes, vis_boxes, classes,
+                              conf.ir_box_tighten, conf.vis_box_tighten, sam_weights,
+                              sam_classes)
+    return ir_roi, vis_roi
+
+
+def _write_images(out: Path, res: RegistrationResult, fused: np.ndarray,
+                  ir_mask: np.ndarray, vis_mask: np.ndarray) -> None:
+    """``warped_ir.png``, ``fused.png`` and ``matches.png`` (working images, sROIs drawn)."""
+    _write_rgb(out / "warped_ir.png", res.warped_ir)
+    _write_rgb(out / "fused.png", fused)
+    m_ir = _resize_mask(ir_mask, (res.work_ir.shape[1], res.work_ir.shape[0]))
+    m_vis = _resize_mask(vis_mask, (res.work_vis.shape[1], res.work_vis.shape[0]))
+    _write_rgb(out / "matches.png", draw_matches(res.work_ir, res.work_vis, res.work_pts_ir,
+                                                 res.work_pts_vis, res.inliers, m_ir, m_vis))
+
+
+def _report(ir_path: str | Path, vis_path: str | Path, ir: np.ndarray, vis: np.ndarray,
+            res: RegistrationResult, ir_mask: np.ndarray, vis_mask: np.ndarray, ir_roi: Any,
+            vis_roi: Any, metrics: dict[str, Any], timings: dict[str, float],
+            conf: RegisterConfig) -> dict[str, Any]:
+    """The content of ``report.json`` (see :func:`register`)."""
+    report = {
+        "ir": str(ir_path),
+        "vis": str(vis_path),
+        "ir_size": [int(ir.shape[1]), int(ir.shape[0])],
+        "vis_size": [int(vis.shape[1]), int(vis.shape[0])],
+        "working_scales": {k: [float(v[0]), float(v[1])] for k, v in res.scales.items()},
+        "sroi_pixels": {"ir": int(ir_mask.sum()), "vis": int(vis_mask.sum())},
+        "sroi_sources": {k: (v.source if isinstance(v, SroiSpec) else type(v).__name__)
+                         for k, v in (("ir", ir_roi), ("vis", vis_roi))},
+        "num_matches": int(res.inliers.size),
+        "num_inliers": int(res.inliers.sum()),
+        "inlier_ratio": round(float(res.inliers.mean()), 4),
+        "transform": res.transform,
+        "tps_reg": res.tps_reg,
+        "num_dense_matches": res.num_dense,
+        "rescale": res.rescale,
+        "match_stats": res.match_stats,
+        "metrics": metrics,
+        "metrics_region": f"{conf.metrics_region} of the visible sROI (inside the warp domain)",
+        "timings_s": {k: round(float(v), 4) for k, v in timings.items()},
+        "outputs": ["warped_ir.png", "fused.png", "matches.png", "report.json", "config.json"],
+    }
+    return report
+
+
 def register(
     ir_path: str | Path,
     vis_path: str | Path,
@@ -753,15 +850,8 @@ def register(
         FileNotFoundError: missing input; FileExistsError: non-empty ``out_dir``;
         ValueError: bad sROI arguments or registration failed (see :func:`register_images`).
     """
-    cli_args = (ir_mask, vis_mask, ir_boxes, vis_boxes, roi, sam_weights)
-    if any(a is not None for a in cli_args):
-        if ir_roi is not None or vis_roi is not None:
-            raise ValueError("give the sROIs either as ir_roi/vis_roi or as ir_mask/vis_mask/"
-                             "ir_boxes/vis_boxes/roi, not both")
-    if ir_roi is None and vis_roi is None:
-        ir_roi, vis_roi = cli_sroi_specs(roi, ir_mask, vis_mask, ir_boxes, vis_boxes, classes,
-                                         conf.ir_box_tighten, conf.vis_box_tighten,
-                                         sam_weights, sam_classes)
+    ir_roi, vis_roi = _sroi_specs(ir_roi, vis_roi, conf, ir_mask, vis_mask, ir_boxes,
+                                  vis_boxes, roi, classes, sam_weights, sam_classes)
     from sadnet_sfm.fusion import get_fuser
     from sadnet_sfm.io.images import read_image
     from sadnet_sfm.io.outputs import prepare_output_dir
@@ -794,36 +884,11 @@ def register(
     metrics = (fusion_metrics(fused, res.warped_ir, vis, metrics_mask, conf.metrics_region)
                if metrics_mask.any() else {})
     t_metrics = time.perf_counter() - t0
-    _write_rgb(out / "warped_ir.png", res.warped_ir)
-    _write_rgb(out / "fused.png", fused)
-    m_ir = _resize_mask(ir_mask, (res.work_ir.shape[1], res.work_ir.shape[0]))
-    m_vis = _resize_mask(vis_mask, (res.work_vis.shape[1], res.work_vis.shape[0]))
-    _write_rgb(out / "matches.png", draw_matches(res.work_ir, res.work_vis, res.work_pts_ir,
-                                                 res.work_pts_vis, res.inliers, m_ir, m_vis))
+    _write_images(out, res, fused, ir_mask, vis_mask)
     timings = {"sroi": t_sroi, **res.timings_s, "fusion": t_fuse, "metrics": t_metrics}
     timings["total"] = time.perf_counter() - t_start
-    report = {
-        "ir": str(ir_path),
-        "vis": str(vis_path),
-        "ir_size": [int(ir.shape[1]), int(ir.shape[0])],
-        "vis_size": [int(vis.shape[1]), int(vis.shape[0])],
-        "working_scales": {k: [float(v[0]), float(v[1])] for k, v in res.scales.items()},
-        "sroi_pixels": {"ir": int(ir_mask.sum()), "vis": int(vis_mask.sum())},
-        "sroi_sources": {k: (v.source if isinstance(v, SroiSpec) else type(v).__name__)
-                         for k, v in (("ir", ir_roi), ("vis", vis_roi))},
-        "num_matches": int(res.inliers.size),
-        "num_inliers": int(res.inliers.sum()),
-        "inlier_ratio": round(float(res.inliers.mean()), 4),
-        "transform": res.transform,
-        "tps_reg": res.tps_reg,
-        "num_dense_matches": res.num_dense,
-        "rescale": res.rescale,
-        "match_stats": res.match_stats,
-        "metrics": metrics,
-        "metrics_region": f"{conf.metrics_region} of the visible sROI (inside the warp domain)",
-        "timings_s": {k: round(float(v), 4) for k, v in timings.items()},
-        "outputs": ["warped_ir.png", "fused.png", "matches.png", "report.json", "config.json"],
-    }
+    report = _report(ir_path, vis_path, ir, vis, res, ir_mask, vis_mask, ir_roi, vis_roi,
+                     metrics, timings, conf)
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
 
