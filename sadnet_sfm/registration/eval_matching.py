@@ -74,8 +74,9 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -362,6 +363,179 @@ def _markdown(res: dict) -> str:
 # ----------------------------------------------------------------------------- main
 
 
+@dataclass(frozen=True)
+class _Confs:
+    """The matchers' options of one evaluation: the registration pipeline's (one code path,
+    one set of defaults) with the evaluation's window and stage-1 overrides."""
+
+    reg: RegisterConfig
+    guided: Any
+    plain: HDMConfig
+    fine: FineConfig
+    dense: DenseConfig
+    sift: HDMConfig
+    hdm_desc: Any
+    sift_desc: Any
+
+
+def _confs(window_px: float | None, stage1_options: dict | None, descriptor: str,
+           descriptor_options: dict | None) -> _Confs:
+    reg = RegisterConfig()
+    guided = replace(reg.guided, stage1=replace(reg.guided.stage1, window_px=window_px,
+                                                **(stage1_options or {})), enabled=True)
+    return _Confs(reg, guided, guided.stage1,
+                  reg.fine if reg.fine.radius > 0 else FineConfig(),
+                  reg.dense if reg.dense.stride > 0 else DenseConfig(),
+                  HDMConfig(delta=0.0, use_hol=False, theta=None, mutual=True,
+                            window_px=window_px),
+                  get_descriptor(descriptor, **(descriptor_options or {})),
+                  get_descriptor("dense_sift_folded"))
+
+
+def _checked_methods(roi: str, sam_weights: str | Path | None,
+                     methods: Sequence[str] | None, window_px: float | None
+                     ) -> tuple[tuple[str, ...], list[str]]:
+    """(the methods to run, those this OpenCV lacks); bad arguments raise ValueError (a
+    missing SAM checkpoint before any work)."""
+    if roi not in ("boxes", "full", "sam"):
+        raise ValueError(f"roi must be 'boxes', 'full' or 'sam', got {roi!r}")
+    if (roi == "sam") != (sam_weights is not None):
+        raise ValueError("roi='sam' needs sam_weights (and sam_weights needs roi='sam')")
+    if roi == "sam":
+        from sadnet_sfm.models.sam import load_sam
+
+        load_sam(sam_weights)  # a missing or foreign file fails before any work
+    methods = tuple(METHODS if methods is None else methods)
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise ValueError(f"unknown methods {bad}; choose from {METHODS}")
+    unavailable = [m for m in methods if m not in available_methods()]
+    if unavailable:
+        logger.warning("eval-matching: %s not available in OpenCV %s; skipped", unavailable,
+                       cv2.__version__)
+        methods = tuple(m for m in methods if m not in unavailable)
+    if window_px is not None and not window_px > 0:
+        raise ValueError(f"window_px must be > 0 or None, got {window_px}")
+    return methods, unavailable
+
+
+def _pair_names(data_dir: Path, roi: str, classes: Sequence[int],
+                names: Sequence[str] | None) -> tuple[list[str], list[str]]:
+    """(pairs to evaluate, pairs skipped: no box of ``classes`` on a side)."""
+    from sadnet_sfm.registration.msrs import evaluation_pairs, list_pairs
+
+    if roi in ("boxes", "sam"):
+        all_names, skipped = evaluation_pairs(data_dir, classes=classes)
+    else:
+        all_names, skipped = list_pairs(data_dir), []
+    if names is None:
+        return all_names, skipped
+    wanted = list(names)
+    missing = sorted(set(wanted) - set(all_names) - set(skipped))
+    if missing:
+        raise ValueError(f"pairs {missing} are not in {data_dir}")
+    return [n for n in all_names if n in wanted], [n for n in skipped if n in wanted]
+
+
+def _pair_masks(pair: Any, roi: str, classes: Sequence[int], sam_weights: Any,
+                sam_options: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The (infrared, visible) sROIs of a pair; None when its boxes give none."""
+    from sadnet_sfm.registration.msrs import sroi_masks
+
+    if roi == "boxes":
+        return sroi_masks(pair, classes=classes)
+    if roi == "sam":
+        from sadnet_sfm.sroi.sources import get_sroi
+
+        opts = {"weights": sam_weights, **(sam_options or {})}
+        return get_sroi("sam", pair.ir_warp, **opts), get_sroi("sam", pair.vi, **opts)
+    h, w = pair.ir_warp.shape
+    full = np.ones((h, w), dtype=bool)
+    return full, full
+
+
+def _no_sroi_rows(pair: Any, mask1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
+                  methods: tuple[str, ...], rows: dict[str, list[dict]], confs: _Confs,
+                  name: str) -> float:
+    """Rows of a pair where SAM found no sROI on a side (no match, EPE of no warp);
+    returns that EPE."""
+    from sadnet_sfm.fusion.metrics import epe
+    from sadnet_sfm.registration.msrs import invert_map
+
+    h_, w_ = pair.ir_warp.shape
+    ys_, xs_ = np.mgrid[0:h_, 0:w_].astype(np.float32)
+    vmask = mask1 if mask1.any() else np.ones((h_, w_), bool)
+    none_epe = float(epe(np.stack([xs_, ys_], -1), invert_map(pair.gt), vmask)["median"])
+    for meth in methods:
+        empty = np.zeros((0, 2), np.float32)
+        rows[meth].append({"name": name, "matches": 0, "correct": 0, "seconds": 0.0,
+                           **_epe_after(empty, empty, ir, vi, None, vmask, none_epe,
+                                        confs.fine, confs.dense if meth.startswith("hdm")
+                                        else DenseConfig(stride=0))})
+    logger.info("eval-matching %s: SAM found no sROI on a side", name)
+    return none_epe
+
+
+def _runners(base0: Any, base1: Any, ir: np.ndarray, vi: np.ndarray, mask0: np.ndarray,
+             mask1: np.ndarray, confs: _Confs
+             ) -> dict[str, Callable[[], tuple[np.ndarray, np.ndarray]]]:
+    """Per method: a function returning its matched points (infrared, visible)."""
+
+    def pts(m: np.ndarray, f0=base0, f1=base1) -> tuple[np.ndarray, np.ndarray]:
+        return f0.keypoints[m[:, 0]], f1.keypoints[m[:, 1]]
+
+    def identity() -> tuple[np.ndarray, np.ndarray]:
+        p = base0.keypoints[_in_mask(mask1, base0.keypoints)]
+        return p, p.copy()
+
+    def dense_sift() -> tuple[np.ndarray, np.ndarray]:
+        a = replace(base0, descriptors=confs.sift_desc(ir, base0.keypoints))
+        b = replace(base1, descriptors=confs.sift_desc(vi, base1.keypoints))
+        return pts(hdm_match(a, b, confs.sift)[0], a, b)
+
+    runners: dict[str, Callable[[], tuple[np.ndarray, np.ndarray]]] = {
+        "hdm": lambda: pts(guided_hdm_match(base0, base1, confs.guided)[0]),
+        "hdm_plain": lambda: pts(hdm_match(base0, base1, confs.plain)[0]),
+        "identity": identity,
+        "dense_sift": dense_sift,
+    }
+    for det in ("sift", "orb", "akaze"):
+        for restrict, tag in ((True, "roi"), (False, "full")):
+            runners[f"{det}_{tag}"] = (lambda det=det, restrict=restrict:
+                                       _opencv_match(det, ir, vi, mask0, mask1, restrict))
+    return runners
+
+
+def _score_pair(pair: Any, name: str, base0: Any, base1: Any, ir: np.ndarray, vi: np.ndarray,
+                mask0: np.ndarray, mask1: np.ndarray, methods: tuple[str, ...],
+                rows: dict[str, list[dict]], confs: _Confs, score_epe: bool) -> float:
+    """Every method on one pair: matches, correct ones, EPEs; returns the EPE of no warp."""
+    from sadnet_sfm.fusion.metrics import epe
+    from sadnet_sfm.registration.msrs import invert_map, is_correct
+
+    h, w = pair.ir_warp.shape
+    inv_gt = invert_map(pair.gt)
+    whole = is_whole_image(mask0, mask1, confs.reg)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    none_epe = float(epe(np.stack([xs, ys], axis=-1), inv_gt, mask1)["median"])
+    runners = _runners(base0, base1, ir, vi, mask0, mask1, confs)
+    for meth in methods:
+        t0 = time.perf_counter()
+        p0, p1 = runners[meth]()
+        secs = time.perf_counter() - t0
+        ok = is_correct(p0, p1, pair.gt, CORRECT_PX) if len(p0) else np.zeros(0, bool)
+        scores = (_epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, confs.fine,
+                             confs.dense if meth.startswith("hdm") else DenseConfig(stride=0),
+                             confs.reg.min_inliers, whole, confs.reg)
+                  if score_epe else _NO_EPE)
+        rows[meth].append({"name": name, "matches": int(len(p0)), "correct": int(ok.sum()),
+                           **scores, "seconds": secs})
+    logger.info("eval-matching %s: %s", name, {m: (rows[m][-1]["matches"],
+                                                    rows[m][-1]["correct"])
+                                                for m in methods})
+    return none_epe
+
+
 def eval_matching(
     data_dir: str | Path,
     out_dir: str | Path,
@@ -406,159 +580,41 @@ def eval_matching(
         ValueError: bad ``roi`` / ``methods`` / ``window_px``; FileNotFoundError: bad folder;
         FileExistsError: non-empty ``out_dir`` without ``overwrite``.
     """
-    from sadnet_sfm.registration.msrs import (
-        evaluation_pairs,
-        invert_map,
-        is_correct,
-        list_pairs,
-        load_pair,
-        sroi_masks,
-    )
+    from sadnet_sfm.registration.msrs import load_pair
 
-    if roi not in ("boxes", "full", "sam"):
-        raise ValueError(f"roi must be 'boxes', 'full' or 'sam', got {roi!r}")
-    if (roi == "sam") != (sam_weights is not None):
-        raise ValueError("roi='sam' needs sam_weights (and sam_weights needs roi='sam')")
-    if roi == "sam":
-        from sadnet_sfm.models.sam import load_sam
-
-        load_sam(sam_weights)  # a missing or foreign file fails before any work
-    methods = tuple(METHODS if methods is None else methods)
-    bad = [m for m in methods if m not in METHODS]
-    if bad:
-        raise ValueError(f"unknown methods {bad}; choose from {METHODS}")
-    unavailable = [m for m in methods if m not in available_methods()]
-    if unavailable:
-        logger.warning("eval-matching: %s not available in OpenCV %s; skipped", unavailable,
-                       cv2.__version__)
-        methods = tuple(m for m in methods if m not in unavailable)
-    if window_px is not None and not window_px > 0:
-        raise ValueError(f"window_px must be > 0 or None, got {window_px}")
+    methods, unavailable = _checked_methods(roi, sam_weights, methods, window_px)
     data_dir = Path(data_dir)
     for sub in ("vi", "ir_warp", "flow"):
         if not (data_dir / sub).is_dir():
             raise FileNotFoundError(f"{data_dir / sub} does not exist; is {data_dir} laid out "
                                     "like ir_vis/msrs_flow (vi/, ir_warp/, flow/, boxes_*/)?")
     out_dir = prepare_output_dir(out_dir, overwrite=overwrite)
-    if roi in ("boxes", "sam"):
-        all_names, skipped = evaluation_pairs(data_dir, classes=classes)
-    else:
-        all_names, skipped = list_pairs(data_dir), []
-    if names is not None:
-        wanted = list(names)
-        missing = sorted(set(wanted) - set(all_names) - set(skipped))
-        if missing:
-            raise ValueError(f"pairs {missing} are not in {data_dir}")
-        skipped = [n for n in skipped if n in wanted]
-        all_names = [n for n in all_names if n in wanted]
-    names = all_names
-    hdm_desc = get_descriptor(descriptor, **(descriptor_options or {}))
-    sift_desc = get_descriptor("dense_sift_folded")
-    # the registration pipeline's matching configuration (one code path, one set of defaults)
-    reg_conf = RegisterConfig()
-    gconf = replace(reg_conf.guided, stage1=replace(reg_conf.guided.stage1, window_px=window_px,
-                                                    **(stage1_options or {})), enabled=True)
-    plain_conf = gconf.stage1
-    fine_conf = reg_conf.fine if reg_conf.fine.radius > 0 else FineConfig()
-    dense_conf = reg_conf.dense if reg_conf.dense.stride > 0 else DenseConfig()
-    sift_conf = HDMConfig(delta=0.0, use_hol=False, theta=None, mutual=True, window_px=window_px)
-
+    names, skipped = _pair_names(data_dir, roi, classes, names)
+    confs = _confs(window_px, stage1_options, descriptor, descriptor_options)
     rows: dict[str, list[dict]] = {m: [] for m in methods}
     grid0, grid1, none_epes, used = [], [], [], []
     for name in names:
         pair = load_pair(data_dir, name)
-        h, w = pair.ir_warp.shape
-        if roi == "boxes":
-            masks = sroi_masks(pair, classes=classes)
-            if masks is None:
-                skipped.append(name)
-                continue
-            mask0, mask1 = masks
-        elif roi == "sam":
-            from sadnet_sfm.sroi.sources import get_sroi
-
-            opts = {"weights": sam_weights, **(sam_options or {})}
-            mask0 = get_sroi("sam", pair.ir_warp, **opts)
-            mask1 = get_sroi("sam", pair.vi, **opts)
-        else:
-            mask0 = mask1 = np.ones((h, w), dtype=bool)
+        masks = _pair_masks(pair, roi, classes, sam_weights, sam_options)
+        if masks is None:
+            skipped.append(name)
+            continue
+        mask0, mask1 = masks
         ir = pair.ir_warp.astype(np.float32) / 255.0
         vi = cv2.cvtColor(pair.vi, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
-        base0 = extract_features(ir, mask0, hdm_desc, stride=STRIDE, refine="center")
-        base1 = extract_features(vi, mask1, hdm_desc, stride=STRIDE, refine="center")
-        if (len(base0) == 0 or len(base1) == 0) and roi == "sam":
-            from sadnet_sfm.fusion.metrics import epe
-
-            h_, w_ = pair.ir_warp.shape
-            ys_, xs_ = np.mgrid[0:h_, 0:w_].astype(np.float32)
-            vmask = mask1 if mask1.any() else np.ones((h_, w_), bool)
-            none_epe = float(epe(np.stack([xs_, ys_], -1), invert_map(pair.gt), vmask)["median"])
-            used.append(name)
-            grid0.append(len(base0))
-            grid1.append(len(base1))
-            none_epes.append(none_epe)
-            for meth in methods:
-                empty = np.zeros((0, 2), np.float32)
-                rows[meth].append({"name": name, "matches": 0, "correct": 0, "seconds": 0.0,
-                                   **_epe_after(empty, empty, ir, vi, None, vmask, none_epe,
-                                                fine_conf, dense_conf if meth.startswith("hdm")
-                                                else DenseConfig(stride=0))})
-            logger.info("eval-matching %s: SAM found no sROI on a side", name)
-            continue
-        if len(base0) == 0 or len(base1) == 0:
+        base0 = extract_features(ir, mask0, confs.hdm_desc, stride=STRIDE, refine="center")
+        base1 = extract_features(vi, mask1, confs.hdm_desc, stride=STRIDE, refine="center")
+        if (len(base0) == 0 or len(base1) == 0) and roi != "sam":
             skipped.append(name)
             continue
         used.append(name)
         grid0.append(len(base0))
         grid1.append(len(base1))
-        inv_gt = invert_map(pair.gt)
-        whole = is_whole_image(mask0, mask1, reg_conf)
-        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-        ident = np.stack([xs, ys], axis=-1)
-        from sadnet_sfm.fusion.metrics import epe
-
-        none_epe = float(epe(ident, inv_gt, mask1)["median"])
-        none_epes.append(none_epe)
-
-        runners: dict[str, Callable[[], tuple[np.ndarray, np.ndarray]]] = {}
-
-        def _pts(m: np.ndarray, f0=base0, f1=base1) -> tuple[np.ndarray, np.ndarray]:
-            return f0.keypoints[m[:, 0]], f1.keypoints[m[:, 1]]
-
-        runners["hdm"] = lambda f0=base0, f1=base1: _pts(guided_hdm_match(f0, f1, gconf)[0])
-        runners["hdm_plain"] = lambda f0=base0, f1=base1: _pts(hdm_match(f0, f1, plain_conf)[0])
-
-        def _identity(f0=base0, m1=mask1):
-            p = f0.keypoints[_in_mask(m1, f0.keypoints)]
-            return p, p.copy()
-
-        runners["identity"] = _identity
-
-        def _dense_sift(f0=base0, f1=base1, ir=ir, vi=vi):
-            a = replace(f0, descriptors=sift_desc(ir, f0.keypoints))
-            b = replace(f1, descriptors=sift_desc(vi, f1.keypoints))
-            return _pts(hdm_match(a, b, sift_conf)[0], a, b)
-
-        runners["dense_sift"] = _dense_sift
-        for det in ("sift", "orb", "akaze"):
-            for restrict, tag in ((True, "roi"), (False, "full")):
-                runners[f"{det}_{tag}"] = (
-                    lambda det=det, restrict=restrict, ir=ir, vi=vi, m0=mask0, m1=mask1:
-                    _opencv_match(det, ir, vi, m0, m1, restrict))
-        for meth in methods:
-            t0 = time.perf_counter()
-            p0, p1 = runners[meth]()
-            secs = time.perf_counter() - t0
-            ok = is_correct(p0, p1, pair.gt, CORRECT_PX) if len(p0) else np.zeros(0, bool)
-            scores = (_epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, fine_conf,
-                                 dense_conf if meth.startswith("hdm") else DenseConfig(stride=0),
-                                 reg_conf.min_inliers, whole, reg_conf)
-                      if score_epe else _NO_EPE)
-            rows[meth].append({"name": name, "matches": int(len(p0)), "correct": int(ok.sum()),
-                               **scores, "seconds": secs})
-        logger.info("eval-matching %s: %s", name, {m: (rows[m][-1]["matches"],
-                                                        rows[m][-1]["correct"])
-                                                    for m in methods})
+        if len(base0) == 0 or len(base1) == 0:  # SAM found no sROI on a side
+            none_epes.append(_no_sroi_rows(pair, mask1, ir, vi, methods, rows, confs, name))
+            continue
+        none_epes.append(_score_pair(pair, name, base0, base1, ir, vi, mask0, mask1, methods,
+                                     rows, confs, score_epe))
     results = {
         "data_dir": str(data_dir),
         "roi": roi,
