@@ -18,13 +18,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
+import cv2  # noqa: F401  (before pycolmap: their bundled zlib builds clash otherwise)
 import numpy as np
 import pycolmap
 import torch
 
 from sadnet_sfm.features.sift import detect_rootsift
 from sadnet_sfm.io.images import read_grey
+from sadnet_sfm.io.masks import resize_mask
 from sadnet_sfm.sfm.database import read_database, write_database
 from sadnet_sfm.sfm.mapping import MappingConfig, final_bundle_adjustment, incremental_options
 from sadnet_sfm.utils import parallel_map
@@ -130,11 +131,8 @@ def _sift_in_mask(path: Path, mask: np.ndarray, conf: PoseRefineConfig
     """(keypoints float32 (N, 2) in original pixels, RootSIFT (N, 128)) of one image, inside
     its original-resolution ``mask``."""
     grey, scale = read_grey(path, conf.max_image_size)
-    small = mask
-    if small.shape != grey.shape:
-        small = cv2.resize(mask.astype(np.uint8), grey.shape[::-1],
-                           interpolation=cv2.INTER_NEAREST).astype(bool)
-    found = detect_rootsift(grey, small, conf.max_features, min_keypoints=2)
+    found = detect_rootsift(grey, resize_mask(mask, grey.shape), conf.max_features,
+                            min_keypoints=2)
     xy, desc = found.keypoints, found.descriptors
     xy = ((xy + 0.5) / scale - 0.5).astype(np.float32)  # original pixels
     h, w = mask.shape
