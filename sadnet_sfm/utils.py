@@ -9,6 +9,7 @@ from contextlib import contextmanager
 from typing import TypeVar
 
 import torch
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 T = TypeVar("T")
@@ -37,7 +38,8 @@ def parallel_map(fn: Callable[[T], R], items: Iterable[T], num_workers: int | No
     workers = max(1, num_workers or os.cpu_count() or 1)
     bar = tqdm(total=len(items), desc=desc, unit=unit, disable=desc is None)
     out: list[R] = []
-    with torch_threads(1):
+    # one BLAS / torch thread per worker: the workers are the parallelism
+    with torch_threads(1), threadpool_limits(1, user_api="blas"):
         if workers == 1:
             for x in items:
                 out.append(fn(x))

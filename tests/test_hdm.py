@@ -238,3 +238,22 @@ def test_shortlist_in_bfloat16_keeps_the_float32_scores():
     assert isinstance(bf16_matmul_is_faster(), bool)
     with pytest.raises(ValueError, match="shortlist_precision"):
         hdm_match(f0, f1, dataclasses.replace(conf, shortlist_precision="half"))
+
+
+def test_numpy_product_equals_torch_product():
+    """The shortlist's S_deep product through numpy's BLAS is torch's a @ b.T (any row
+    slice), and parallel workers run it with one BLAS thread each."""
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from sadnet_sfm.matching.hdm_pair import numpy_product
+    from sadnet_sfm.utils import parallel_map
+
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(300, 128, generator=g), torch.randn(257, 128, generator=g)
+    out = numpy_product(a[17:211], b)
+    assert out.shape == (194, 257) and out.dtype == torch.float32
+    torch.testing.assert_close(out, a[17:211] @ b.T, rtol=1e-5, atol=1e-5)
+    threads = parallel_map(lambda _: [p["num_threads"] for p in threadpool_info()
+                                      if p["user_api"] == "blas"], range(2), num_workers=2)
+    assert all(t and set(t) == {1} for t in threads)

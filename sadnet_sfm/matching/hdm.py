@@ -283,7 +283,7 @@ def _shortlist_match(pair: PairTensors, conf: HDMConfig) -> tuple[np.ndarray, np
             vals = torch.bmm(cand, pair.d0[i:j, :, None])[:, :, 0]
             vals.masked_fill_(torch.isneginf(vals_low), -torch.inf)
         else:
-            sd = pair.deep_rows(i, j)
+            sd = pair.deep_rows(i, j, numpy_blas=True)
             vals, idx = torch.topk(sd, k, dim=1)
         rows = torch.arange(i, j)[:, None].expand(-1, k)
         sc = pair.candidate_scores(i, j, vals, idx) if pair.has_hol else vals

@@ -91,6 +91,15 @@ KEEP_DEEP_ELEMS = 1 << 25  # keep S_deep (<= 128 MiB) between the two pruned pas
 GATHER_ELEMS = 1 << 22  # bound on gathered feature temporaries (16 MiB)
 
 
+def numpy_product(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b.T`` of float32 CPU tensors a (R, D), b (N, D) through numpy's BLAS (R, N).
+
+    numpy's OpenBLAS picks its kernel by the CPU it finds; torch's MKL runs a generic path on
+    AMD CPUs, where this product takes twice as long (BENCHMARKS.md, *HDM shortlist product*).
+    """
+    return torch.from_numpy(np.matmul(a.numpy(), b.numpy().T))
+
+
 def row_max(s: torch.Tensor, need_second: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Best value, its column and the second-best value of each row of s (R, N)."""
     if need_second:
@@ -162,9 +171,10 @@ class PairTensors:
     def has_hol(self) -> bool:
         return self.w0 is not None
 
-    def deep_rows(self, i: int, j: int) -> torch.Tensor:
-        """S_deep (eq. 12) of rows i:j, (j - i, N), -inf outside the search window."""
-        sd = self.d0[i:j] @ self.d1.T
+    def deep_rows(self, i: int, j: int, numpy_blas: bool = False) -> torch.Tensor:
+        """S_deep (eq. 12) of rows i:j, (j - i, N), -inf outside the search window;
+        ``numpy_blas``: the product through :func:`numpy_product`."""
+        sd = numpy_product(self.d0[i:j], self.d1) if numpy_blas else self.d0[i:j] @ self.d1.T
         if self.k0 is not None:
             dist2 = torch.cdist(self.k0[i:j], self.k1).square_()
             sd.masked_fill_(dist2 > self.conf.window_px**2, -torch.inf)
