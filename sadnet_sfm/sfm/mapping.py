@@ -39,9 +39,10 @@ class MappingConfig:
     global BA to its iteration limit) and ``ba_global_max_refinements`` (BA + filter passes
     per intermediate global BA: 1, since every model gets the final stage below) trade
     time for polish of the growing model. The final stage of every incremental model:
-    ``final_ba`` (one more global BA to convergence, with a robust ``final_ba_loss`` so that
-    the ghost matches of a symmetric object pull less), ``final_retriangulate`` (the tracks
-    re-built from every verified match with the final poses, :func:`retriangulate`), and
+    ``final_ba`` (one more global BA, to ``final_ba_function_tolerance``, with a robust
+    ``final_ba_loss`` so that the ghost matches of a symmetric object pull less),
+    ``final_retriangulate`` (the tracks re-built from every verified match with the final
+    poses, :func:`retriangulate`), and
     ``final_filter_rel`` (observations over this multiple of the median reprojection error
     removed, each image keeping ``final_filter_min_obs``, the BA run again,
     ``final_filter_rounds`` times; 0 = off). With the silhouette model check the filter
@@ -70,6 +71,9 @@ class MappingConfig:
     # loss of that final BA: "cauchy" (robust, scale in px), "soft_l1", "huber" or "trivial"
     final_ba_loss: str = "cauchy"
     final_ba_loss_scale: float = 1.5
+    # the final stage's BAs stop when the cost changes by less than this fraction in an
+    # iteration (Ceres' own default; 0 = every BA to its iteration limit)
+    final_ba_function_tolerance: float = 1e-6
     # incremental: re-build the tracks of the finished model from all verified matches
     # with its final poses (COLMAP's point triangulator) before the final BA (above)
     final_retriangulate: bool = True
@@ -96,6 +100,9 @@ class MappingConfig:
                              f"got {self.final_ba_loss!r}")
         if not self.final_ba_loss_scale > 0:
             raise ValueError(f"final_ba_loss_scale must be > 0 px, got {self.final_ba_loss_scale}")
+        if not self.final_ba_function_tolerance >= 0:
+            raise ValueError("final_ba_function_tolerance must be >= 0 (0 = to the iteration "
+                             f"limit), got {self.final_ba_function_tolerance}")
         if not self.final_filter_rel >= 0:
             raise ValueError(f"final_filter_rel must be >= 0 (0 = off), got "
                              f"{self.final_filter_rel}")
@@ -163,6 +170,7 @@ def _final_ba_options(conf: MappingConfig, image_dir: Path | str) -> Any:
     ba = o.get_global_bundle_adjustment()
     ba.ceres.loss_function_type = _LOSSES[conf.final_ba_loss]
     ba.ceres.loss_function_scale = float(conf.final_ba_loss_scale)
+    ba.ceres.solver_options.function_tolerance = float(conf.final_ba_function_tolerance)
     return ba
 
 
@@ -353,7 +361,7 @@ def map_subset(
     ``image_names``: only their pairs are used), in a temporary folder, without colours.
     Each model gets one global BA to convergence (the final BA's options, no filter): the
     mapper's global BAs run ``ba_global_max_refinements`` passes only, and the 3D-3D
-    placement of such a model (:func:`sadnet_sfm.sfm.silhouette.place_cluster`) needs its
+    placement of such a model (:func:`sadnet_sfm.sfm.check.place_cluster`) needs its
     points where they belong (lego, one state, 10 RANSAC seeds: 9 of 10 placed without
     it, 10 of 10 with it). Returns the models, largest first; none when the images do not
     connect."""
