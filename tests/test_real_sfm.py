@@ -72,7 +72,7 @@ def test_lego_registers_every_view_on_the_object(lego: dict) -> None:
 
 
 def test_lego_every_camera_right(lego: dict) -> None:
-    # Without the silhouette model check (sfm/silhouette.py) 23 of 50 cameras were placed
+    # Without the silhouette model check (sfm/check/) 23 of 50 cameras were placed
     # on the mirrored side (rotation errors ~180 deg). With it and the robust final BA,
     # three full runs: median 0.170-0.190 deg, max 0.546-0.674 deg (before the robust BA the
     # max was 0.84-1.18 over 7 runs; multi-threaded BA is not bit-repeatable). After the
@@ -123,9 +123,9 @@ def test_fox_global_mapper_places_every_camera(fox: dict, tmp_path: Path) -> Non
 
     from sadnet_sfm.io.masks import load_masks
     from sadnet_sfm.io.reference import load_reference
+    from sadnet_sfm.sfm.check import map_with_silhouette_check
     from sadnet_sfm.sfm.config import mapping_options
     from sadnet_sfm.sfm.evaluate import pose_error
-    from sadnet_sfm.sfm.silhouette import map_with_silhouette_check
 
     data = fox["data"]
     shutil.copy(fox["database"], tmp_path / "database.db")

@@ -1,4 +1,4 @@
-"""Epipolar tangency of silhouettes (sadnet_sfm/sfm/silhouette.py) on synthetic cameras.
+"""Epipolar tangency of silhouettes (sadnet_sfm/sfm/check/) on synthetic cameras.
 
 The object is a union of spheres (no symmetry); a sphere's silhouette is the convex hull of
 its projected surface samples, so the masks are exact up to rasterisation (< 1 px).
@@ -8,13 +8,23 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 
-from sadnet_sfm.sfm.silhouette import (
+from sadnet_sfm.sfm.check import (
+    ModelCheckConfig,
     SilhouetteConfig,
+    check_model,
     consistent_group,
+    insert_poses,
     mask_outline,
+    pair_support,
+    place_cluster,
+    pose_agreement,
+    resect_image,
     tangency_errors,
+    warm_start_model,
+    weakly_supported,
 )
 
 SIZE = 400
@@ -186,32 +196,26 @@ def test_consistent_group_two_interpretations() -> None:
 
 
 def test_warm_start_model_only_for_few_misplaced() -> None:
-    import pycolmap
-
-    from sadnet_sfm.sfm.silhouette import ModelCheckConfig, _start_model
-
     opts = pycolmap.SyntheticDatasetOptions()
     opts.num_rigs, opts.num_frames_per_rig = 1, 20
     rec = pycolmap.synthesize_dataset(opts)
     names = sorted(im.name for im in rec.images.values())
     conf = ModelCheckConfig(warm_start_max_fraction=0.1)
-    start = _start_model(rec, set(names[:2]), "incremental", conf)
+    start = warm_start_model(rec, set(names[:2]), "incremental", conf)
     assert start is not None and start.num_reg_images() == 18
     assert {im.name for im in start.images.values() if im.has_pose} == set(names[2:])
     assert rec.num_reg_images() == 20  # the input is not changed
-    assert _start_model(rec, set(), "incremental", conf).num_reg_images() == 20
-    assert _start_model(rec, set(names[:3]), "incremental", conf) is None  # 3 > 0.1 * 20
-    assert _start_model(rec, set(names[:2]), "global", conf) is None
+    assert warm_start_model(rec, set(), "incremental", conf).num_reg_images() == 20
+    assert warm_start_model(rec, set(names[:3]), "incremental", conf) is None  # 3 > 0.1 * 20
+    assert warm_start_model(rec, set(names[:2]), "global", conf) is None
     never = ModelCheckConfig(warm_start_max_fraction=-1.0)
-    assert _start_model(rec, set(), "incremental", never) is None
+    assert warm_start_model(rec, set(), "incremental", never) is None
 
 
 def _synthetic_model(num_frames: int = 12):
     """A pycolmap synthetic model (pinhole camera, 100 points in a unit cube seen by every
     image) and masks = the convex hull of each image's projected points: exact silhouettes
     of the points' hull."""
-    import pycolmap
-
     opts = pycolmap.SyntheticDatasetOptions()
     opts.num_rigs, opts.num_frames_per_rig = 1, num_frames
     opts.camera_model_id = pycolmap.CameraModelId.SIMPLE_PINHOLE
@@ -245,8 +249,6 @@ def _shared_matches(a, b, num: int | None = None, seed: int = 0) -> np.ndarray:
 
 
 def _tvg(matches: np.ndarray):
-    import pycolmap
-
     tvg = pycolmap.TwoViewGeometry()
     tvg.inlier_matches = matches
     return tvg
@@ -258,15 +260,6 @@ def test_resection_rejects_a_ghost_pose_and_sorts_the_pairs() -> None:
     # its silhouette does not fit the other cameras. The first RANSAC hypothesis is the
     # ghost pose; resection must reject it by the silhouettes, accept the true one and
     # sort the pairs by it.
-    import pycolmap
-
-    from sadnet_sfm.sfm.silhouette import (
-        ModelCheckConfig,
-        mask_outline,
-        pose_agreement,
-        resect_image,
-    )
-
     rec, masks, keypoints = _synthetic_model()
     images = sorted(rec.images.values(), key=lambda im: im.name)
     u, others = images[0], images[1:]
@@ -314,10 +307,6 @@ def test_resection_rejects_a_ghost_pose_and_sorts_the_pairs() -> None:
 
 
 def test_resection_without_enough_correspondences() -> None:
-    import pycolmap
-
-    from sadnet_sfm.sfm.silhouette import mask_outline, resect_image
-
     rec, masks, keypoints = _synthetic_model(6)
     images = sorted(rec.images.values(), key=lambda im: im.name)
     u, r = images[0], images[1]
@@ -345,17 +334,6 @@ def test_cluster_placement_rejects_the_ghost_similarity() -> None:
     # vertical axis) while the silhouettes are not, as on lego. The ghost pairs' 3D-3D
     # correspondences outnumber the true ones; the placement must reject the similarity
     # they give by the silhouettes and find the true one.
-    import pycolmap
-
-    from sadnet_sfm.sfm.silhouette import (
-        ModelCheckConfig,
-        check_model,
-        insert_poses,
-        mask_outline,
-        place_cluster,
-        pose_agreement,
-    )
-
     num_frames = 12
     rec, masks, keypoints = _synthetic_model(num_frames)  # masks from the asymmetric points
     ids = sorted(rec.points3D)
@@ -431,10 +409,6 @@ def test_cluster_placement_rejects_the_ghost_similarity() -> None:
 
 
 def test_insert_poses_adds_an_image_the_model_lacks() -> None:
-    import pycolmap
-
-    from sadnet_sfm.sfm.silhouette import insert_poses
-
     rec, _, keypoints = _synthetic_model(6)
     images = sorted(rec.images.values(), key=lambda im: im.name)
     cam = rec.cameras[images[0].camera_id]
@@ -460,10 +434,6 @@ def test_pair_support_flags_a_camera_its_pairs_do_not_fit() -> None:
     # Every pair of a synthetic model shares 40 points; camera 0's pose is turned by 20 deg
     # (points unchanged): its pairs no longer fit it, while every other camera keeps all of
     # its pairs but the one with camera 0 (whose keypoints still see the same points).
-    import pycolmap
-
-    from sadnet_sfm.sfm.silhouette import ModelCheckConfig, pair_support, weakly_supported
-
     rec, _, keypoints = _synthetic_model(8)
     images = sorted(rec.images.values(), key=lambda im: im.name)
     candidates = {(a.name, b.name): _tvg(_shared_matches(a, b, 40, seed=i))

@@ -132,7 +132,7 @@ class ReconstructConfig:
         remove_outliers, outlier_nb_neighbors, outlier_std_ratio: export filtering.
         silhouette_check: with masks, check the largest model against the silhouettes
             (epipolar tangency of every pair of registered cameras,
-            :func:`sadnet_sfm.sfm.silhouette.map_with_silhouette_check`) and, while some
+            :func:`sadnet_sfm.sfm.check.map_with_silhouette_check`) and, while some
             cameras disagree with the consistent group (a symmetric object's mirrored
             placements), delete the verified pairs that support their placement and map
             again.

@@ -15,6 +15,7 @@ import numpy as np
 
 from sadnet_sfm.matching.pairs import select_pairs, vlad_descriptors, write_pairs_txt
 from sadnet_sfm.sfm.backends import backend_for
+from sadnet_sfm.sfm.check import map_with_silhouette_check
 from sadnet_sfm.sfm.config import ReconstructConfig, mapping_options
 from sadnet_sfm.sfm.database import (
     estimate_two_view_geometries,
@@ -40,7 +41,6 @@ from sadnet_sfm.sfm.resume import (
     read_stage,
     write_stage,
 )
-from sadnet_sfm.sfm.silhouette import map_with_silhouette_check
 from sadnet_sfm.utils import parallel_map
 
 logger = logging.getLogger("sadnet_sfm")
