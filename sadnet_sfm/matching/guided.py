@@ -34,13 +34,9 @@ matches). Two similarity measures:
   the two patches' fields (``cv2.matchTemplate``, TM_CCORR_NORMED on 2 channels);
 - ``"descriptor"``: cosine of a dense descriptor (:func:`refine_points`).
 
-The patch size (33 px) was chosen on a development set of synthetic smooth warps of
-registered TNO and LLVIP pairs (not on msrs_flow, which is kept for scoring); the radius
-(+-6 px) covers the quantisation error of a correct grid match. On that development set
-(random box-shaped regions, every grid point, starts rounded to the grid) the fine level did
-NOT reduce the control-point error (3.25 px on the grid, 4.7 px refined; background regions
-of TNO / LLVIP have little shared structure), while on msrs_flow person boxes it lowered the
-registration EPE (see ``registration/eval_matching.py``); report both when changing it.
+The patch size (33 px) and radius (+-6 px, the quantisation error of a correct grid match)
+were chosen on the TNO / LLVIP development set (``datasets/ir_vis_dev.py``), not on msrs_flow,
+which is kept for scoring; measurements in BENCHMARKS.md.
 
 Dense re-matching (:func:`dense_rematch`, used by ``registration/dense.py``): visible points
 every 4 px inside the visible sROI are matched by the same orientation correlation in a
@@ -48,9 +44,7 @@ every 4 px inside the visible sROI are matched by the same orientation correlati
 with a sub-pixel peak, a backward check (1.5 px) and a local-consistency check (1 px from
 the median correction within 24 px). It uses neither HOL nor the sROI shapes, and its
 matches are not quantised to the 8-px grid; the kept matches are the control points of the
-final TPS. (Measured: the per-pair offset of the TPS on the HOL grid matches and of these
-HOL-free matches is nearly the same on msrs_flow, e.g. 00095D (-3.4, -2.6) vs (-3.9, -3.5) px,
-so HOL does not bias the registration; the offset is in the data.)
+final TPS.
 """
 
 from __future__ import annotations
@@ -376,6 +370,61 @@ def _subpixel(score: np.ndarray, by: int, bx: int) -> tuple[float, float]:
     return out[0], out[1]
 
 
+def _rounded(pts: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Points float (K, 2) rounded to int64 pixels inside an image of ``shape`` (H, W)."""
+    h, w = shape[:2]
+    r = np.rint(pts).astype(np.int64)
+    r[:, 0] = np.clip(r[:, 0], 0, w - 1)
+    r[:, 1] = np.clip(r[:, 1], 0, h - 1)
+    return r
+
+
+def _correlation_surfaces(f0: np.ndarray, f1: np.ndarray, r0: np.ndarray, r1: np.ndarray,
+                          half_patch: int, big: int) -> np.ndarray:
+    """float32 (K, 2 big + 1, 2 big + 1): image 1's field patch around r1[k] correlated
+    (normalised) with image 0's field at the offsets within +-big of r0[k]."""
+    b0, b1 = half_patch + big + 1, half_patch + 1
+    f0 = cv2.copyMakeBorder(f0, b0, b0, b0, b0, cv2.BORDER_REFLECT)
+    f1 = cv2.copyMakeBorder(f1, b1, b1, b1, b1, cv2.BORDER_REFLECT)
+    hp, rr = half_patch, half_patch + big
+    n_big = 2 * big + 1
+    surf = np.empty((len(r0), n_big, n_big), np.float32)
+    for i in range(len(r0)):
+        x1, y1 = r1[i] + b1
+        tpl = f1[y1 - hp : y1 + hp + 1, x1 - hp : x1 + hp + 1]
+        x0, y0 = r0[i] + b0
+        reg = f0[y0 - rr : y0 + rr + 1, x0 - rr : x0 + rr + 1]
+        surf[i] = cv2.matchTemplate(reg, tpl, cv2.TM_CCORR_NORMED)
+    return surf
+
+
+def _aggregation_weights(pts1: np.ndarray, sigma: float) -> np.ndarray:
+    """float64 (K, K) Gaussian weights of the points' distances (sigma px), 0 under 1e-3."""
+    dist2 = np.sum((pts1[:, None] - pts1[None]) ** 2, axis=2)
+    wts = np.exp(-dist2 / (2.0 * sigma**2))
+    wts[wts < 1e-3] = 0.0
+    return wts
+
+
+def _aggregated_surface(i: int, surf: np.ndarray, start: np.ndarray, wts: np.ndarray,
+                        radius: int, extra: int) -> np.ndarray:
+    """float32 (2 radius + 1, 2 radius + 1): match i's weighted mean of its neighbours'
+    surfaces, each shifted by the difference of the start displacements ``start`` (K, 2)."""
+    big = radius + extra
+    n = 2 * radius + 1
+    acc = np.zeros((n, n), np.float64)
+    wsum = 0.0
+    for j in np.flatnonzero(wts[i]):
+        sx, sy = start[j] - start[i]  # delta_k = delta_j + s
+        if abs(sx) > extra or abs(sy) > extra:
+            continue
+        # offset delta (for k) reads surf_j at delta - s  (+ big to index)
+        ys0, xs0 = big - radius - sy, big - radius - sx
+        acc += wts[i, j] * surf[j, ys0 : ys0 + n, xs0 : xs0 + n]
+        wsum += wts[i, j]
+    return (acc / max(wsum, 1e-12)).astype(np.float32)
+
+
 def refine_points_orientation(
     image0: np.ndarray, image1: np.ndarray, pts0: np.ndarray, pts1: np.ndarray,
     radius: int = 6, half_patch: int = 16, smoothing: float = 1.0, norm_sigma: float = 4.0,
@@ -392,8 +441,8 @@ def refine_points_orientation(
     sigma ``aggregate_sigma`` px): the displacement field is smooth, so match j's surface,
     shifted by the difference of the two matches' start displacements
     (pts0_j - pts1_j) - (pts0_k - pts1_k), votes for match k's correction. This pools the
-    evidence of weakly textured patches and removes the shared (quantisation) bias of
-    neighbouring grid matches.
+    evidence of weakly textured patches and the shared (quantisation) bias of neighbouring
+    grid matches.
 
     Args:
         image0, image1: float32 grey images (any sizes).
@@ -410,56 +459,22 @@ def refine_points_orientation(
     if k == 0 or radius <= 0:
         return pts0.astype(np.float32), np.full(k, np.nan, np.float32)
     extra = int(np.ceil(2.0 * radius)) if aggregate_sigma > 0 else 0
-    big = radius + extra
     f0 = orientation_field(image0, smoothing, norm_sigma)
     f1 = orientation_field(image1, smoothing, norm_sigma)
-    b0, b1 = half_patch + big + 1, half_patch + 1
-    f0 = cv2.copyMakeBorder(f0, b0, b0, b0, b0, cv2.BORDER_REFLECT)
-    f1 = cv2.copyMakeBorder(f1, b1, b1, b1, b1, cv2.BORDER_REFLECT)
-    h0, w0 = image0.shape[:2]
-    h1, w1 = image1.shape[:2]
-    r0 = np.rint(pts0).astype(np.int64)
-    r0[:, 0] = np.clip(r0[:, 0], 0, w0 - 1)
-    r0[:, 1] = np.clip(r0[:, 1], 0, h0 - 1)
-    r1 = np.rint(pts1).astype(np.int64)
-    r1[:, 0] = np.clip(r1[:, 0], 0, w1 - 1)
-    r1[:, 1] = np.clip(r1[:, 1], 0, h1 - 1)
-    hp, rr = half_patch, half_patch + big
-    n_big = 2 * big + 1
-    surf = np.empty((k, n_big, n_big), np.float32)
-    for i in range(k):
-        x1, y1 = r1[i] + b1
-        tpl = f1[y1 - hp : y1 + hp + 1, x1 - hp : x1 + hp + 1]
-        x0, y0 = r0[i] + b0
-        reg = f0[y0 - rr : y0 + rr + 1, x0 - rr : x0 + rr + 1]
-        surf[i] = cv2.matchTemplate(reg, tpl, cv2.TM_CCORR_NORMED)
+    r0, r1 = _rounded(pts0, image0.shape), _rounded(pts1, image1.shape)
+    surf = _correlation_surfaces(f0, f1, r0, r1, half_patch, radius + extra)
     if extra:
         start = (r0 - r1).astype(np.int64)  # start displacement of each match
-        dist2 = np.sum((pts1[:, None] - pts1[None]) ** 2, axis=2)
-        wts = np.exp(-dist2 / (2.0 * aggregate_sigma**2))
-        wts[wts < 1e-3] = 0.0
-    n = 2 * radius + 1
+        wts = _aggregation_weights(pts1, aggregate_sigma)
     out = np.empty((k, 2), np.float32)
     peak = np.empty(k, np.float32)
     for i in range(k):
-        if extra:
-            acc = np.zeros((n, n), np.float64)
-            wsum = 0.0
-            for j in np.flatnonzero(wts[i]):
-                sx, sy = start[j] - start[i]  # delta_k = delta_j + s
-                if abs(sx) > extra or abs(sy) > extra:
-                    continue
-                # offset delta (for k) reads surf_j at delta - s  (+ big to index)
-                ys0, xs0 = big - radius - sy, big - radius - sx
-                acc += wts[i, j] * surf[j, ys0 : ys0 + n, xs0 : xs0 + n]
-                wsum += wts[i, j]
-            s = (acc / max(wsum, 1e-12)).astype(np.float32)
-        else:
-            s = surf[i]
+        s = _aggregated_surface(i, surf, start, wts, radius, extra) if extra else surf[i]
         by, bx = np.unravel_index(int(np.argmax(s)), s.shape)
         dx, dy = _subpixel(s, by, bx)
         out[i] = (r0[i, 0] + bx - radius + dx, r0[i, 1] + by - radius + dy)
         peak[i] = s[by, bx]
+    h0, w0 = image0.shape[:2]
     out[:, 0] = np.clip(out[:, 0], 0, w0 - 1)
     out[:, 1] = np.clip(out[:, 1], 0, h0 - 1)
     return out, peak
