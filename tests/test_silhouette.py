@@ -17,6 +17,7 @@ from sadnet_sfm.sfm.check import (
     check_model,
     consistent_group,
     insert_poses,
+    map_with_silhouette_check,
     mask_outline,
     pair_support,
     place_cluster,
@@ -26,6 +27,8 @@ from sadnet_sfm.sfm.check import (
     warm_start_model,
     weakly_supported,
 )
+from sadnet_sfm.sfm.database import read_database
+from sadnet_sfm.sfm.mapping import MappingConfig
 
 SIZE = 400
 K = np.array([[500.0, 0.0, SIZE / 2], [0.0, 500.0, SIZE / 2], [0.0, 0.0, 1.0]])  # COLMAP px
@@ -456,3 +459,31 @@ def test_pair_support_flags_a_camera_its_pairs_do_not_fit() -> None:
     # too few pairs judged: not flagged
     few = ModelCheckConfig(support_min_pairs=len(images))
     assert weakly_supported(support, few) == []
+
+
+def test_a_round_that_does_not_help_is_rolled_back(tmp_path, point_database, point_scene,
+                                                    pinhole_camera) -> None:
+    # One camera's mask is the other cameras' silhouette turned by 180 deg, so it stays
+    # "misplaced" whatever the pairs: the deletion round and the resection round do not
+    # help, and each must leave the database's verified pairs and the model as they were.
+    db, names, _ = point_database(tmp_path)
+    _, _, keypoints, _ = point_scene()
+    cam = pinhole_camera()
+    masks = {}
+    for n in names:
+        m = np.zeros((cam.height, cam.width), np.uint8)
+        cv2.fillConvexPoly(m, cv2.convexHull(np.rint(keypoints[n]).astype(np.int32)), 1)
+        masks[n] = m.astype(bool)
+    masks[names[2]] = masks[names[2]][::-1, ::-1]
+    before = read_database(db).two_view_geometries
+    recs, info = map_with_silhouette_check(db, tmp_path / "images", tmp_path / "out", masks,
+                                           "incremental", MappingConfig(num_threads=1))
+    after = read_database(db).two_view_geometries
+    assert info["misplaced"] == [names[2]] and info["rounds"] > 2
+    assert info["deleted_pairs"] == 0 and info["restored_pairs"] == 0
+    assert set(after) == set(before)
+    for p, g in before.items():
+        assert np.array_equal(np.asarray(after[p].inlier_matches), np.asarray(g.inlier_matches))
+    assert recs[0].num_reg_images() == len(names)
+    saved = pycolmap.Reconstruction(tmp_path / "out" / "sparse" / "0")
+    assert saved.num_reg_images() == len(names)

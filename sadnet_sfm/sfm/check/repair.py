@@ -174,9 +174,10 @@ def _try_round(
     rollback: str | None = None,
 ) -> tuple[Models, ModelCheck] | None:
     """One round: apply ``edits``, build the models (``build(attempt)``; up to ``attempts``
-    tries, each with another seed), check the largest and return it when ``accept``\\s it;
-    else undo the edits, restore ``recs`` and return None. ``mapped``: ``build`` ran the
-    mapper, which wrote its models to the output folder (else they are written here)."""
+    tries, each with another seed), check the largest and return (models, check) when
+    ``accept(models, check)``; else undo the edits, restore ``recs`` and return None.
+    ``mapped``: ``build`` ran the mapper, which wrote its models to the output folder
+    (else they are written here when accepted)."""
     edits.apply(st.database_path)
     for attempt in range(attempts):
         try:
