@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +70,7 @@ class HDMBackend:
                                           descriptor, dim, conf, Canonical())
 
             found = parallel_map(upright, names, conf.num_workers, "features", "img")
-            return _collect([(n, None) for n in names], found, names, [], None, self.name)
+            return _collect([(n, None) for n in names], found, names, [], None, self.keep)
         t = time.perf_counter()
         loaded, frames, extra_frames, summary = canonical_frames(images_dir, names, masks, conf)
         timings["canonical"] = time.perf_counter() - t
@@ -91,13 +92,18 @@ class HDMBackend:
 
         found = parallel_map(framed, items, conf.num_workers, "features", "img")
         keys: list[FrameKey] = [(names[k], frame) for k, frame in items]
-        return _collect(keys, found, names, extra_frames, summary, self.name)
+        return _collect(keys, found, names, extra_frames, summary, self.keep)
+
+    @staticmethod
+    def keep(out: FeatureSet, key: FrameKey, features: ImageFeatures) -> None:
+        """Store one frame's features in ``out`` (by image and frame)."""
+        out.feats[key] = features
 
     def screen(self, pairs: list[Pair], fs: FeatureSet, cameras: dict[str, Any],
-               conf: ReconstructConfig) -> list[Pair]:
-        """``pairs`` left after the screening pass (``conf.screen``), else all of them."""
+               conf: ReconstructConfig) -> list[Pair] | None:
+        """``pairs`` left after the screening pass (``conf.screen``); None = not screened."""
         if not conf.screen or not pairs:
-            return pairs
+            return None
         base = {n: fs.feats[(n, None)] for n in fs.keypoints}
         kept, _ = screen_pairs(pairs, base, fs.keypoints, cameras, conf.hdm, conf.screening,
                                conf.verify, conf.num_workers)
@@ -136,12 +142,17 @@ class SIFTBackend:
             return found.descriptors[inside], xy_orig[inside], found.descriptors[inside]
 
         found = parallel_map(sift, names, conf.num_workers, "features", "img")
-        return _collect([(n, None) for n in names], found, names, [], None, self.name)
+        return _collect([(n, None) for n in names], found, names, [], None, self.keep)
+
+    @staticmethod
+    def keep(out: FeatureSet, key: FrameKey, descriptors: np.ndarray) -> None:
+        """Store one image's RootSIFT descriptors in ``out`` (by image)."""
+        out.sift[key[0]] = descriptors
 
     def screen(self, pairs: list[Pair], fs: FeatureSet, cameras: dict[str, Any],
-               conf: ReconstructConfig) -> list[Pair]:
-        """No screening for SIFT: every pair."""
-        return pairs
+               conf: ReconstructConfig) -> list[Pair] | None:
+        """No screening for SIFT (None)."""
+        return None
 
     def match(self, fs: FeatureSet, pair: Pair,
               conf: ReconstructConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -160,17 +171,15 @@ def backend_for(conf: ReconstructConfig) -> HDMBackend | SIFTBackend:
 
 def _collect(keys: list[FrameKey], found: list[tuple[Any, np.ndarray, np.ndarray]],
              names: list[str], extra_frames: list, summary: dict | None,
-             backend: str) -> FeatureSet:
+             keep: Callable[[FeatureSet, FrameKey, Any], None]) -> FeatureSet:
     """The :class:`FeatureSet` of the per-frame results ``found`` (features, keypoints,
-    descriptors) of ``keys``: each image's keypoints are its frames' rows one after another."""
+    descriptors) of ``keys``, each frame's features stored by the backend's ``keep``: each
+    image's keypoints are its frames' rows one after another."""
     out = FeatureSet({}, {}, {}, {}, {}, [], summary)
     kps_parts: dict[str, list[np.ndarray]] = {n: [] for n in names}
     for key, (f, kps, desc) in zip(keys, found, strict=True):
         n, frame = key
-        if backend == "hdm":
-            out.feats[key] = f
-        else:
-            out.sift[n] = f
+        keep(out, key, f)
         out.offsets[key] = sum(len(x) for x in kps_parts[n])
         kps_parts[n].append(kps)
         if frame is None:

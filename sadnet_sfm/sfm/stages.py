@@ -59,9 +59,9 @@ def pairs_stage(fs: FeatureSet, names: list[str], cameras: dict[str, Any], out_d
     fs.local_descs.clear()
     num_candidates = len(pairs)
     screened = backend_for(conf).screen(pairs, fs, cameras, conf)
-    if screened is not pairs:
+    if screened is not None:
         timings["screen"] = time.perf_counter() - t
-    pairs = list(screened)
+    pairs = list(pairs if screened is None else screened)
     selected = set(pairs)
     pairs += [p for p in fs.pair_frames if p not in selected and p[::-1] not in selected]
     write_pairs_txt(pairs, out_dir / "pairs.txt")
