@@ -21,6 +21,7 @@ from sadnet_sfm.segment.multiview import (
     free_space,
     project_hull,
     visual_hull,
+    visual_hulls,
 )
 from sadnet_sfm.segment.refine import colour_models, grabcut_refine
 from sadnet_sfm.segment.salient import salient_available
@@ -92,6 +93,61 @@ def test_hull_reprojects_the_silhouettes_and_resists_a_wrong_mask() -> None:
             sil = project_hull(hull, cams[n], masks[n].shape, 1.0)
             assert _iou(sil, masks[n]) > least, (n, tol, _iou(sil, masks[n]))
             assert (sil & masks[n]).sum() / masks[n].sum() > 0.98  # nothing cut off
+
+
+def test_hulls_of_several_tolerances_on_one_grid_match_one_grid_each() -> None:
+    centre, axes = np.array([0.3, -0.2, 0.5]), np.array([0.8, 0.5, 0.6])
+    cams = _ring(12, centre)
+    masks = _ellipsoid_masks(cams, centre, axes)
+    masks["01.png"] = np.ones_like(masks["01.png"])  # a wrong mask: the tolerances differ
+    fix = fixation_point(cams)
+    conf = HullConfig(resolution=64)
+    shared = visual_hulls(cams, masks, fix, (0.0, 0.1), conf)
+    assert list(shared) == [0.0, 0.1]
+    for tol, hull in shared.items():
+        alone = visual_hull(cams, masks, fix, HullConfig(resolution=64, tolerance=tol))
+        for n in ("00.png", "05.png"):
+            a = project_hull(hull, cams[n], masks[n].shape, 1.0)
+            b = project_hull(alone, cams[n], masks[n].shape, 1.0)
+            assert _iou(a, b) > 0.97, (tol, n, _iou(a, b))
+    one = visual_hulls(cams, masks, fix, (0.1,), conf)[0.1]
+    alone = visual_hull(cams, masks, fix, HullConfig(resolution=64, tolerance=0.1))
+    assert (one.occupied == alone.occupied).all() and one.voxel_size == alone.voxel_size
+
+
+def test_an_object_cut_by_the_image_border_reaches_the_border() -> None:
+    centre, axes = np.array([0.3, -0.2, 0.5]), np.array([0.8, 0.5, 0.6])
+    cams = _ring(12, centre)
+    # in four views the principal point moves right: the object leaves the image there
+    cut = ["01.png", "04.png", "07.png", "10.png"]
+    for n in cut:
+        cam = cams[n]
+        shifted = pycolmap.Camera(model="PINHOLE", width=320, height=320,
+                                  params=[400.0, 400.0, 300.0, 160.0])
+        cams[n] = ViewCamera(cam.R, cam.t, shifted)
+    masks = _ellipsoid_masks(cams, centre, axes)
+    for n in cut:
+        assert masks[n][:, -1].sum() > 40  # the exact mask is cut by the right border
+    fix = fixation_point(cams)
+    # the out-of-image part is no evidence against the voxels there, in both votes
+    hulls = {}
+    for tol in (0.0, 0.3):
+        hull = hulls[tol] = visual_hull(cams, masks, fix, HullConfig(resolution=96,
+                                                                     tolerance=tol))
+        for n in cut:
+            sil = project_hull(hull, cams[n], masks[n].shape, 1.0)
+            edge = masks[n][:, -1]
+            assert (sil[:, -1] & edge).sum() / edge.sum() > 0.95, (n, tol)
+            assert (sil & masks[n]).sum() / masks[n].sum() > 0.98, (n, tol)
+    # the refinement keeps a silhouette cut by the border at the border
+    rng = np.random.default_rng(2)
+    n = cut[0]
+    img = rng.integers(0, 80, (320, 320, 3)).astype(np.uint8)
+    img[masks[n]] = rng.integers(150, 255, (int(masks[n].sum()), 3))
+    sil = project_hull(hulls[0.0], cams[n], masks[n].shape, 1.0)
+    out = grabcut_refine(img, sil)
+    assert (out[:, -1] & masks[n][:, -1]).sum() / masks[n][:, -1].sum() > 0.95
+    assert _iou(out, masks[n]) > 0.95
 
 
 def test_free_space_counts_the_rays_that_cross_a_voxel() -> None:

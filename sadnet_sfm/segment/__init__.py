@@ -39,16 +39,18 @@ from sadnet_sfm.segment.multiview import (
     fixation_point,
     project_hull,
     visual_hull,
+    visual_hulls,
 )
 from sadnet_sfm.segment.refine import (
     ColourModels,
     RefineConfig,
     band_px,
     colour_models,
-    disk,
     grabcut_refine,
+    grow,
     hull_support,
     keep_components,
+    shrink,
 )
 
 logger = logging.getLogger("sadnet_sfm")
@@ -81,6 +83,9 @@ class SegmentConfig:
             a small tolerance when most guesses are right, a larger one when many miss a
             part of the object (the free-space carving of :mod:`.multiview` removes the
             background a larger tolerance lets in).
+        shared_hull_grid: the candidates' hulls are carved on one fine grid (covering
+            every candidate's coarse hull; the votes counted once,
+            :func:`sadnet_sfm.segment.multiview.visual_hulls`) instead of one grid each.
         hull_tolerance: the tolerance of rounds 2, 3, ... (the last entry repeats).
         min_registered: the multi-view loop needs at least this share of the views
             registered by the quick reconstruction (else: per-image fallback).
@@ -92,6 +97,8 @@ class SegmentConfig:
             hull: its camera is suspect) when GrabCut keeps less than this share of the
             re-projected hull
             (:func:`sadnet_sfm.segment.refine.hull_support`).
+        support_side: that check runs GrabCut on the silhouette's crop scaled to at most
+            this long side (px; it only needs the share kept, not a sharp outline).
         sam_weights, classes, device: ``method="sam"``.
         examples_dir: ``method="examples"``: masks the user drew for some of the images.
         keep_guess_above: a view keeps its salient first guess as its mask when the
@@ -120,10 +127,12 @@ class SegmentConfig:
     rounds: int = 1
     tolerance_candidates: tuple[float, ...] = (0.2, 0.3, 0.4)
     hull_tolerance: tuple[float, ...] = (0.1,)
+    shared_hull_grid: bool = True
     min_registered: float = 0.5
     min_conditioning: float = 0.02
     min_coverage: float = 0.002
     min_hull_support: float = 0.65
+    support_side: int = 240
     cameras: CameraConfig = field(default_factory=CameraConfig)
     hull: HullConfig = field(default_factory=lambda: HullConfig(resolution=96,
                                                                 coarse_resolution=32))
@@ -153,8 +162,9 @@ class SegmentConfig:
         if self.replaced_sure not in ("guess", "hull"):
             raise ValueError(f"replaced_sure must be 'guess' or 'hull', got "
                              f"{self.replaced_sure!r}")
-        if self.work_size < 32 or self.hull_size < 32:
-            raise ValueError(f"work_size and hull_size must be >= 32, got {self}")
+        if self.work_size < 32 or self.hull_size < 32 or self.support_side < 32:
+            raise ValueError(f"work_size, hull_size and support_side must be >= 32, got "
+                             f"{self}")
         if self.method == "sam" and not self.sam_weights:
             raise ValueError("--method sam needs --sam-weights W (train W with "
                              "`python pipelines/train_sam.py --data DIR --out W`)")
@@ -173,6 +183,30 @@ class ViewResult:
     first_guess_outside: float | None = None  # share of the first guess outside it
     replaced: bool = False
     hull_iou: float | None = None  # final mask vs. the last re-projected hull
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process, all threads (pycolmap, onnxruntime)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+class _StageClock:
+    """Wall and CPU seconds per stage of :func:`segment_images`."""
+
+    def __init__(self) -> None:
+        self.wall: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self._t = (time.perf_counter(), _cpu_seconds())
+
+    def start(self) -> None:
+        self._t = (time.perf_counter(), _cpu_seconds())
+
+    def stop(self, name: str) -> None:
+        self.wall[name] = time.perf_counter() - self._t[0]
+        self.cpu[name] = _cpu_seconds() - self._t[1]
 
 
 def _work_image(path: Path, size: int) -> tuple[np.ndarray, tuple[int, int]]:
@@ -199,8 +233,7 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _grow(mask: np.ndarray, r: int) -> np.ndarray:
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
+    return grow(mask, r)
 
 
 def _salient_guesses(rgbs: dict[str, np.ndarray], conf: SegmentConfig,
@@ -300,9 +333,9 @@ def _shared_models(rgbs: dict[str, np.ndarray], guesses: dict[str, np.ndarray],
         if not (sil.any() and g.any()):
             continue
         b = band_px(sil, conf)
-        fg = cv2.erode((sil & g).astype(np.uint8), disk(b)).astype(bool)
-        near = cv2.dilate((sil | g).astype(np.uint8), disk(2 * b)).astype(bool)
-        ring = cv2.dilate(near.astype(np.uint8), disk(4 * b)).astype(bool) & ~near
+        fg = shrink(sil & g, b)
+        near = grow(sil | g, 2 * b)
+        ring = grow(near, 4 * b) & ~near
         samples.append((rgbs[n], fg, ring))
     return colour_models(samples)
 
@@ -375,10 +408,17 @@ def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
         tols = conf.tolerance_candidates if rnd == 0 else \
             (conf.hull_tolerance[min(rnd - 1, len(conf.hull_tolerance) - 1)],)
         best = None
+        if conf.shared_hull_grid:
+            hulls = visual_hulls({n: cams[n] for n in active}, small, fix, tuple(tols),
+                                 conf.hull, sizes, points=model.points,
+                                 observed=model.observed)
+        else:
+            hulls = {tol: visual_hull({n: cams[n] for n in active}, small, fix,
+                                      _replace(conf.hull, tolerance=tol), sizes,
+                                      points=model.points, observed=model.observed)
+                     for tol in tols}
         for tol in tols:
-            hull = visual_hull({n: cams[n] for n in active}, small, fix,
-                               _replace(conf.hull, tolerance=tol), sizes,
-                               points=model.points, observed=model.observed)
+            hull = hulls[tol]
             if hull.num_occupied == 0:
                 continue
             sils = {}
@@ -416,14 +456,22 @@ def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
             elif replaced:
                 results[n].replaced = True
         models = None
+        t = time.perf_counter()
         if conf.colour_model == "shared":
             models = _shared_models(rgbs, {n: current[n] for n in active}, silhouettes,
                                     conf.refine)
+        info.setdefault("colour_models_s", []).append(time.perf_counter() - t)
+        t = time.perf_counter()
         refined = _refine_all(rgbs, priors, silhouettes, conf.refine, models, sure)
+        info.setdefault("refine_s", []).append(time.perf_counter() - t)
         if rnd == 0:
+            t = time.perf_counter()
             # is the re-projection on the object, or partly on the background (a wrong
             # camera, e.g. mirrored)? Such a view keeps its own guess and leaves the hull
-            support = {n: hull_support(rgbs[n], silhouettes[n], conf.refine) for n in active}
+            support_conf = _replace(conf.refine, max_side=min(conf.support_side,
+                                                              conf.refine.max_side))
+            support = {n: hull_support(rgbs[n], silhouettes[n], support_conf)
+                       for n in active}
             suspect = [n for n in active if support[n] < conf.min_hull_support
                        and guesses[n].any()]
             if suspect and conf.colour_model == "view":
@@ -442,6 +490,7 @@ def _multiview(rgbs: dict[str, np.ndarray], sizes: dict[str, tuple[int, int]],
                 active.remove(n)
             info["hull_support"] = support
             info["camera_suspect"] = suspect
+            info["support_s"] = time.perf_counter() - t
         for n in active:
             current[n] = refined[n]
             results[n].mask = refined[n]
@@ -547,7 +596,7 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
             install the extra).
     """
     conf = conf or SegmentConfig()
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _cpu_seconds()
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     names = list_images(images_dir)
     examples = check_examples(Path(conf.examples_dir), names) if conf.method == "examples" \
@@ -567,31 +616,32 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
         notes.append(msg)
         method = "carve"
     logger.info("segment %d images of %s (method %s)", len(names), images_dir, method)
-    timings: dict[str, float] = {}
-    t = time.perf_counter()
+    clock = _StageClock()
+    timings, cpu = clock.wall, clock.cpu
+    clock.start()
     rgbs, sizes = {}, {}
     for n in names:
         rgbs[n], sizes[n] = _work_image(images_dir / n, conf.work_size)
-    timings["load"] = time.perf_counter() - t
+    clock.stop("load")
 
     info: dict[str, Any] = {}
     if method in ("sam", "examples"):
-        t = time.perf_counter()
+        clock.start()
         results = _learned(method, images_dir, names, rgbs, conf, examples)
-        timings[method] = time.perf_counter() - t
+        clock.stop(method)
     else:
         guesses: dict[str, np.ndarray] = {}
         if method in ("auto", "salient"):
-            t = time.perf_counter()
+            clock.start()
             guesses = _salient_guesses(rgbs, conf, _cache_file(
                 conf, images_dir, names, "salient", {"work_size": conf.work_size}))
-            timings["salient"] = time.perf_counter() - t
+            clock.stop("salient")
         results = {}
         fix = None
         if method in ("auto", "carve"):
-            t = time.perf_counter()
+            clock.start()
             model = _quick_model(images_dir, names, conf, out_dir)
-            timings["cameras"] = time.perf_counter() - t
+            clock.stop("cameras")
             fix, why = _usable_cameras(model, names, conf)
             info["registered"] = len(model.cameras)
             if fix is None:
@@ -600,7 +650,7 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
                 notes.append(msg)
             else:
                 info["fixation_point"] = fix.point.tolist()
-                t = time.perf_counter()
+                clock.start()
                 if method == "carve":
                     guesses.update(_carve_seeds(model, fix, rgbs, sizes))
                 results = _multiview(rgbs, sizes, model, fix, guesses, conf, info,
@@ -609,7 +659,7 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
                     if not r.source:
                         r.source = "hull" if r.replaced else (
                             "salient+hull" if method == "auto" else "carve")
-                timings["multiview"] = time.perf_counter() - t
+                clock.stop("multiview")
         rest = [n for n in names if n not in results]
         if rest:
             if not guesses:
@@ -618,10 +668,10 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
                     "come from the cameras alone, and the whole-image reconstruction gave "
                     f"none usable for {len(rest)} images ({notes[-1] if notes else ''}); "
                     'install the extra: pip install "sadnet_sfm[segment]"')
-            t = time.perf_counter()
+            clock.start()
             source = "salient" if method == "salient" or fix is None else "salient (unregistered)"
             results.update(_per_image(rgbs, {n: guesses[n] for n in rest}, conf, source))
-            timings["per_image"] = time.perf_counter() - t
+            clock.stop("per_image")
 
     coverage = {n: float(results[n].mask.mean()) for n in names}
     empty = [n for n in names if coverage[n] < conf.min_coverage]
@@ -629,7 +679,7 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
         raise ValueError(f"no object found in any of the {len(names)} images of {images_dir} "
                          "(every mask is empty); give masks with --masks, or try "
                          "--method examples with a few masks you draw")
-    t = time.perf_counter()
+    clock.start()
     out_dir.mkdir(parents=True, exist_ok=True)
     full_masks = {}
     for n in names:
@@ -644,8 +694,9 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
 
     contact_sheet([(n, rgbs[n], results[n].mask) for n in names], out_dir / "overlays.jpg",
                   notes={n: _note(results[n]) for n in names})
-    timings["write"] = time.perf_counter() - t
+    clock.stop("write")
     timings["total"] = time.perf_counter() - t0
+    cpu["total"] = _cpu_seconds() - cpu0
     report = {
         "images_dir": str(images_dir),
         "method": method,
@@ -661,6 +712,7 @@ def segment_images(images_dir: str | Path, out_dir: str | Path,
                        "hull_iou": results[n].hull_iou} for n in names},
         "multiview": info,
         "timings_s": timings,
+        "cpu_s": cpu,
         "config": to_dict(conf),
     }
     (out_dir / "segment_report.json").write_text(json.dumps(report, indent=2) + "\n")

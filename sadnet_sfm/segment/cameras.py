@@ -59,6 +59,11 @@ class CameraConfig:
         max_num_features: SIFT features per image.
         max_exhaustive: exhaustive matching up to this many images, else sequential
             matching with ``sequential_overlap`` neighbours (plus loop detection off).
+        pairs_per_image: 0 = match every pair (up to ``max_exhaustive`` images); k > 0 =
+            match each image with the k others that share the most mutual nearest
+            neighbours among ``shortlist_features`` of its descriptors (largest scales)
+            and their partners (:func:`shortlist_pairs`), when that is fewer pairs.
+        shortlist_features: descriptors per image that rank the pairs.
         num_threads: -1 = all cores.
         min_pose_inliers: a view registers with at least this many 2D-3D inliers
             (COLMAP's ``abs_pose_min_num_inliers``).
@@ -68,6 +73,8 @@ class CameraConfig:
     max_num_features: int = 2048
     max_exhaustive: int = 80
     sequential_overlap: int = 15
+    pairs_per_image: int = 0
+    shortlist_features: int = 256
     num_threads: int = -1
     min_pose_inliers: int = 15
 
@@ -139,7 +146,19 @@ def quick_cameras(images_dir: Path, names: list[str], conf: CameraConfig | None 
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = conf.num_threads
         matching.use_gpu = pycolmap.has_cuda
-        if len(names) <= conf.max_exhaustive:
+        pairs = None
+        if 0 < conf.pairs_per_image < len(names) - 1 and len(names) <= conf.max_exhaustive:
+            pairs = shortlist_pairs(database, conf.pairs_per_image, conf.shortlist_features)
+        if pairs is not None:
+            listing = Path(tmp) / "pairs.txt"
+            listing.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+            imported = pycolmap.ImportedPairingOptions()
+            imported.match_list_path = str(listing)
+            pycolmap.match_image_pairs(database, matching_options=matching,
+                                       pairing_options=imported)
+            logger.info("quick reconstruction: %d shortlisted pairs of %d", len(pairs),
+                        len(names) * (len(names) - 1) // 2)
+        elif len(names) <= conf.max_exhaustive:
             pycolmap.match_exhaustive(database, matching_options=matching)
         else:
             pairing = pycolmap.SequentialPairingOptions()
@@ -178,3 +197,46 @@ def _observations(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
             by_image.setdefault(el.image_id, []).append(k)
     return {rec.images[i].name: np.unique(np.asarray(v, np.int64))
             for i, v in by_image.items() if i in rec.images}
+
+
+def shortlist_pairs(database: Path, k: int, num_features: int = 256
+                    ) -> list[tuple[str, str]]:
+    """Image pairs worth matching, from the SIFT descriptors already in a COLMAP database.
+
+    Each image keeps its ``k`` partners with the most mutual nearest neighbours between
+    the ``num_features`` largest-scale descriptors of both (a cheap global ranking; every
+    pair of the union is listed once, by image name).
+    """
+    db = pycolmap.Database.open(str(database))
+    try:
+        images = sorted(db.read_all_images(), key=lambda im: im.name)
+        descs = []
+        for im in images:
+            d = np.asarray(db.read_descriptors(im.image_id).data, np.float32)
+            kp = np.asarray(db.read_keypoints(im.image_id), np.float64)
+            if len(d) and kp.shape[1] >= 6:
+                scale = np.abs(kp[:, 2] * kp[:, 5] - kp[:, 3] * kp[:, 4])
+                d = d[np.argsort(-scale, kind="stable")[:num_features]]
+            else:
+                d = d[:num_features]
+            d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+            descs.append(d)
+    finally:
+        db.close()
+    n = len(images)
+    score = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            a, b = descs[i], descs[j]
+            if not len(a) or not len(b):
+                continue
+            sim = a @ b.T
+            ab, ba = sim.argmax(1), sim.argmax(0)
+            score[i, j] = score[j, i] = float(np.sum(ba[ab] == np.arange(len(a))))
+    keep = set()
+    for i in range(n):
+        for j in np.argsort(-score[i], kind="stable")[:k]:
+            if j != i:
+                keep.add((min(i, int(j)), max(i, int(j))))
+    return [(images[i].name, images[j].name) for i, j in sorted(keep)]
+

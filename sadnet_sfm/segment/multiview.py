@@ -133,14 +133,16 @@ def _lookup(mask: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return inside, value
 
 
-def _carve(points: np.ndarray, radius: float, cameras: dict[str, ViewCamera],
-           dist: dict[str, np.ndarray], scales: dict[str, float],
-           conf: HullConfig) -> np.ndarray:
-    """bool (N,): voxels (centres (N, 3), half side ``radius``) kept by the masks.
+def _votes(points: np.ndarray, radius: float, cameras: dict[str, ViewCamera],
+           dist: dict[str, np.ndarray], scales: dict[str, float]
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """int32 (N,) twice: per voxel (centres (N, 3), half side ``radius``) how many views
+    see it (it projects into their image) and how many of those leave it out.
 
     A voxel counts as inside a view's mask when the disc of its projected half side meets the
     mask (``dist``: per view, the distance of each pixel to the nearest mask pixel), so
-    that parts thinner than a voxel are kept.
+    that parts thinner than a voxel are kept. A voxel that projects outside a view's image
+    is no evidence either way in that view (the object may leave the image there).
     """
     seen = np.zeros(len(points), np.int32)
     misses = np.zeros(len(points), np.int32)
@@ -160,7 +162,14 @@ def _carve(points: np.ndarray, radius: float, cameras: dict[str, ViewCamera],
         miss[inside] = d[row[inside], col[inside]] > r_px[inside]
         seen += inside
         misses += miss
-    return (seen >= conf.min_views) & (misses <= np.floor(conf.tolerance * seen + 1e-9))
+    return seen, misses
+
+
+def _kept(seen: np.ndarray, misses: np.ndarray, tolerance: float, min_views: int
+          ) -> np.ndarray:
+    """bool: the voxels the vote keeps (seen by ``min_views``, left out by at most
+    ``tolerance`` of the views that see them)."""
+    return (seen >= min_views) & (misses <= np.floor(tolerance * seen + 1e-9))
 
 
 def _distance_maps(masks: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -241,6 +250,40 @@ def visual_hull(cameras: dict[str, ViewCamera], masks: dict[str, np.ndarray],
     crossed by ``conf.max_free_rays`` camera-to-point rays are empty (:func:`free_space`).
     """
     conf = conf or HullConfig()
+    return visual_hulls(cameras, masks, fixation, (conf.tolerance,), conf, image_sizes,
+                        points, observed)[conf.tolerance]
+
+
+def _object_component(occ: np.ndarray, fixation: Fixation, origin: np.ndarray,
+                      size: float) -> np.ndarray:
+    """The component of the coarse hull that holds (or is nearest to) the fixation point;
+    a large component elsewhere wins over a speck there."""
+    labels, num = ndimage.label(occ)
+    if num <= 1:
+        return occ
+    idx = np.argwhere(occ)
+    fix_idx = (fixation.point - origin) / size
+    nearest = idx[np.argmin(np.linalg.norm(idx - fix_idx, axis=1))]
+    sizes = ndimage.sum(occ, labels, range(1, num + 1))
+    lab = labels[tuple(nearest)]
+    big = int(np.argmax(sizes)) + 1
+    keep_label = lab if sizes[lab - 1] >= 0.2 * sizes[big - 1] else big
+    return labels == keep_label
+
+
+def visual_hulls(cameras: dict[str, ViewCamera], masks: dict[str, np.ndarray],
+                 fixation: Fixation, tolerances: tuple[float, ...],
+                 conf: HullConfig | None = None,
+                 image_sizes: dict[str, tuple[int, int]] | None = None,
+                 points: np.ndarray | None = None,
+                 observed: dict[str, np.ndarray] | None = None) -> dict[float, VoxelHull]:
+    """:func:`visual_hull` for several tolerances at the cost of about one: the votes are
+    counted once on the coarse grid and once on one fine grid covering every tolerance's
+    coarse hull (``conf.tolerance`` is not used). Returns ``{tolerance: hull}`` (an empty
+    hull has one empty voxel)."""
+    conf = conf or HullConfig()
+    if not tolerances or not all(0.0 <= t < 1.0 for t in tolerances):
+        raise ValueError(f"tolerances must be in [0, 1), got {tolerances}")
     names = [n for n in cameras if n in masks]
     cams = {n: cameras[n] for n in names}
     scales = {}
@@ -250,48 +293,52 @@ def visual_hull(cameras: dict[str, ViewCamera], masks: dict[str, np.ndarray],
     half = fixation.min_distance
     lo, hi = fixation.point - half, fixation.point + half
     origin, size, shape = _grid(lo, hi, conf.coarse_resolution)
-    pts = _points(origin, size, shape)
     dist = _distance_maps({n: masks[n] for n in names})
-    keep = _carve(pts, 0.5 * size, cams, dist, scales, conf)
-    if not keep.any():
-        return VoxelHull(np.zeros((1, 1, 1), bool), fixation.point.copy(), size)
-    occ = keep.reshape(shape)
-    # the object is the component that holds (or is nearest to) the fixation point
-    labels, num = ndimage.label(occ)
-    if num > 1:
-        idx = np.argwhere(occ)
-        fix_idx = (fixation.point - origin) / size
-        nearest = idx[np.argmin(np.linalg.norm(idx - fix_idx, axis=1))]
-        sizes = ndimage.sum(occ, labels, range(1, num + 1))
-        lab = labels[tuple(nearest)]
-        big = int(np.argmax(sizes)) + 1
-        # a large component elsewhere wins over a speck at the fixation point
-        keep_label = lab if sizes[lab - 1] >= 0.2 * sizes[big - 1] else big
-        occ = labels == keep_label
-    idx = np.argwhere(occ)
+    seen, misses = _votes(_points(origin, size, shape), 0.5 * size, cams, dist, scales)
+    out: dict[float, VoxelHull] = {}
+    coarse: dict[float, np.ndarray] = {}
+    for tol in tolerances:
+        keep = _kept(seen, misses, tol, conf.min_views)
+        if not keep.any():
+            out[tol] = VoxelHull(np.zeros((1, 1, 1), bool), fixation.point.copy(), size)
+            continue
+        coarse[tol] = _object_component(keep.reshape(shape), fixation, origin, size)
+    if not coarse:
+        return out
+    idx = np.argwhere(np.logical_or.reduce(list(coarse.values())))
     lo = origin + (idx.min(0) - 0.5) * size
     hi = origin + (idx.max(0) + 0.5) * size
     pad = conf.padding * (hi - lo) + size
-    coarse_origin, coarse_size = origin, size
-    coarse = ndimage.binary_dilation(occ, iterations=2)
+    coarse_origin, coarse_size, coarse_shape = origin, size, shape
+    grown = {t: ndimage.binary_dilation(c, iterations=2) for t, c in coarse.items()}
     origin, size, shape = _grid(lo - pad, hi + pad, conf.resolution)
     pts = _points(origin, size, shape)
     # only the fine voxels whose coarse voxel (grown by two) is occupied are carved
     cidx = np.floor((pts - coarse_origin) / coarse_size + 0.5).astype(np.int64)
-    valid = np.all((cidx >= 0) & (cidx < np.array(coarse.shape)), axis=1)
-    cand = np.zeros(len(pts), bool)
-    cand[valid] = coarse[tuple(cidx[valid].T)]
-    keep = np.zeros(len(pts), bool)
-    keep[cand] = _carve(pts[cand], 0.5 * size, cams, dist, scales, conf)
-    occ = keep.reshape(shape)
+    valid = np.all((cidx >= 0) & (cidx < np.array(coarse_shape)), axis=1)
+    cand_of = {}
+    for t, g in grown.items():
+        c = np.zeros(len(pts), bool)
+        c[valid] = g[tuple(cidx[valid].T)]
+        cand_of[t] = c
+    cand = np.logical_or.reduce(list(cand_of.values()))
+    fine_seen = np.zeros(len(pts), np.int32)
+    fine_misses = np.zeros(len(pts), np.int32)
+    fine_seen[cand], fine_misses[cand] = _votes(pts[cand], 0.5 * size, cams, dist, scales)
+    free = None
     if conf.max_free_rays > 0 and points is not None and observed and len(points):
         rays = free_space(points, observed, cams, origin, size, shape, conf.free_margin)
-        occ &= rays < conf.max_free_rays
-    labels, num = ndimage.label(occ)
-    if num > 1:
-        sizes = ndimage.sum(occ, labels, range(1, num + 1))
-        occ = labels == (int(np.argmax(sizes)) + 1)
-    return VoxelHull(occ, origin, size)
+        free = rays < conf.max_free_rays
+    for t in coarse:
+        occ = (cand_of[t] & _kept(fine_seen, fine_misses, t, conf.min_views)).reshape(shape)
+        if free is not None:
+            occ &= free
+        labels, num = ndimage.label(occ)
+        if num > 1:
+            sizes = ndimage.sum(occ, labels, range(1, num + 1))
+            occ = labels == (int(np.argmax(sizes)) + 1)
+        out[t] = VoxelHull(occ, origin, size)
+    return {t: out[t] for t in tolerances}
 
 
 def project_hull(hull: VoxelHull, cam: ViewCamera, shape: tuple[int, int],

@@ -54,6 +54,31 @@ def disk(r: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
+def grow(mask: np.ndarray, r: int) -> np.ndarray:
+    """bool ``mask`` dilated by a disc of radius ``r`` (px; a distance transform for large
+    ``r``, whose cost does not grow with the radius)."""
+    r = max(int(r), 0)
+    if r == 0 or not mask.any():
+        return mask.astype(bool)
+    if r < 8:
+        return cv2.dilate(mask.astype(np.uint8), disk(r)).astype(bool)
+    dist = cv2.distanceTransform((~mask.astype(bool)).astype(np.uint8), cv2.DIST_L2,
+                                 cv2.DIST_MASK_PRECISE)
+    return dist <= r
+
+
+def shrink(mask: np.ndarray, r: int) -> np.ndarray:
+    """bool ``mask`` eroded by a disc of radius ``r`` (the image border does not erode,
+    as ``cv2.erode``'s default: a mask that touches the border keeps touching it)."""
+    r = max(int(r), 0)
+    if r == 0 or not mask.any():
+        return mask.astype(bool)
+    if r < 8:
+        return cv2.erode(mask.astype(np.uint8), disk(r)).astype(bool)
+    dist = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return dist > r
+
+
 def keep_components(mask: np.ndarray, min_share: float) -> np.ndarray:
     """``mask`` without components under ``min_share`` of the largest one's area, holes
     filled."""
@@ -144,13 +169,12 @@ def grabcut_refine(rgb: np.ndarray, prior: np.ndarray, hull: np.ndarray | None =
     b = band_px(prior, conf)
     region = prior | hull
     sure = prior & hull if sure is None else sure & hull
-    sure_fg = cv2.erode(sure.astype(np.uint8), disk(b)).astype(bool)
+    sure_fg = shrink(sure, b)
     if conf.undecided == "hull":
-        maybe_fg = hull | cv2.dilate(prior.astype(np.uint8), disk(b // 2)).astype(bool)
+        maybe_fg = hull | grow(prior, b // 2)
     else:
-        maybe_fg = cv2.dilate(prior.astype(np.uint8), disk(b // 2)).astype(bool) & \
-            cv2.dilate(hull.astype(np.uint8), disk(b)).astype(bool)
-    maybe_bg = cv2.dilate(region.astype(np.uint8), disk(2 * b)).astype(bool)
+        maybe_fg = grow(prior, b // 2) & grow(hull, b)
+    maybe_bg = grow(region, 2 * b)
     trimap = np.full(prior.shape, cv2.GC_BGD, np.uint8)
     trimap[maybe_bg] = cv2.GC_PR_BGD
     trimap[maybe_fg] = cv2.GC_PR_FGD
@@ -202,7 +226,7 @@ def hull_support(rgb: np.ndarray, silhouette: np.ndarray,
         return 0.0
     b = band_px(silhouette, conf)
     trimap = np.full(silhouette.shape, cv2.GC_BGD, np.uint8)
-    trimap[cv2.dilate(silhouette.astype(np.uint8), disk(2 * b)) > 0] = cv2.GC_PR_BGD
+    trimap[grow(silhouette, 2 * b)] = cv2.GC_PR_BGD
     trimap[silhouette] = cv2.GC_PR_FGD
     rows, cols = np.nonzero(trimap != cv2.GC_BGD)
     m = 4 * b
