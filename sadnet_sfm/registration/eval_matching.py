@@ -74,7 +74,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -536,6 +536,53 @@ def _score_pair(pair: Any, name: str, base0: Any, base1: Any, ir: np.ndarray, vi
     return none_epe
 
 
+@dataclass
+class _PairRun:
+    """What :func:`_evaluate_pairs` found: per-method rows, the pairs used / skipped, grid
+    sizes of the two sides, and the no-registration EPE of each used pair."""
+
+    rows: dict[str, list[dict]]
+    used: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    grid0: list[int] = field(default_factory=list)
+    grid1: list[int] = field(default_factory=list)
+    none_epes: list[float] = field(default_factory=list)
+
+
+def _evaluate_pairs(data_dir: Path, names: list[str], roi: str, classes: Sequence[int],
+                    methods: list[str], confs: _Confs, sam_weights: str | Path | None,
+                    sam_options: dict | None, score_epe: bool) -> _PairRun:
+    """Every method on every pair of ``names``: the sROIs of ``roi``, the HDM grid of both
+    sides, then :func:`_score_pair` (or :func:`_no_sroi_rows` when SAM found no sROI)."""
+    from sadnet_sfm.registration.msrs import load_pair
+
+    run = _PairRun({m: [] for m in methods})
+    for name in names:
+        pair = load_pair(data_dir, name)
+        masks = _pair_masks(pair, roi, classes, sam_weights, sam_options)
+        if masks is None:
+            run.skipped.append(name)
+            continue
+        mask0, mask1 = masks
+        ir = pair.ir_warp.astype(np.float32) / 255.0
+        vi = cv2.cvtColor(pair.vi, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+        base0 = extract_features(ir, mask0, confs.hdm_desc, stride=STRIDE, refine="center")
+        base1 = extract_features(vi, mask1, confs.hdm_desc, stride=STRIDE, refine="center")
+        if (len(base0) == 0 or len(base1) == 0) and roi != "sam":
+            run.skipped.append(name)
+            continue
+        run.used.append(name)
+        run.grid0.append(len(base0))
+        run.grid1.append(len(base1))
+        if len(base0) == 0 or len(base1) == 0:  # SAM found no sROI on a side
+            run.none_epes.append(_no_sroi_rows(pair, mask1, ir, vi, methods, run.rows, confs,
+                                               name))
+            continue
+        run.none_epes.append(_score_pair(pair, name, base0, base1, ir, vi, mask0, mask1,
+                                         methods, run.rows, confs, score_epe))
+    return run
+
+
 def eval_matching(
     data_dir: str | Path,
     out_dir: str | Path,
@@ -580,8 +627,6 @@ def eval_matching(
         ValueError: bad ``roi`` / ``methods`` / ``window_px``; FileNotFoundError: bad folder;
         FileExistsError: non-empty ``out_dir`` without ``overwrite``.
     """
-    from sadnet_sfm.registration.msrs import load_pair
-
     methods, unavailable = _checked_methods(roi, sam_weights, methods, window_px)
     data_dir = Path(data_dir)
     for sub in ("vi", "ir_warp", "flow"):
@@ -591,50 +636,29 @@ def eval_matching(
     out_dir = prepare_output_dir(out_dir, overwrite=overwrite)
     names, skipped = _pair_names(data_dir, roi, classes, names)
     confs = _confs(window_px, stage1_options, descriptor, descriptor_options)
-    rows: dict[str, list[dict]] = {m: [] for m in methods}
-    grid0, grid1, none_epes, used = [], [], [], []
-    for name in names:
-        pair = load_pair(data_dir, name)
-        masks = _pair_masks(pair, roi, classes, sam_weights, sam_options)
-        if masks is None:
-            skipped.append(name)
-            continue
-        mask0, mask1 = masks
-        ir = pair.ir_warp.astype(np.float32) / 255.0
-        vi = cv2.cvtColor(pair.vi, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
-        base0 = extract_features(ir, mask0, confs.hdm_desc, stride=STRIDE, refine="center")
-        base1 = extract_features(vi, mask1, confs.hdm_desc, stride=STRIDE, refine="center")
-        if (len(base0) == 0 or len(base1) == 0) and roi != "sam":
-            skipped.append(name)
-            continue
-        used.append(name)
-        grid0.append(len(base0))
-        grid1.append(len(base1))
-        if len(base0) == 0 or len(base1) == 0:  # SAM found no sROI on a side
-            none_epes.append(_no_sroi_rows(pair, mask1, ir, vi, methods, rows, confs, name))
-            continue
-        none_epes.append(_score_pair(pair, name, base0, base1, ir, vi, mask0, mask1, methods,
-                                     rows, confs, score_epe))
+    run = _evaluate_pairs(data_dir, names, roi, classes, methods, confs, sam_weights,
+                          sam_options, score_epe)
+    skipped += run.skipped
     results = {
         "data_dir": str(data_dir),
         "roi": roi,
-        "num_pairs": len(used),
+        "num_pairs": len(run.used),
         "num_skipped": len(skipped),
         "skipped": sorted(skipped),
-        "grid_points_per_pair": float(np.mean(grid0)) if grid0 else 0.0,
-        "grid_points_vi_per_pair": float(np.mean(grid1)) if grid1 else 0.0,
+        "grid_points_per_pair": float(np.mean(run.grid0)) if run.grid0 else 0.0,
+        "grid_points_vi_per_pair": float(np.mean(run.grid1)) if run.grid1 else 0.0,
         "window_px": window_px,
         "correct_px": CORRECT_PX,
         "accuracy_averaging": "pooled: total correct / total matches over all pairs",
-        "epe_none_median_px": float(np.median(none_epes)) if none_epes else None,
+        "epe_none_median_px": float(np.median(run.none_epes)) if run.none_epes else None,
         "hdm_descriptor": descriptor,
         "sam_weights": None if sam_weights is None else str(sam_weights),
         "sam_options": {k: str(v) for k, v in (sam_options or {}).items()},
         "stage1_options": dict(stage1_options or {}),
         "hdm_descriptor_options": {k: str(v) for k, v in (descriptor_options or {}).items()},
-        "methods": {m: _summarise(rows[m]) for m in methods},
+        "methods": {m: _summarise(run.rows[m]) for m in methods},
         "unavailable_methods": unavailable,
-        "per_pair": {m: rows[m] for m in methods},
+        "per_pair": {m: run.rows[m] for m in methods},
         "paper": {k: dict(zip(("mean_matches", "mean_correct", "accuracy"), v, strict=True))
                   for k, v in PAPER_ROWS.items()},
     }
