@@ -154,18 +154,14 @@ def test_real_msrs_flow(tmp_path: Path) -> None:
 
 def test_guided_matcher_and_fine_level_on_synthetic_pair() -> None:
     """The shared guided matcher (matching/guided.py) finds the shift of a contrast-inverted
-    pair, and the fine level moves quantised grid ends closer to the true sub-cell points."""
+    pair, and the fine level (matching/fine.py) moves quantised grid ends closer to the true
+    sub-cell points."""
     from sadnet_sfm.features import (
         get_descriptor,
         orient_ms,  # noqa: F401  (registers the backend)
     )
-    from sadnet_sfm.matching.guided import (
-        FineConfig,
-        GuidedConfig,
-        guided_hdm_match,
-        local_consistency,
-        refine_matches,
-    )
+    from sadnet_sfm.matching.fine import FineConfig, refine_matches
+    from sadnet_sfm.matching.guided import GuidedConfig, guided_hdm_match, local_consistency
     from sadnet_sfm.matching.hdm import extract_features
 
     rng = np.random.default_rng(3)

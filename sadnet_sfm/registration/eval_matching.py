@@ -84,13 +84,12 @@ import numpy as np
 from sadnet_sfm.features import get_descriptor
 from sadnet_sfm.features import orient_ms as _orient_ms  # noqa: F401  (registers the backend)
 from sadnet_sfm.io.outputs import prepare_output_dir
+from sadnet_sfm.matching.fine import FineConfig, refine_matches
 from sadnet_sfm.matching.guided import (
     DenseConfig,
-    FineConfig,
     GuidedConfig,
     guided_hdm_match,
     local_consistency,
-    refine_matches,
 )
 from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
 from sadnet_sfm.registration.dense import dense_control_points
