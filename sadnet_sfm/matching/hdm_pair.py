@@ -310,7 +310,7 @@ class PairTensors:
 
 
 def prepare_pair(f0: ImageFeatures, f1: ImageFeatures, conf: HDMConfig) -> PairTensors:
-    """Validate the features and build the tensors of :class:`_Pair`."""
+    """Validate the features and build the tensors of :class:`PairTensors`."""
     d0 = check_features(f0, "f0")
     d1 = check_features(f1, "f1")
     if d0.shape[1] != d1.shape[1]:

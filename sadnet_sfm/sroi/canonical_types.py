@@ -38,7 +38,7 @@ class CanonicalConfig:
         margin_px: the warped canvas covers the mask's bounding box plus this margin (px of
             the warped image; the descriptor patch is 32 px).
         pair_frames: match the pairs whose canonical frames disagree beyond the tolerances
-            once more in the frame their own similarity gives (:func:`pair_frames`).
+            once more in the frame their own similarity gives (:func:`canonical.pair_frames`).
         pair_step_deg, pair_step_scale: those frames' angles are rounded to multiples of
             ``pair_step_deg`` and their scales to powers of ``pair_step_scale``, so that
             the pairs of one view share its extra frames.
