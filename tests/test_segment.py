@@ -291,6 +291,37 @@ def test_auto_masks_on_the_synthetic_scene(scene: Path, tmp_path: Path) -> None:
         assert im.size[0] >= 4 * 200
 
 
+def test_shortlisted_pairs_are_the_views_that_overlap(scene: Path, tmp_path: Path) -> None:
+    from sadnet_sfm.io.images import list_images
+    from sadnet_sfm.io.reference import load_reference
+    from sadnet_sfm.segment.cameras import shortlist_pairs
+
+    names = list_images(scene / "images")
+    database = tmp_path / "database.db"
+    opts = pycolmap.FeatureExtractionOptions()
+    opts.max_image_size = 400
+    opts.sift.max_num_features = 1024
+    pycolmap.extract_features(database, scene / "images", image_names=names,
+                              extraction_options=opts)
+    pairs = shortlist_pairs(database, 3)
+    assert len(set(pairs)) == len(pairs) and all(a < b for a, b in pairs)
+    partners = {n: set() for n in names}
+    for a, b in pairs:
+        partners[a].add(b)
+        partners[b].add(a)
+    assert all(len(p) >= 3 for p in partners.values())
+    # the shortlisted partners look from nearer directions than the average other view
+    ref = load_reference(scene / "reference.json").cameras
+    axis = {n: ref[n].R[2] for n in names}
+
+    def angle(a: str, b: str) -> float:
+        return float(np.degrees(np.arccos(np.clip(axis[a] @ axis[b], -1.0, 1.0))))
+
+    chosen = np.mean([angle(a, b) for a, b in pairs])
+    every = np.mean([angle(a, b) for i, a in enumerate(names) for b in names[i + 1:]])
+    assert chosen < 0.6 * every, (chosen, every)
+
+
 def test_carve_without_the_extra(scene: Path, tmp_path: Path, monkeypatch,
                                  caplog) -> None:
     """Missing onnxruntime: ``auto`` runs as ``carve`` and says how to install the extra;

@@ -73,8 +73,8 @@ class CameraConfig:
     max_num_features: int = 2048
     max_exhaustive: int = 80
     sequential_overlap: int = 15
-    pairs_per_image: int = 0
-    shortlist_features: int = 256
+    pairs_per_image: int = 12
+    shortlist_features: int = 512
     num_threads: int = -1
     min_pose_inliers: int = 15
 
@@ -199,7 +199,7 @@ def _observations(rec: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
             for i, v in by_image.items() if i in rec.images}
 
 
-def shortlist_pairs(database: Path, k: int, num_features: int = 256
+def shortlist_pairs(database: Path, k: int, num_features: int = 512
                     ) -> list[tuple[str, str]]:
     """Image pairs worth matching, from the SIFT descriptors already in a COLMAP database.
 
@@ -224,15 +224,21 @@ def shortlist_pairs(database: Path, k: int, num_features: int = 256
     finally:
         db.close()
     n = len(images)
+    f = max((len(d) for d in descs), default=0)
+    stack = np.zeros((n, max(f, 1), 128), np.float32)  # padded rows: never a nearest one
+    for i, d in enumerate(descs):
+        stack[i, :len(d)] = d
     score = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1, n):
-            a, b = descs[i], descs[j]
-            if not len(a) or not len(b):
-                continue
-            sim = a @ b.T
-            ab, ba = sim.argmax(1), sim.argmax(0)
-            score[i, j] = score[j, i] = float(np.sum(ba[ab] == np.arange(len(a))))
+    for i in range(n - 1):
+        if not len(descs[i]):
+            continue
+        rest = stack[i + 1:]
+        sim = (stack[i] @ rest.reshape(-1, 128).T).reshape(f, n - i - 1, f)
+        ab = sim.argmax(2)  # (f, m): nearest in view j of each of view i's descriptors
+        ba = sim.argmax(0)  # (m, f): nearest in view i of each of view j's descriptors
+        mutual = ba[np.arange(n - i - 1)[None, :], ab] == np.arange(f)[:, None]
+        mutual[len(descs[i]):] = False
+        score[i, i + 1:] = score[i + 1:, i] = mutual.sum(0)
     keep = set()
     for i in range(n):
         for j in np.argsort(-score[i], kind="stable")[:k]:
