@@ -55,6 +55,9 @@ def _add_reconstruct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pairs", choices=["auto", "exhaustive", "retrieval", "sequential"],
                    default=None, help="image pair selection (auto: exhaustive for small sets)")
     p.add_argument("--num-neighbors", type=int, default=None, help="pairs per image (retrieval)")
+    p.add_argument("--expansion-min-inliers", type=int, default=None,
+                   help="retrieval / sequential pairs: also match the pairs of images verified "
+                        "with a common third by at least this many inliers (0 = off; 30)")
     p.add_argument("--orientation", choices=["auto", "upright"], default=None,
                    help="auto: bring rotated / rescaled views to a canonical in-plane "
                    "rotation and scale before describing them, and match pairs left apart "
@@ -335,7 +338,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     values = _options(args, {
         "matcher": "matcher", "mapper": "mapper", "max_image_size": "max_image_size",
         "descriptor": "descriptor", "pairs": "pairs", "num_neighbors": "num_neighbors",
-        "orientation": "orientation",
+        "orientation": "orientation", "expansion_min_inliers": "expansion_min_inliers",
     })
     if args.camera is not None:
         values["shared_camera"] = {"auto": None, "single": True, "per-image": False}[args.camera]

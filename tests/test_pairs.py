@@ -95,3 +95,17 @@ def test_select_pairs_computes_global_descriptors_only_for_retrieval():
     assert select_pairs(NAMES, lazy, max_exhaustive=3, num_neighbors=1) == select_pairs(
         NAMES, d, max_exhaustive=3, num_neighbors=1)
     assert calls == [1]
+
+
+def test_transitive_pairs_joins_images_verified_with_a_common_third():
+    """a-b and b-c verified by >= min inliers propose a-c (once, in input order); a weak
+    link proposes nothing; pairs already tried are not proposed again."""
+    from sadnet_sfm.matching.pairs import transitive_pairs
+
+    names = ["a", "b", "c", "d", "e"]
+    inliers = {("a", "b"): 50, ("b", "c"): 40, ("c", "d"): 10, ("b", "e"): 30}
+    got = transitive_pairs(names, inliers, {frozenset(p) for p in inliers}, 30)
+    assert got == [("a", "c"), ("a", "e"), ("c", "e")]
+    tried = {frozenset(p) for p in inliers} | {frozenset(("a", "c"))}
+    assert transitive_pairs(names, inliers, tried, 30) == [("a", "e"), ("c", "e")]
+    assert transitive_pairs(names, inliers, tried, 60) == []

@@ -200,3 +200,27 @@ def test_cli_reconstruct_without_a_model_exits_1_with_the_reason(tmp_path):
                            "images: no pair of images has a match"), last
     assert f"kept in {out}" in last
     assert (out / "report.json").is_file() and (out / "database.db").is_file()
+
+
+def test_retrieval_pairs_are_expanded_through_verified_neighbours(tmp_path, corner_scene,
+                                                                  centre_error):
+    """With one retrieval neighbour per image, the transitive expansion matches the pairs
+    whose images are both verified with a third: more pairs than retrieval gave, every view
+    registered; with the expansion off only the retrieval pairs are matched."""
+    scene = corner_scene(tmp_path / "scene", n_images=8)
+    runs = {}
+    for name, expand in (("on", 30), ("off", 0)):
+        conf = ReconstructConfig(matcher="hdm", pairs="retrieval", num_neighbors=1,
+                                 expansion_min_inliers=expand)
+        out = tmp_path / name
+        runs[name] = (reconstruct(scene["images"], scene["masks"], out, conf),
+                      len((out / "pairs.txt").read_text().split("\n")))
+    (on, n_on), (off, n_off) = runs["on"], runs["off"]
+    assert on.extra["pair_expansion"]["rounds"] >= 1
+    assert "pair_expansion" not in off.extra
+    assert on.extra["num_pairs"] == off.extra["num_pairs"] + on.extra["pair_expansion"][
+        "added_pairs"] and n_on > n_off
+    assert on.num_registered == 8
+    assert on.extra["num_verified_pairs"] > off.extra["num_verified_pairs"]
+    rec = pycolmap.Reconstruction(tmp_path / "on" / "sparse" / "0")
+    assert centre_error(rec, scene["names"], scene["centres"]) < 5e-2

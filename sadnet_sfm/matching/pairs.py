@@ -122,7 +122,7 @@ def vlad_descriptors(
 
 
 def pairs_retrieval(
-    global_descs: np.ndarray, names: list[str], num_neighbors: int = 20
+    global_descs: np.ndarray, names: list[str], num_neighbors: int = 25
 ) -> list[Pair]:
     """Each image with its ``num_neighbors`` most similar images (cosine similarity).
 
@@ -163,8 +163,8 @@ PAIR_MODES = ("auto", "exhaustive", "retrieval", "sequential")
 def select_pairs(
     names: list[str],
     global_descs: np.ndarray | Callable[[], np.ndarray] | None = None,
-    max_exhaustive: int = 60,
-    num_neighbors: int = 20,
+    max_exhaustive: int = 30,
+    num_neighbors: int = 25,
     mode: str = "auto",
 ) -> list[Pair]:
     """Image pairs to match.
@@ -200,6 +200,30 @@ def select_pairs(
         "pairs: retrieval (k=%d), %d images -> %d pairs", num_neighbors, len(names), len(pairs)
     )
     return pairs
+
+
+def transitive_pairs(names: list[str], inliers: dict[Pair, int], tried: set[frozenset[str]],
+                     min_inliers: int) -> list[Pair]:
+    """Pairs (a, c) not yet ``tried`` whose images share a neighbour b with a-b and b-c
+    verified by at least ``min_inliers`` inliers (``inliers``: per verified pair): the
+    overlaps a retrieval or a sequential pair list left out (COLMAP's transitive matching).
+
+    Returns the pairs in the order of ``names`` (name0 before name1), sorted.
+    """
+    order = {n: i for i, n in enumerate(names)}
+    neighbours: dict[str, set[str]] = {}
+    for (a, b), k in inliers.items():
+        if k >= min_inliers:
+            neighbours.setdefault(a, set()).add(b)
+            neighbours.setdefault(b, set()).add(a)
+    found: set[Pair] = set()
+    for near in neighbours.values():
+        near_sorted = sorted(near, key=order.__getitem__)
+        for i, a in enumerate(near_sorted):
+            for c in near_sorted[i + 1:]:
+                if frozenset((a, c)) not in tried:
+                    found.add((a, c))
+    return sorted(found, key=lambda p: (order[p[0]], order[p[1]]))
 
 
 @dataclass(frozen=True)

@@ -110,6 +110,11 @@ class ReconstructConfig:
         pairs, max_exhaustive, num_neighbors: pair selection ("auto": exhaustive up to
             ``max_exhaustive`` images, else ``num_neighbors`` retrieval pairs per image;
             "exhaustive", "retrieval", "sequential"; see ``matching.pairs.select_pairs``).
+        expansion_min_inliers, expansion_rounds: when the selected pairs are not every
+            pair (retrieval, sequential), the pairs (a, c) whose images are both verified
+            with a third by at least ``expansion_min_inliers`` inliers are matched too, up
+            to ``expansion_rounds`` rounds (``matching.pairs.transitive_pairs``): the
+            overlaps a global descriptor misses. 0 = off.
         screen: HDM matcher: match the selected pairs first on a subsample of every
             image's grid points, verify those coarse matches, and match in full only the
             pairs with enough coarse inliers (``matching.pairs.screen_pairs``; options in
@@ -157,8 +162,10 @@ class ReconstructConfig:
     sift_max_features: int = 4096
     sift_ratio: float = 0.8
     pairs: PairSelection = PairSelection.AUTO
-    max_exhaustive: int = 60
-    num_neighbors: int = 20
+    max_exhaustive: int = 30
+    num_neighbors: int = 25
+    expansion_min_inliers: int = 30
+    expansion_rounds: int = 5
     screen: bool = False
     screening: ScreenConfig = field(default_factory=ScreenConfig)
     verification: Verification = Verification.OURS
@@ -179,6 +186,9 @@ class ReconstructConfig:
                            ("orientation", Orientation), ("verification", Verification),
                            ("pairs", PairSelection)):
             object.__setattr__(self, name, _mode(enum, getattr(self, name), name))
+        if self.expansion_min_inliers < 0 or self.expansion_rounds < 0:
+            raise ValueError("expansion_min_inliers and expansion_rounds must be >= 0 (0 = "
+                             f"off), got {self.expansion_min_inliers}, {self.expansion_rounds}")
         if not 0.0 < self.keypoint_fraction <= 1.0:
             raise ValueError(f"keypoint_fraction must be in (0, 1], got {self.keypoint_fraction}")
         if self.max_image_size is not None and self.max_image_size < 16:

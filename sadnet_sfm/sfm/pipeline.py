@@ -52,6 +52,8 @@ from sadnet_sfm.sfm.resume import (
 )
 from sadnet_sfm.sfm.stages import (
     database_stage,
+    expansion_stage,
+    finish_matches,
     map_stage,
     match_stage,
     pairs_stage,
@@ -196,17 +198,23 @@ def reconstruct(
     pairs, num_candidates = pairs_stage(fs, names, cameras, out_dir, conf, timings)
     store = MatchStore(out_dir / "matches.h5", values["matches"], num_kps, pairs, resume)
     num_matched_before = len(store.found)
-    matches = match_stage(fs, pairs, store, conf)
+    match_stage(fs, pairs, store, conf, finish=False)
+    expansion = expansion_stage(fs, names, pairs, store, cameras, out_dir, conf)
+    pairs = expansion.pairs
+    matches = finish_matches(store, pairs)
     timings["matching"] = time.perf_counter() - t
     fs.feats.clear()
     fs.sift.clear()
 
     t = time.perf_counter()
     database, num_verified, verified, database_back = database_stage(
-        out_dir, cameras, fs.keypoints, matches, shared, conf, values["database"], resume)
+        out_dir, cameras, fs.keypoints, matches, shared, conf, values["database"], resume,
+        expansion if expansion.checked else None)
     timings["verification"] = time.perf_counter() - t
     extra = _summary(conf, images_dir, masks_dir, auto, pairs, num_candidates, matches,
                      num_verified, num_kps, shared, fs)
+    if expansion.rounds:
+        extra["pair_expansion"] = {"rounds": expansion.rounds, "added_pairs": expansion.added}
     if resume:
         extra["resumed"] = {"features": features_back, "matched_pairs": num_matched_before,
                             "database": database_back}

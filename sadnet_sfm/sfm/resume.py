@@ -48,7 +48,8 @@ FrameKey = tuple[str, Canonical | None]  # (image, extra frame); None = its cano
 _FEATURE_KEYS = {"hdm": ("matcher", "max_image_size", "stride", "descriptor", "refine",
                          "min_coverage", "refine_original", "keypoint_fraction", "orientation"),
                  "sift": ("matcher", "max_image_size", "sift_max_features")}
-_MATCH_KEYS = ("pairs", "max_exhaustive", "num_neighbors")
+_MATCH_KEYS = ("pairs", "max_exhaustive", "num_neighbors", "expansion_min_inliers",
+               "expansion_rounds")
 _DATABASE_KEYS = ("verification", "verify", "shared_camera", "intrinsics")
 _MAPPING_KEYS = ("mapper", "mapping", "refine_intrinsics", "intrinsics", "silhouette_check",
                  "pose_refine", "remove_outliers", "outlier_nb_neighbors", "outlier_std_ratio")
@@ -107,9 +108,11 @@ def stage_values(conf: dict[str, Any], fingerprint: dict[str, Any]) -> dict[str,
     if hdm:
         match.update(hdm=conf["hdm"], screen=conf["screen"])
         if conf["screen"]:
-            match.update(screening=conf["screening"], verify=conf["verify"])
+            match.update(screening=conf["screening"])
     else:
         match["sift_ratio"] = conf["sift_ratio"]
+    if (hdm and conf["screen"]) or (conf["expansion_min_inliers"] and conf["expansion_rounds"]):
+        match["verify"] = conf["verify"]  # the screening and the expansion verify pairs
     matches = {"stage": "matches", "features": stage_hash(features), "options": match}
     database = {"stage": "database", "matches": stage_hash(matches),
                 "options": {k: conf[k] for k in _DATABASE_KEYS}}
@@ -277,6 +280,7 @@ class MatchStore:
         self.write_s = 0.0  # time spent writing
         self._pending: list[Pair] = []
         self._last = time.monotonic()
+        self._resumed = resume
         if not resume:
             self._remove()
             return
@@ -311,9 +315,18 @@ class MatchStore:
     def __contains__(self, pair: Pair) -> bool:
         return pair in self.found
 
+    def load(self, pairs: list[Pair]) -> None:
+        """Read the ``pairs`` not yet found from a finished ``matches.h5`` (resume: pairs
+        that joined the list after the store was opened, e.g. by the pair expansion)."""
+        todo = [p for p in pairs if p not in self.found]
+        if todo and self.path.is_file() and self._resumed:
+            with h5py.File(self.path, "r") as fd:
+                self._read(fd, todo)
+
     def add(self, pair: Pair, matches: np.ndarray, scores: np.ndarray) -> None:
         """Keep one pair's matches int (K, 2) and scores (K,); written within ``flush_s``."""
         self.found[pair] = (matches, scores)
+        self.complete = False
         self._pending.append(pair)
         if time.monotonic() - self._last >= self.flush_s:
             self.flush()

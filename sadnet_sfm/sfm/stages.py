@@ -8,12 +8,18 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sadnet_sfm.matching.pairs import select_pairs, vlad_descriptors, write_pairs_txt
+from sadnet_sfm.matching.pairs import (
+    select_pairs,
+    transitive_pairs,
+    vlad_descriptors,
+    write_pairs_txt,
+)
 from sadnet_sfm.sfm.backends import backend_for
 from sadnet_sfm.sfm.check import map_with_silhouette_check
 from sadnet_sfm.sfm.config import ReconstructConfig, mapping_options
@@ -69,26 +75,79 @@ def pairs_stage(fs: FeatureSet, names: list[str], cameras: dict[str, Any], out_d
 
 
 def match_stage(fs: FeatureSet, pairs: list[Pair], store: MatchStore,
-                conf: ReconstructConfig) -> dict[Pair, np.ndarray]:
-    """Matches int64 (K, 2) of every pair with any (in ``pairs`` order); the pairs not yet
-    in ``store`` are matched and added to it as they come."""
+                conf: ReconstructConfig, finish: bool = True) -> dict[Pair, np.ndarray]:
+    """The pairs not yet in ``store`` matched and added to it as they come; ``finish``:
+    :func:`finish_matches` (else {})."""
     backend = backend_for(conf)
     todo = [p for p in pairs if p not in store]
     parallel_map(lambda pair: backend.match(fs, pair, conf), todo, conf.num_workers,
                  "matching", on_result=lambda pair, r: store.add(pair, *r))
+    logger.info("matching: %d pairs matched, %d read back", len(todo), len(pairs) - len(todo))
+    return finish_matches(store, pairs) if finish else {}
+
+
+def finish_matches(store: MatchStore, pairs: list[Pair]) -> dict[Pair, np.ndarray]:
+    """``matches.h5`` written with every pair of ``pairs``; their matches int64 (K, 2) (the
+    pairs with any, in ``pairs`` order)."""
     store.finish(pairs)
-    logger.info("matching: %d pairs matched, %d read back; %s written (%.2f s)", len(todo),
-                len(pairs) - len(todo), store.path, store.write_s)
+    logger.info("matching: %s written (%.2f s)", store.path, store.write_s)
     return {p: store.found[p][0] for p in pairs if len(store.found[p][0])}
+
+
+@dataclass
+class Expansion:
+    """What :func:`expansion_stage` found: every pair matched (selected + added), the
+    geometries of the pairs it verified that passed, which pairs it verified, the rounds."""
+
+    pairs: list[Pair]
+    geometries: dict[Pair, Any] = field(default_factory=dict)
+    checked: set[Pair] = field(default_factory=set)
+    rounds: int = 0
+    added: int = 0
+
+
+def expansion_stage(fs: FeatureSet, names: list[str], pairs: list[Pair], store: MatchStore,
+                    cameras: dict[str, Any], out_dir: Path, conf: ReconstructConfig
+                    ) -> Expansion:
+    """Transitive pair expansion (``conf.expansion_*``) after ``pairs`` were matched: verify
+    the new pairs (our verification), match the pairs :func:`transitive_pairs` proposes,
+    repeat; ``pairs.txt`` lists every pair matched. Nothing to do when ``pairs`` is every
+    pair of ``names`` or the expansion is off."""
+    out = Expansion(list(pairs))
+    complete = len(pairs) == len(names) * (len(names) - 1) // 2
+    if complete or not (conf.expansion_min_inliers and conf.expansion_rounds):
+        return out
+    tried = {frozenset(p) for p in pairs}
+    new = list(pairs)
+    for _ in range(conf.expansion_rounds):
+        found = {p: store.found[p][0] for p in new if len(store.found[p][0])}
+        out.geometries.update(estimate_two_view_geometries(
+            cameras, fs.keypoints, found, conf.verify, False, conf.num_workers))
+        out.checked.update(new)
+        inliers = {p: len(g.inlier_matches) for p, g in out.geometries.items()}
+        new = transitive_pairs(names, inliers, tried, conf.expansion_min_inliers)
+        if not new:
+            break
+        out.rounds += 1
+        out.added += len(new)
+        logger.info("pairs: expansion round %d: %d pairs (images verified with a common "
+                    "third by >= %d inliers)", out.rounds, len(new), conf.expansion_min_inliers)
+        tried.update(frozenset(p) for p in new)
+        out.pairs += new
+        store.load(new)
+        match_stage(fs, new, store, conf, finish=False)
+    write_pairs_txt(out.pairs, out_dir / "pairs.txt")
+    return out
 
 
 def database_stage(out_dir: Path, cameras: dict[str, Any], keypoints: dict[str, np.ndarray],
                    matches: dict[Pair, np.ndarray], shared: bool, conf: ReconstructConfig,
-                   stage: dict[str, Any] | None, resume: bool
+                   stage: dict[str, Any] | None, resume: bool, known: Expansion | None = None
                    ) -> tuple[Path, int, dict[Pair, int], bool]:
     """(``out_dir/database.db``, verified pairs, inliers per pair, whether it was read
     back): the verified database of an earlier run with the same stage hash ``stage`` is
-    copied back when resuming, else the database is written and verified afresh."""
+    copied back when resuming, else the database is written and verified afresh (``known``:
+    the pairs the expansion verified already)."""
     database, verified_db = out_dir / "database.db", out_dir / "database_verified.db"
     record = read_stage(out_dir, "database", stage) if resume else None
     if record is not None and verified_db.is_file():
@@ -99,7 +158,7 @@ def database_stage(out_dir: Path, cameras: dict[str, Any], keypoints: dict[str, 
     for suffix in ("", "-wal", "-shm", "-journal"):  # a killed run's
         database.with_name(database.name + suffix).unlink(missing_ok=True)
     num_verified, verified = verify_stage(database, out_dir / "pairs.txt", cameras, keypoints,
-                                          matches, shared, conf)
+                                          matches, shared, conf, known)
     copy_database(database, verified_db)
     write_stage(out_dir, "database", stage, num_verified=int(num_verified),
                 verified=[[a, b, k] for (a, b), k in verified.items()])
@@ -108,13 +167,20 @@ def database_stage(out_dir: Path, cameras: dict[str, Any], keypoints: dict[str, 
 
 def verify_stage(database: Path, pairs_txt: Path, cameras: dict[str, Any],
                   keypoints: dict[str, np.ndarray], matches: dict[tuple[str, str], np.ndarray],
-                  shared: bool, conf: ReconstructConfig) -> tuple[int, dict[tuple[str, str], int]]:
-    """Write the database and verify its pairs; (verified pairs, inliers per pair)."""
+                  shared: bool, conf: ReconstructConfig, known: Expansion | None = None
+                  ) -> tuple[int, dict[tuple[str, str], int]]:
+    """Write the database and verify its pairs (our verification: not those ``known``
+    already verified); (verified pairs, inliers per pair)."""
     names = list(cameras)
     write_database(database, [(n, cameras[n]) for n in names], keypoints, matches, shared)
     if conf.verification == "ours":
-        tvgs = estimate_two_view_geometries(cameras, keypoints, matches, conf.verify, True,
-                                            conf.num_workers)
+        checked = known.checked if known is not None else set()
+        tvgs = estimate_two_view_geometries(
+            cameras, keypoints, {p: m for p, m in matches.items() if p not in checked},
+            conf.verify, True, conf.num_workers)
+        if known is not None:
+            tvgs = {p: known.geometries[p] if p in known.geometries else tvgs[p]
+                    for p in matches if p in known.geometries or p in tvgs}
         write_two_view_geometries(database, tvgs)
         return len(tvgs), {pair: len(g.inlier_matches) for pair, g in tvgs.items()}
     import pycolmap
