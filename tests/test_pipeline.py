@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 import pytest
 
+from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct, reconstruct_config_from_dict
 
 OUTPUTS = ("database.db", "pairs.txt", "sparse/0/images.bin", "points.ply", "points.glb",
@@ -224,3 +226,23 @@ def test_retrieval_pairs_are_expanded_through_verified_neighbours(tmp_path, corn
     assert on.extra["num_verified_pairs"] > off.extra["num_verified_pairs"]
     rec = pycolmap.Reconstruction(tmp_path / "on" / "sparse" / "0")
     assert centre_error(rec, scene["names"], scene["centres"]) < 5e-2
+
+
+def test_resumed_run_reads_the_expanded_pairs_back(tmp_path, corner_scene, caplog):
+    """A run resumed after its matching finished reads the pairs the expansion added from
+    matches.h5 instead of matching them again, and ends with the same model."""
+    scene = corner_scene(tmp_path / "scene", n_images=8)
+    conf = ReconstructConfig(matcher="hdm", pairs="retrieval", num_neighbors=1,
+                             mapping=MappingConfig(num_threads=1))
+    out = tmp_path / "out"
+    first = reconstruct(scene["images"], scene["masks"], out, conf)
+    assert first.extra["pair_expansion"]["added_pairs"] > 0
+    (out / "database_verified.db").unlink()  # as if killed before the verification ended
+    (out / "report.json").unlink()
+    with caplog.at_level(logging.INFO, logger="sadnet_sfm"):
+        again = reconstruct(scene["images"], scene["masks"], out, conf, resume=True)
+    matched = [r.getMessage() for r in caplog.records if "pairs matched" in r.getMessage()]
+    assert matched and all(m.startswith("matching: 0 pairs matched") for m in matched)
+    assert again.extra["num_pairs"] == first.extra["num_pairs"]
+    assert (again.num_registered, again.num_points3d) == (first.num_registered,
+                                                         first.num_points3d)
