@@ -74,6 +74,9 @@ class SalientNet:
                                  "the network file is damaged or not U2-Net-p; reinstall "
                                  "sadnet_sfm")
         opts = ort.SessionOptions()
+        # idle threads sleep instead of spinning: the same output, less CPU time taken
+        # from the other stages and processes (one image at a time leaves them idle often)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         if num_threads > 0:
             opts.intra_op_num_threads = int(num_threads)
         self.session = ort.InferenceSession(str(path), sess_options=opts,
