@@ -19,6 +19,11 @@ from sadnet_sfm.registration.select import (
     fit_control_transform,
     subsample_controls,
 )
+from sadnet_sfm.registration.warp import (
+    fit_faded_tps,
+    homography_backward_map,
+    tps_backward_map,
+)
 
 W, H = 256, 192
 #: ir_warp pixel p shows visible pixel HOM @ p (about 14 px of displacement)
@@ -181,6 +186,42 @@ def test_select_helpers():
     assert errs["tps"] < 0.1 and errs["homography"] < 0.1
     with pytest.raises(ValueError, match="transform"):
         fit_control_transform(pts, pts, (100, 100), "affine", 1.0)
+
+
+def test_faded_tps_is_the_global_model_far_from_the_controls():
+    """Controls only in the top-left quarter of a bent map: near them the faded fit follows
+    the bend like the TPS, far from them (> 5 fade lengths) it is the global homography,
+    where the plain TPS extrapolates the bend."""
+    rng = np.random.default_rng(4)
+    vis = np.stack([rng.uniform(20, 300, 600), rng.uniform(20, 220, 600)], 1)
+    ir = _strong_bump(vis + [260.0, 140.0]) - [260.0, 140.0]  # the bump's centre at (160, 120)
+    ir += rng.normal(0, 0.3, vis.shape)
+    shape = (480, 640)
+    cv2.setRNGSeed(0)
+    faded = fit_faded_tps(vis, ir, 30.0, 0.3)
+    hom_map = homography_backward_map(faded.hom, shape)
+    fmap = faded.grid(*shape)
+    far = (slice(420, 480), slice(560, 640))  # >= 200 px from every control
+    assert np.abs(fmap[far] - hom_map[far]).max() < 1e-3
+    ctrl_err = np.linalg.norm(faded(vis) - ir, axis=1)
+    assert np.median(ctrl_err) < 0.4, np.median(ctrl_err)
+    hom_err = np.linalg.norm(_apply(faded.hom, vis) - ir, axis=1)
+    assert np.median(hom_err) > 1.5  # the bend is in the residual, not in the homography
+    tps_map, _ = tps_backward_map(vis, ir, shape, reg="ubre", noise_std=0.3)
+    assert np.abs(tps_map[far] - hom_map[far]).max() > 2.0  # the TPS extrapolates the bend
+    # the "auto" path without its homography gate: the same faded fit where TPS wins
+    bmap, name, _, _ = fit_control_transform(vis, ir, shape, "auto", 0.3, gate_px=0.0,
+                                             fade_px=30.0)
+    assert name == "tps+fade"
+    assert np.abs(bmap - fmap).max() < 0.05
+    _, name_cv, _, info = fit_control_transform(vis, ir, shape, "auto", 0.3, fade_px=30.0,
+                                                fade_select=True)
+    assert set(info["cv_px"]) == {"tps", "homography", "fade"}
+    assert name_cv in ("tps", "tps+fade", "homography")
+    with pytest.raises(ValueError, match="fade_px"):
+        fit_faded_tps(vis, ir, 0.0, 0.3)
+    with pytest.raises(ValueError, match="model"):
+        fit_faded_tps(vis, ir, 30.0, 0.3, model="similarity")
 
 
 def test_register_images_whole_image():

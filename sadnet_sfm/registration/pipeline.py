@@ -56,7 +56,7 @@ from sadnet_sfm.matching.guided import (
     guided_hdm_match,
     refine_matches,
 )
-from sadnet_sfm.registration.dense import dense_control_points
+from sadnet_sfm.registration.dense import RemeasureConfig, dense_control_points
 from sadnet_sfm.registration.ransac import ransac_inliers
 from sadnet_sfm.registration.select import fit_control_transform, sroi_coverage
 from sadnet_sfm.registration.warp import valid_region, warp_image
@@ -113,6 +113,17 @@ class RegisterConfig:
             with a window of this half side (0 = ``dense.half_patch``)
             (``registration.dense.refine_controls_warped``); 0 = off (the default: no
             consistent gain on the dev set, notes in BENCHMARKS.md).
+        whole_image_remeasure: whole-image configuration: ``half_patch`` > 0: every dense
+            control is re-measured after the warp by a TPS with a larger correlation window
+            over a small search radius, ambiguous peaks dropped
+            (``registration.dense.RemeasureConfig``); default off (BENCHMARKS.md).
+        whole_image_fade_px, whole_image_fade_model: whole-image configuration, > 0: a TPS
+            chosen by ``"auto"`` becomes a ``fade_model`` global model (``"homography"`` or
+            ``"affine"``) plus the TPS of the residuals faded to zero with the distance to
+            the nearest control (Gaussian of this length, original px;
+            ``registration.warp.FadedTPS``); 0 = off (the default, BENCHMARKS.md).
+        whole_image_fade_select: with ``whole_image_fade_px`` > 0: the faded TPS is a third
+            candidate of ``"auto"``'s blocked cross-validation instead of replacing the TPS.
         tps_reg: TPS regularisation lambda (K + lambda I, eq. 24) in normalised units
             (scale-invariant, see ``registration.tps``); 0 interpolates every inlier;
             ``"ubre"`` (default) chooses it per pair by the unbiased risk estimate with the
@@ -184,6 +195,10 @@ class RegisterConfig:
     whole_image_grow_rounds: int = 0
     whole_image_refine_radius: int = 0
     whole_image_refine_half_patch: int = 0
+    whole_image_remeasure: RemeasureConfig = RemeasureConfig()
+    whole_image_fade_px: float = 0.0
+    whole_image_fade_model: str = "homography"
+    whole_image_fade_select: bool = False
     tps_reg: float | str = "ubre"
     tps_step: int = 4
     tps_max_points: int = 1000
@@ -227,6 +242,14 @@ class RegisterConfig:
                              f"dense.half_patch), got {self.whole_image_grow_rounds}, "
                              f"{self.whole_image_refine_radius}, "
                              f"{self.whole_image_refine_half_patch}")
+        if not self.whole_image_fade_px >= 0:
+            raise ValueError(f"whole_image_fade_px must be >= 0 (0 = off), got "
+                             f"{self.whole_image_fade_px}")
+        from sadnet_sfm.registration.warp import FADE_MODELS
+
+        if self.whole_image_fade_model not in FADE_MODELS:
+            raise ValueError(f"whole_image_fade_model must be one of {FADE_MODELS}, got "
+                             f"{self.whole_image_fade_model!r}")
         if self.resize not in RESIZE_POLICIES:
             raise ValueError(f"resize must be one of {RESIZE_POLICIES}, got {self.resize!r}")
         if self.working_height < 16:
@@ -257,6 +280,9 @@ class RegisterConfig:
             object.__setattr__(self, "fine", from_dict(FineConfig, self.fine))
         if isinstance(self.dense, dict):
             object.__setattr__(self, "dense", from_dict(DenseConfig, self.dense))
+        if isinstance(self.whole_image_remeasure, dict):
+            object.__setattr__(self, "whole_image_remeasure",
+                               from_dict(RemeasureConfig, self.whole_image_remeasure))
 
 
 @dataclass
@@ -523,7 +549,8 @@ def _control_points(run: MatchPass, p_ir: np.ndarray, p_vis: np.ndarray, whole: 
         conf.whole_image_dense_max_dist_px if whole else 0.0,
         grow_rounds=conf.whole_image_grow_rounds if whole else 0,
         refine_radius=conf.whole_image_refine_radius if whole else 0,
-        refine_half_patch=conf.whole_image_refine_half_patch)
+        refine_half_patch=conf.whole_image_refine_half_patch,
+        remeasure=conf.whole_image_remeasure if whole else None)
     if not dense_used:
         return p_vis[inl], p_ir[inl], 0, noise
     return (_to_original(c_vis, scales["vis"]), _to_original(c_ir, scales["ir"]), len(c_vis),
@@ -594,7 +621,9 @@ def register_images(
     bmap, transform, tps_used, _info = fit_control_transform(
         c_vis, c_ir, vis.shape, conf.whole_image_transform if whole else conf.transform, noise,
         conf.tps_reg, conf.tps_step, conf.tps_max_points, conf.homography_threshold,
-        conf.auto_gate_px, conf.tps_fallback, conf.auto_reject_k)
+        conf.auto_gate_px, conf.tps_fallback, conf.auto_reject_k,
+        conf.whole_image_fade_px if whole else 0.0, conf.whole_image_fade_model,
+        conf.whole_image_fade_select)
     warped = warp_image(ir, bmap)
     valid = valid_region(bmap, ir.shape)
     t["transform"] = time.perf_counter() - t0

@@ -58,9 +58,15 @@ def block_folds(pts: np.ndarray, folds: int = 5, blocks: int = 4, seed: int = 0)
 
 
 def _fit_predict(name: str, src: np.ndarray, dst: np.ndarray, query: np.ndarray,
-                 noise_std: float, hom_threshold: float) -> np.ndarray:
+                 noise_std: float, hom_threshold: float, fade_px: float = 0.0,
+                 fade_model: str = "homography") -> np.ndarray:
     if name == "tps":
         return fit_tps(src, dst, reg="ubre", noise_std=noise_std)(query)
+    if name == "fade":
+        from sadnet_sfm.registration.warp import fit_faded_tps
+
+        cv2.setRNGSeed(0)
+        return fit_faded_tps(src, dst, fade_px, noise_std, fade_model, hom_threshold)(query)
     cv2.setRNGSeed(0)
     hom, _ = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, float(hom_threshold))
     if hom is None:
@@ -71,10 +77,12 @@ def _fit_predict(name: str, src: np.ndarray, dst: np.ndarray, query: np.ndarray,
 
 def cv_errors(src: np.ndarray, dst: np.ndarray, noise_std: float, hom_threshold: float = 3.0,
               folds: int = 5, blocks: int = 4, max_points: int = 600,
-              candidates: tuple[str, ...] = CANDIDATES) -> dict[str, float]:
+              candidates: tuple[str, ...] = CANDIDATES, fade_px: float = 0.0,
+              fade_model: str = "homography") -> dict[str, float]:
     """Median held-out error (px, in ``dst`` units) of each candidate under spatially
     blocked cross-validation (:func:`block_folds`) on at most ``max_points`` controls;
-    inf where a fit fails. src, dst: float (N, 2)."""
+    inf where a fit fails. src, dst: float (N, 2). Candidate ``"fade"``: the faded TPS
+    (``fade_px``, ``fade_model``; its fade distances are to the training folds' controls)."""
     src, dst = subsample_controls(np.asarray(src, np.float64), np.asarray(dst, np.float64),
                                   max_points)
     fold = block_folds(src, folds, blocks)
@@ -87,7 +95,7 @@ def cv_errors(src: np.ndarray, dst: np.ndarray, noise_std: float, hom_threshold:
                 continue
             try:
                 pred = _fit_predict(name, src[~test], dst[~test], src[test], noise_std,
-                                    hom_threshold)
+                                    hom_threshold, fade_px, fade_model)
             except (ValueError, cv2.error):
                 errs = []
                 break
@@ -122,14 +130,19 @@ def reject_by_tps(src: np.ndarray, dst: np.ndarray, noise_std: float, k: float =
 
 
 def select_transform(src: np.ndarray, dst: np.ndarray, noise_std: float,
-                     hom_threshold: float = 3.0, margin: float = 0.0) -> tuple[str, dict]:
-    """The candidate (``"tps"`` or ``"homography"``) with the lower blocked-CV error
-    (:func:`cv_errors`); TPS must beat the homography by ``margin`` px. Returns (name,
-    errors per candidate)."""
-    errs = cv_errors(src, dst, noise_std, hom_threshold)
+                     hom_threshold: float = 3.0, margin: float = 0.0, fade_px: float = 0.0,
+                     fade_model: str = "homography") -> tuple[str, dict]:
+    """The candidate (``"tps"`` or ``"homography"``, and ``"fade"`` when ``fade_px`` > 0)
+    with the lowest blocked-CV error (:func:`cv_errors`); TPS must beat the homography by
+    ``margin`` px. Returns (name, errors per candidate)."""
+    cands = CANDIDATES + (("fade",) if fade_px > 0 else ())
+    errs = cv_errors(src, dst, noise_std, hom_threshold, candidates=cands, fade_px=fade_px,
+                     fade_model=fade_model)
     name = "tps" if errs["tps"] + margin < errs["homography"] else "homography"
     if not np.isfinite(errs[name]):
         name = "tps" if np.isfinite(errs["tps"]) else "homography"
+    if fade_px > 0 and errs["fade"] < errs[name]:
+        name = "fade"
     logger.info("transform choice by blocked cross-validation: %s (%s)", name,
                 {k: round(v, 3) for k, v in errs.items()})
     return name, errs
@@ -139,7 +152,8 @@ def fit_control_transform(
     vis_pts: np.ndarray, ir_pts: np.ndarray, vis_shape: tuple[int, ...], transform: str,
     noise_std: float, tps_reg: float | str = "ubre", tps_step: int = 4,
     tps_max_points: int = 1000, homography_threshold: float = 3.0, gate_px: float = 5.0,
-    tps_fallback: bool = True, reject_k: float = 0.0,
+    tps_fallback: bool = True, reject_k: float = 0.0, fade_px: float = 0.0,
+    fade_model: str = "homography", fade_select: bool = False,
 ) -> tuple[np.ndarray, str, float | None, dict]:
     """Backward map visible -> infrared from control points by ``transform``.
 
@@ -149,7 +163,10 @@ def fit_control_transform(
     a coherent cluster of wrong matches but also the right controls of a strong non-rigid
     bend; then ``reject_k`` > 0: :func:`reject_by_tps`, which keeps the bend but follows a
     coherent cluster), then the TPS on the kept controls and the homography are compared by
-    blocked cross-validation on them (:func:`cv_errors`) and the lower wins.
+    blocked cross-validation on them (:func:`cv_errors`) and the lower wins; with
+    ``fade_px`` > 0 a TPS chosen by ``"auto"`` becomes a :class:`~sadnet_sfm.registration.warp.
+    FadedTPS` of the kept controls over a ``fade_model`` global model (``"tps+fade"``), or,
+    with ``fade_select``, the faded TPS is a third candidate of the cross-validation.
 
     Args:
         vis_pts, ir_pts: float (N, 2) control points (visible, infrared), pixels.
@@ -157,14 +174,16 @@ def fit_control_transform(
         noise_std: per-axis noise of ``ir_pts`` (px) for the UBRE choice of the TPS.
 
     Returns:
-        (map float32 (H, W, 2), the transform used (``"tps"``, ``"homography"``,
-        ``"homography (tps fallback)"``), the TPS regularisation or None, info dict with
+        (map float32 (H, W, 2), the transform used (``"tps"``, ``"tps+fade"``,
+        ``"homography"``, ``"homography (tps fallback)"``), the TPS regularisation or None,
+        info dict with
         ``cv_px`` and ``gated`` for ``"auto"``).
 
     Raises:
         ValueError: unknown ``transform``; the fit failed (without ``tps_fallback``).
     """
     from sadnet_sfm.registration.warp import (
+        fit_faded_tps,
         fit_homography,
         homography_backward_map,
         tps_backward_map,
@@ -191,10 +210,24 @@ def fit_control_transform(
                                          max_points=tps_max_points)
                     t_vis, t_ir = t_vis[keep], t_ir[keep]
                 info["gated"] = int(len(vis_pts) - len(t_vis))
-                name, errs = select_transform(t_vis, t_ir, noise_std, homography_threshold)
+                name, errs = select_transform(t_vis, t_ir, noise_std, homography_threshold,
+                                              fade_px=fade_px if fade_select else 0.0,
+                                              fade_model=fade_model)
                 info["cv_px"] = errs
             except ValueError as exc:
                 logger.info("transform choice skipped (%s); TPS", exc)
+    if transform == "auto" and fade_px > 0 and (name == "fade" or
+                                                (name == "tps" and not fade_select)):
+        name = "tps"
+        try:
+            a, b = subsample_controls(t_vis, t_ir, tps_max_points)
+            cv2.setRNGSeed(0)
+            faded = fit_faded_tps(a, b, fade_px, noise_std, fade_model, homography_threshold,
+                                  tps_reg, controls=t_vis)
+            return (faded.grid(int(vis_shape[0]), int(vis_shape[1]), tps_step), "tps+fade",
+                    faded.residual.reg, info)
+        except ValueError as exc:
+            logger.info("faded TPS failed (%s); plain TPS", exc)
     if name == "tps":
         try:
             a, b = subsample_controls(t_vis, t_ir, tps_max_points)

@@ -6,9 +6,17 @@ infrared image directly (no holes). Hence the TPS is fitted in that direction, f
 visible coordinates to infrared coordinates (eq. 24 with X' = visible, X = infrared).
 Pixel centres are at integers in both images (``sadnet_sfm/types.py``), which is
 cv2.remap's convention.
+
+:class:`FadedTPS` (whole-image fits) is a robust global model (homography or affine) plus a
+TPS of the controls' residuals over it whose weight fades to zero with the distance to the
+nearest control, ``f(x) = G(x) + exp(-d(x)^2 / (2 fade^2)) R(x)``: near the controls it
+follows their local bends, far from them (sky, flat ground) it is the global model instead
+of the TPS's extrapolated bend.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -18,6 +26,9 @@ from sadnet_sfm.registration.tps import TPS, fit_tps
 __all__ = [
     "tps_backward_map",
     "homography_backward_map",
+    "FadedTPS",
+    "fit_faded_tps",
+    "FADE_MODELS",
     "fit_homography",
     "warp_image",
     "valid_region",
@@ -111,3 +122,101 @@ def valid_region(backward_map: np.ndarray, ir_shape: tuple[int, ...]) -> np.ndar
     h, w = int(ir_shape[0]), int(ir_shape[1])
     x, y = backward_map[..., 0], backward_map[..., 1]
     return (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
+
+
+#: global models of :func:`fit_faded_tps`
+FADE_MODELS = ("homography", "affine")
+
+
+def _apply_h(hom: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    q = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ np.asarray(hom, np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return q[:, :2] / q[:, 2:3]
+
+
+@dataclass(frozen=True)
+class FadedTPS:
+    """Global model plus a faded residual TPS, visible -> infrared (module docstring).
+
+    Attributes:
+        hom: float64 (3, 3) global model (an affine one has last row (0, 0, 1)).
+        residual: TPS of the controls' residuals ``ir - G(vis)``.
+        controls: float64 (N, 2) visible control points (px), for the distances.
+        fade_px: Gaussian fade length (px); inf = no fade (G + R everywhere).
+    """
+
+    hom: np.ndarray
+    residual: TPS
+    controls: np.ndarray
+    fade_px: float
+
+    def weight(self, dist: np.ndarray) -> np.ndarray:
+        """Residual weight of the distance (px) to the nearest control, same shape."""
+        if not np.isfinite(self.fade_px):
+            return np.ones_like(dist, np.float64)
+        return np.exp(-0.5 * (np.asarray(dist, np.float64) / self.fade_px) ** 2)
+
+    def __call__(self, pts: np.ndarray) -> np.ndarray:
+        """Map float (M, 2) visible points to (M, 2) float64 infrared points."""
+        from scipy.spatial import cKDTree
+
+        pts = np.asarray(pts, np.float64).reshape(-1, 2)
+        dist = cKDTree(self.controls).query(pts)[0]
+        return _apply_h(self.hom, pts) + self.weight(dist)[:, None] * self.residual(pts)
+
+    def grid(self, height: int, width: int, step: int = 4) -> np.ndarray:
+        """Dense map float32 (height, width, 2) (the residual TPS every ``step`` px)."""
+        from scipy.ndimage import distance_transform_edt
+
+        glob = homography_backward_map(self.hom, (height, width)).astype(np.float64)
+        seed = np.ones((height, width), bool)
+        c = np.rint(self.controls).astype(np.int64)
+        ok = (c[:, 0] >= 0) & (c[:, 0] < width) & (c[:, 1] >= 0) & (c[:, 1] < height)
+        seed[c[ok, 1], c[ok, 0]] = False
+        wgt = self.weight(distance_transform_edt(seed)) if (~seed).any() else \
+            np.zeros((height, width))
+        res = self.residual.grid(height, width, step=step).astype(np.float64)
+        return (glob + wgt[..., None] * res).astype(np.float32)
+
+
+def fit_faded_tps(
+    vis_pts: np.ndarray, ir_pts: np.ndarray, fade_px: float, noise_std: float,
+    model: str = "homography", threshold: float = 3.0, reg: float | str = "ubre",
+    controls: np.ndarray | None = None,
+) -> FadedTPS:
+    """Fit :class:`FadedTPS` to controls vis -> ir.
+
+    Args:
+        vis_pts, ir_pts: float (N, 2) controls (px).
+        fade_px: fade length (px, > 0; inf = no fade).
+        noise_std: per-axis noise of ``ir_pts`` (px) for the UBRE choice of the TPS.
+        model: ``"homography"`` (MAGSAC, ``threshold`` px) or ``"affine"`` (LMedS).
+        reg: TPS regularisation (:func:`fit_tps`).
+        controls: float (M, 2) visible points the fade distance is measured to (e.g. all
+            controls when the fit uses a subset); None = ``vis_pts``.
+
+    Raises:
+        ValueError: unknown model, fade_px <= 0, no global model, or a degenerate TPS.
+    """
+    if model not in FADE_MODELS:
+        raise ValueError(f"fit_faded_tps: model must be one of {FADE_MODELS}, got {model!r}")
+    if not fade_px > 0:
+        raise ValueError(f"fit_faded_tps: fade_px must be > 0 (inf = no fade), got {fade_px}")
+    vis_pts = np.asarray(vis_pts, np.float64).reshape(-1, 2)
+    ir_pts = np.asarray(ir_pts, np.float64).reshape(-1, 2)
+    if model == "homography":
+        hom, _ = fit_homography(vis_pts, ir_pts, threshold)
+    else:
+        if len(vis_pts) < 3:
+            raise ValueError(f"an affine model needs >= 3 controls, got {len(vis_pts)}")
+        aff, _ = cv2.estimateAffine2D(vis_pts, ir_pts, method=cv2.LMEDS)
+        if aff is None:
+            raise ValueError(f"no affine model found from {len(vis_pts)} controls")
+        hom = np.vstack([aff, [0.0, 0.0, 1.0]])
+    res = ir_pts - _apply_h(hom, vis_pts)
+    if not np.isfinite(res).all():
+        raise ValueError("fit_faded_tps: the global model maps a control to infinity")
+    tps = fit_tps(vis_pts, res, reg=reg, noise_std=noise_std)
+    ctrl = vis_pts if controls is None else np.asarray(controls, np.float64).reshape(-1, 2)
+    return FadedTPS(hom=np.asarray(hom, np.float64), residual=tps, controls=ctrl,
+                    fade_px=float(fade_px))
