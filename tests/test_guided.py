@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 
@@ -17,7 +16,12 @@ from sadnet_sfm.io.reference import load_reference
 from sadnet_sfm.scenes.synthetic import render_scene, scene_config, write_scene
 from sadnet_sfm.sfm.config import ReconstructConfig
 from sadnet_sfm.sfm.evaluate import pose_error
-from sadnet_sfm.sfm.guided import GuidedConfig, guided_pair_matches, map_with_guided_fallback
+from sadnet_sfm.sfm.guided import (
+    GuidedConfig,
+    guided_pair_matches,
+    map_with_guided_fallback,
+    read_descriptors,
+)
 from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pipeline import reconstruct
 from sadnet_sfm.sfm.report import ReconstructionError
@@ -67,8 +71,7 @@ def test_twelve_views_30_deg_apart_join_one_model(tmp_path: Path) -> None:
     images = scene / "images"
     names = list_images(images)
     masks, _ = load_masks(images, scene / "masks", names)
-    with h5py.File(out / "features.h5") as f:
-        descriptors = {n: np.asarray(f[n]["descriptors"]).T for n in names}
+    descriptors = read_descriptors(out / "features.h5", names)
     options = dataclasses.replace(conf.mapping, num_threads=1)
     recs, info = map_with_guided_fallback(out / "database_verified.db", images, out, masks,
                                           descriptors, "incremental", options)

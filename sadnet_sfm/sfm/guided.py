@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import h5py
 import numpy as np
 import pycolmap
 
@@ -59,7 +60,8 @@ def guided_pair_matches(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.n
 
     Args:
         p0, p1: pixel coordinates (N0, 2), (N1, 2) in the frame of ``F``
-            (x1^T F x0 = 0); d0, d1: unit descriptors (N0, D), (N1, D).
+            (x1^T F x0 = 0); d0, d1: descriptors (N0, D), (N1, D) (compared after
+            L2 normalisation).
 
     Returns:
         int64 (K, 2) indices: within ``conf.max_epipolar_px`` of both epipolar lines, each
@@ -74,7 +76,9 @@ def guided_pair_matches(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.n
     alg = np.abs(line1 @ h1.T)  # (N0, N1)
     far = np.maximum(alg / np.maximum(np.linalg.norm(line1[:, :2], axis=1), 1e-12)[:, None],
                      alg / np.maximum(np.linalg.norm(line0[:, :2], axis=1), 1e-12)[None, :])
-    dist = np.clip(2.0 - 2.0 * (d0.astype(np.float32) @ d1.astype(np.float32).T), 0.0, None)
+    u0, u1 = (d.astype(np.float32) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+              for d in (d0, d1))
+    dist = np.clip(2.0 - 2.0 * (u0 @ u1.T), 0.0, None)
     dist[far > conf.max_epipolar_px] = np.inf
     rows = np.arange(len(p0))
     best2 = np.argpartition(dist, 1, axis=1)[:, :2]
@@ -86,6 +90,21 @@ def guided_pair_matches(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.n
     ok &= dist.argmin(axis=0)[first] == rows
     keep = np.flatnonzero(ok)
     return np.stack([keep, first[keep]], 1).astype(np.int64)
+
+
+def read_descriptors(features_path: str | Path, names: list[str]) -> dict[str, np.ndarray]:
+    """name -> float32 (N, D) descriptors of ``OUT/features.h5`` (its rows are the
+    database's keypoints, every frame included)."""
+    features_path = Path(features_path)
+    if not features_path.is_file():
+        raise FileNotFoundError(f"features file {features_path} does not exist (run the "
+                                "features stage of reconstruct first)")
+    with h5py.File(features_path, "r") as f:
+        missing = [n for n in names if n not in f]
+        if missing:
+            raise ValueError(f"{features_path} has no features for {missing[:3]}; it belongs "
+                             "to another image set")
+        return {n: np.asarray(f[n]["descriptors"], np.float32).T for n in names}
 
 
 def _union(guided: np.ndarray, inliers: np.ndarray) -> np.ndarray:
