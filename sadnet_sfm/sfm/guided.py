@@ -31,6 +31,7 @@ from sadnet_sfm.sfm.database import (
     write_database,
 )
 from sadnet_sfm.sfm.mapping import MappingConfig, write_models
+from sadnet_sfm.utils import parallel_map
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -116,14 +117,16 @@ def _union(guided: np.ndarray, inliers: np.ndarray) -> np.ndarray:
 
 def guided_rematch_database(database_path: str | Path, output_path: str | Path,
                             descriptors: dict[str, np.ndarray],
-                            conf: GuidedConfig = GuidedConfig()) -> dict[str, int]:
+                            conf: GuidedConfig = GuidedConfig(),
+                            num_workers: int | None = None) -> dict[str, int]:
     """Write ``output_path``: ``database_path`` with every verified pair's inliers replaced
     by its guided matches (:func:`guided_pair_matches` with the pair's F) united with the
     first inliers; the geometries (F / E, configuration) are kept.
 
     Args:
-        descriptors: image name -> unit descriptors (N, D), rows as the database's
-            keypoints (the features stage's, e.g. ``features.h5`` transposed).
+        descriptors: image name -> descriptors (N, D), rows as the database's
+            keypoints (the features stage's: :func:`read_descriptors`).
+        num_workers: threads for the pairs (None: every core).
 
     Returns:
         {"pairs", "inliers_before", "inliers_after"}.
@@ -134,20 +137,25 @@ def guided_rematch_database(database_path: str | Path, output_path: str | Path,
             raise ValueError(f"guided re-matching: descriptors of {name} do not match the "
                              f"{len(kps)} keypoints of {database_path}; pass the features "
                              "stage's descriptors of this database")
-    matches = dict(db.matches)
-    tvgs: dict = {}
-    before = after = 0
-    for (a, b), g in db.two_view_geometries.items():
-        inliers = np.asarray(g.inlier_matches, np.int64).reshape(-1, 2)
-        if len(inliers) == 0 or g.F is None:
-            continue
+    verified = [(pair, g) for pair, g in db.two_view_geometries.items()
+                if len(g.inlier_matches) and g.F is not None]
+
+    def rematch(item: tuple) -> np.ndarray:
+        (a, b), g = item
         p0 = db.keypoints[a].astype(np.float64) + COLMAP_PIXEL_OFFSET
         p1 = db.keypoints[b].astype(np.float64) + COLMAP_PIXEL_OFFSET
         if g.config == pycolmap.TwoViewGeometryConfiguration.CALIBRATED:  # F on pinhole px
             p0, p1 = _pinhole_pixels(db.cameras[a], p0), _pinhole_pixels(db.cameras[b], p1)
-        u = _union(guided_pair_matches(p0, descriptors[a], p1, descriptors[b],
-                                       np.asarray(g.F, np.float64), conf), inliers)
-        before += len(inliers)
+        inliers = np.asarray(g.inlier_matches, np.int64).reshape(-1, 2)
+        return _union(guided_pair_matches(p0, descriptors[a], p1, descriptors[b],
+                                          np.asarray(g.F, np.float64), conf), inliers)
+
+    matches = dict(db.matches)
+    tvgs: dict = {}
+    before = after = 0
+    for ((a, b), g), u in zip(verified, parallel_map(rematch, verified, num_workers),
+                              strict=True):
+        before += len(g.inlier_matches)
         after += len(u)
         new = pycolmap.TwoViewGeometry(config=g.config, F=g.F,
                                        inlier_matches=u.astype(np.uint32))
@@ -169,6 +177,7 @@ def map_with_guided_fallback(
     masks: dict[str, np.ndarray], descriptors: dict[str, np.ndarray],
     mapper: Literal["incremental", "global"] = "incremental",
     options: MappingConfig | None = None, conf: GuidedConfig = GuidedConfig(),
+    num_workers: int | None = None,
 ) -> tuple[list[pycolmap.Reconstruction], dict[str, Any]]:
     """:func:`~sadnet_sfm.sfm.check.map_with_silhouette_check`; when its largest model
     has fewer than ``conf.min_model_fraction`` of the images (or there is none), the
@@ -192,7 +201,7 @@ def map_with_guided_fallback(
         return recs, info
     guided_db = output_dir / "database_guided.db"
     info["guided"].update(guided_rematch_database(database_path, guided_db, descriptors,
-                                                  conf))
+                                                  conf, num_workers))
     with tempfile.TemporaryDirectory(dir=output_dir) as tmp:
         try:
             recs2, info2 = map_with_silhouette_check(guided_db, image_dir, tmp, masks,
