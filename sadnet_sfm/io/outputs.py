@@ -14,7 +14,7 @@ PRODUCTS = (
     "pairs", "colmap_masks", "export", "viewer.html", "mesh.ply", "mesh.glb",
     "features.h5", "matches.h5", "matches.parts", "database_verified.db", "stages.json",
     "features.h5.tmp", "matches.h5.tmp", "database.db.tmp", "database_verified.db.tmp",
-    "stages.json.tmp", ".mapping_tmp",
+    "stages.json.tmp", ".mapping_tmp", "database_guided.db",
 )
 
 

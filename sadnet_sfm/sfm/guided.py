@@ -13,7 +13,6 @@ accurate than the first matches where those suffice: BENCHMARKS.md, *Guided re-m
 from __future__ import annotations
 
 import logging
-import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -185,20 +184,24 @@ def map_with_guided_fallback(
     ``output_dir/database_guided.db``) and mapped again, and that result replaces the
     first when its largest model registers more images and the check leaves no camera
     misplaced. Returns (models, largest first, written to ``output_dir/sparse``; the
-    check's info with ``info["guided"]``: what the fallback did)."""
+    check's info with ``info["guided"]``: what the fallback did). Raises the first
+    mapping's RuntimeError when neither mapping makes a model."""
     database_path, output_dir = Path(database_path), Path(output_dir)
     try:
         recs, info = map_with_silhouette_check(database_path, image_dir, output_dir, masks,
                                                mapper, options)
     except RuntimeError as exc:
         logger.info("mapping produced no model (%s); trying guided re-matching", exc)
-        recs, info = [], {"error": str(exc)}
+        recs, info, failure = [], {}, exc
+    else:
+        failure = None
     with pycolmap.Database.open(database_path) as db:
         n_images = db.num_images()
     before = recs[0].num_reg_images() if recs else 0
     info["guided"] = {"used": False, "registered_before": before}
     if before >= conf.min_model_fraction * n_images:
         return recs, info
+    output_dir.mkdir(parents=True, exist_ok=True)
     guided_db = output_dir / "database_guided.db"
     info["guided"].update(guided_rematch_database(database_path, guided_db, descriptors,
                                                   conf, num_workers))
@@ -219,6 +222,6 @@ def map_with_guided_fallback(
         return recs2, info2
     logger.info("guided re-matching: largest model %d -> %d of %d images (not kept)",
                 before, after, n_images)
-    if not recs and (output_dir / "sparse").exists():
-        shutil.rmtree(output_dir / "sparse")
+    if failure is not None:
+        raise failure
     return recs, info
