@@ -59,7 +59,8 @@ def test_guided_config_rejects_bad_values() -> None:
 
 def test_twelve_views_30_deg_apart_join_one_model(tmp_path: Path) -> None:
     # the demo scene with 12 views: the first matching leaves a few keypoints of each view
-    # matched in both of its neighbouring pairs, and the mapper makes 3 models of 3 views
+    # matched in both of its neighbouring pairs, and the mapper splits the views into
+    # several models (3 to 6 views in the largest)
     scene = write_scene(render_scene(scene_config(num_views=12, seed=0)), tmp_path / "scene")
     out = tmp_path / "ours"
     conf = ReconstructConfig(mapping=MappingConfig(num_threads=1))
