@@ -122,7 +122,7 @@ def vlad_descriptors(
 
 
 def pairs_retrieval(
-    global_descs: np.ndarray, names: list[str], num_neighbors: int = 25
+    global_descs: np.ndarray, names: list[str], num_neighbors: int = 20
 ) -> list[Pair]:
     """Each image with its ``num_neighbors`` most similar images (cosine similarity).
 
@@ -163,8 +163,8 @@ PAIR_MODES = ("auto", "exhaustive", "retrieval", "sequential")
 def select_pairs(
     names: list[str],
     global_descs: np.ndarray | Callable[[], np.ndarray] | None = None,
-    max_exhaustive: int = 30,
-    num_neighbors: int = 25,
+    max_exhaustive: int = 60,
+    num_neighbors: int = 20,
     mode: str = "auto",
 ) -> list[Pair]:
     """Image pairs to match.

@@ -162,8 +162,8 @@ class ReconstructConfig:
     sift_max_features: int = 4096
     sift_ratio: float = 0.8
     pairs: PairSelection = PairSelection.AUTO
-    max_exhaustive: int = 30
-    num_neighbors: int = 25
+    max_exhaustive: int = 60
+    num_neighbors: int = 20
     expansion_min_inliers: int = 30
     expansion_rounds: int = 5
     screen: bool = False
