@@ -8,20 +8,14 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
 
-from sadnet_sfm.io.images import list_images
-from sadnet_sfm.io.masks import load_masks
 from sadnet_sfm.io.reference import load_reference
 from sadnet_sfm.scenes.synthetic import render_scene, scene_config, write_scene
 from sadnet_sfm.sfm.config import ReconstructConfig
 from sadnet_sfm.sfm.evaluate import pose_error
-from sadnet_sfm.sfm.guided import (
-    GuidedConfig,
-    guided_pair_matches,
-    map_with_guided_fallback,
-    read_descriptors,
-)
+from sadnet_sfm.sfm.guided import GuidedConfig, guided_pair_matches
 from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pipeline import reconstruct
 from sadnet_sfm.sfm.report import ReconstructionError
@@ -60,24 +54,20 @@ def test_guided_config_rejects_bad_values() -> None:
 def test_twelve_views_30_deg_apart_join_one_model(tmp_path: Path) -> None:
     # the demo scene with 12 views: the first matching leaves a few keypoints of each view
     # matched in both of its neighbouring pairs, and the mapper splits the views into
-    # several models (3 to 6 views in the largest)
+    # several models (3 to 6 views in the largest); reconstruct's guided fallback joins them
     scene = write_scene(render_scene(scene_config(num_views=12, seed=0)), tmp_path / "scene")
-    out = tmp_path / "ours"
     conf = ReconstructConfig(mapping=MappingConfig(num_threads=1))
+    off = dataclasses.replace(conf, guided_fallback=GuidedConfig(min_model_fraction=0.0))
     try:
-        rep = reconstruct(scene / "images", scene / "masks", out, conf, overwrite=True)
-        first = rep.num_registered
+        first = reconstruct(scene / "images", scene / "masks", tmp_path / "off", off).num_registered
     except ReconstructionError:
         first = 0
-    images = scene / "images"
-    names = list_images(images)
-    masks, _ = load_masks(images, scene / "masks", names)
-    descriptors = read_descriptors(out / "features.h5", names)
-    options = dataclasses.replace(conf.mapping, num_threads=1)
-    recs, info = map_with_guided_fallback(out / "database_verified.db", images, out, masks,
-                                          descriptors, "incremental", options)
-    err = pose_error(recs[0], load_reference(scene / "reference.json"))
-    assert info["guided"]["used"], (first, info["guided"])
-    assert recs[0].num_reg_images() >= 10 > first, (first, info["guided"])
+    out = tmp_path / "ours"
+    rep = reconstruct(scene / "images", scene / "masks", out, conf)
+    guided = rep.extra["silhouette_check"]["guided"]
+    assert guided["used"], (first, guided)
+    assert rep.num_registered >= 10 > first, (first, guided)
+    err = pose_error(pycolmap.Reconstruction(out / "sparse" / "0"),
+                     load_reference(scene / "reference.json"))
     assert err["rotation_deg_median"] < 1.5, err
-    assert (out / "sparse" / "0").is_dir()
+    assert (out / "database_guided.db").is_file()

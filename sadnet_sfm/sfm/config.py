@@ -12,6 +12,7 @@ from sadnet_sfm.config import StrEnum, from_dict
 from sadnet_sfm.matching.hdm import HDMConfig
 from sadnet_sfm.matching.pairs import ScreenConfig
 from sadnet_sfm.sfm.database import VerificationConfig
+from sadnet_sfm.sfm.guided import GuidedConfig
 from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pose_refine import PoseRefineConfig
 from sadnet_sfm.sroi.canonical import CanonicalConfig
@@ -141,6 +142,12 @@ class ReconstructConfig:
             cameras disagree with the consistent group (a symmetric object's mirrored
             placements), delete the verified pairs that support their placement and map
             again.
+        guided_fallback: with masks, when the largest model holds fewer than
+            ``guided_fallback.min_model_fraction`` of the views (sparse captures: few
+            keypoints of a view matched in both of its neighbouring pairs), the verified
+            pairs are re-matched along their epipolar lines and mapped again; the result is
+            kept when it registers more views and the silhouette check accepts every camera
+            (:mod:`sadnet_sfm.sfm.guided`; ``report.json`` ``silhouette_check.guided``).
         pose_refine: HDM matcher: after mapping, SIFT keypoints inside the masks matched
             along the model's epipolar geometry are added to the tracks, which are
             re-triangulated and adjusted with the grid's (:mod:`sadnet_sfm.sfm.pose_refine`;
@@ -179,6 +186,7 @@ class ReconstructConfig:
     outlier_nb_neighbors: int = 20
     outlier_std_ratio: float = 2.0
     silhouette_check: bool = True
+    guided_fallback: GuidedConfig = field(default_factory=GuidedConfig)
     pose_refine: PoseRefineConfig = field(default_factory=PoseRefineConfig)
 
     def __post_init__(self) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -173,7 +174,8 @@ def guided_rematch_database(database_path: str | Path, output_path: str | Path,
 
 def map_with_guided_fallback(
     database_path: str | Path, image_dir: str | Path, output_dir: str | Path,
-    masks: dict[str, np.ndarray], descriptors: dict[str, np.ndarray],
+    masks: dict[str, np.ndarray],
+    descriptors: dict[str, np.ndarray] | Callable[[], dict[str, np.ndarray]],
     mapper: Literal["incremental", "global"] = "incremental",
     options: MappingConfig | None = None, conf: GuidedConfig = GuidedConfig(),
     num_workers: int | None = None,
@@ -183,7 +185,8 @@ def map_with_guided_fallback(
     verified pairs are re-matched (:func:`guided_rematch_database`, into
     ``output_dir/database_guided.db``) and mapped again, and that result replaces the
     first when its largest model registers more images and the check leaves no camera
-    misplaced. Returns (models, largest first, written to ``output_dir/sparse``; the
+    misplaced (``descriptors``: per image, rows = its database keypoints; a callable is
+    called only then). Returns (models, largest first, written to ``output_dir/sparse``; the
     check's info with ``info["guided"]``: what the fallback did). Raises the first
     mapping's RuntimeError when neither mapping makes a model."""
     database_path, output_dir = Path(database_path), Path(output_dir)
@@ -203,6 +206,8 @@ def map_with_guided_fallback(
         return recs, info
     output_dir.mkdir(parents=True, exist_ok=True)
     guided_db = output_dir / "database_guided.db"
+    if callable(descriptors):
+        descriptors = descriptors()
     info["guided"].update(guided_rematch_database(database_path, guided_db, descriptors,
                                                   conf, num_workers))
     with tempfile.TemporaryDirectory(dir=output_dir) as tmp:

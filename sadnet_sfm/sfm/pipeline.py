@@ -37,6 +37,7 @@ from sadnet_sfm.sfm.config import (
     mapping_options,
     reconstruct_config_from_dict,
 )
+from sadnet_sfm.sfm.guided import read_descriptors
 from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.report import ReconstructionError, Report
 from sadnet_sfm.sfm.resume import (
@@ -220,7 +221,8 @@ def reconstruct(
                             "database": database_back}
     try:
         report = map_stage(database, images_dir, out_dir, names, masks, masks_dir, num_kps,
-                           verified, extra, timings, t_start, conf)
+                           verified, extra, timings, t_start, conf,
+                           descriptors=lambda: read_descriptors(out_dir / "features.h5", names))
     except ReconstructionError:
         write_stage(out_dir, "mapping", None)
         raise

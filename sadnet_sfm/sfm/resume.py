@@ -52,7 +52,8 @@ _MATCH_KEYS = ("pairs", "max_exhaustive", "num_neighbors", "expansion_min_inlier
                "expansion_rounds")
 _DATABASE_KEYS = ("verification", "verify", "shared_camera", "intrinsics")
 _MAPPING_KEYS = ("mapper", "mapping", "refine_intrinsics", "intrinsics", "silhouette_check",
-                 "pose_refine", "remove_outliers", "outlier_nb_neighbors", "outlier_std_ratio")
+                 "guided_fallback", "pose_refine", "remove_outliers", "outlier_nb_neighbors",
+                 "outlier_std_ratio")
 
 
 class StageMismatchError(ValueError):

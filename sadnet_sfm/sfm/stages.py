@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ from sadnet_sfm.sfm.database import (
     write_two_view_geometries,
 )
 from sadnet_sfm.sfm.export import export_points
+from sadnet_sfm.sfm.guided import map_with_guided_fallback
 from sadnet_sfm.sfm.mapping import run_mapping_models, write_models
 from sadnet_sfm.sfm.pose_refine import refine_with_sift
 from sadnet_sfm.sfm.report import (
@@ -197,10 +199,14 @@ def map_stage(database: Path, images_dir: Path, out_dir: Path, names: list[str],
               masks: dict[str, np.ndarray], masks_dir: Path | None, num_kps: dict[str, int],
               verified: dict[tuple[str, str], int], extra: dict[str, Any],
               timings: dict[str, float], t_start: float, conf: ReconstructConfig,
-              method: str | None = None) -> Report:
+              method: str | None = None,
+              descriptors: Callable[[], dict[str, np.ndarray]] | None = None) -> Report:
     """Mapping (with the silhouette model check when there are masks), optional pose
     refinement, export and ``report.json`` from a verified ``database``; ``verified`` =
-    inliers per pair; ``method`` names the run in the report (None: from ``conf``).
+    inliers per pair; ``method`` names the run in the report (None: from ``conf``);
+    ``descriptors``: the database keypoints' descriptors per image, for the guided
+    re-matching fallback of a model that leaves views out (``conf.guided_fallback``,
+    :func:`sadnet_sfm.sfm.guided.map_with_guided_fallback`; None = no fallback).
     Raises ReconstructionError when no model was produced."""
     best_inliers: dict[str, int] = {}
     for (a, b), k in verified.items():
@@ -211,7 +217,11 @@ def map_stage(database: Path, images_dir: Path, out_dir: Path, names: list[str],
     mapping = mapping_options(conf)
     logger.info("mapping (%s) from %s", conf.mapper, database)
     try:
-        if conf.silhouette_check and masks_dir is not None:
+        if conf.silhouette_check and masks_dir is not None and descriptors is not None:
+            recs, extra["silhouette_check"] = map_with_guided_fallback(
+                database, images_dir, out_dir, masks, descriptors, conf.mapper, mapping,
+                conf.guided_fallback, conf.num_workers)
+        elif conf.silhouette_check and masks_dir is not None:
             recs, extra["silhouette_check"] = map_with_silhouette_check(
                 database, images_dir, out_dir, masks, conf.mapper, mapping
             )
