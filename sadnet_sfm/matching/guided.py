@@ -38,12 +38,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from sadnet_sfm.matching.fine import (
-    FineConfig,  # noqa: F401  (re-exported: registration/pipeline.py imports it from here)
-    orientation_field,  # noqa: F401  (re-exported: registration/dense.py)
-    refine_matches,  # noqa: F401  (re-exported: registration/pipeline.py)
-    refine_points_orientation,
-)
+from sadnet_sfm.matching.fine import refine_points_orientation
 from sadnet_sfm.matching.hdm import HDMConfig, hdm_match
 from sadnet_sfm.types import ImageFeatures
 

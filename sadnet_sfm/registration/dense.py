@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from sadnet_sfm.matching.guided import DenseConfig, dense_rematch, orientation_field
+from sadnet_sfm.matching.fine import orientation_field
+from sadnet_sfm.matching.guided import DenseConfig, dense_rematch
 from sadnet_sfm.registration.select import subsample_controls
 from sadnet_sfm.registration.tps import fit_tps
 

@@ -202,7 +202,7 @@ def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     matches (p0 in ir_warp, p1 in vi): TPS (reg by UBRE with the grid quantisation noise
     8 / sqrt(12) px), TPS (fixed reg 0.05, the former setting), least-squares
     homography, each on the grid positions and after the fine level (the infrared end of
-    every inlier refined, :func:`sadnet_sfm.matching.guided.refine_matches`); with the dense
+    every inlier refined, :func:`sadnet_sfm.matching.fine.refine_matches`); with the dense
     stage also ``epe_registered``: the transform ``register`` fits by default
     (``whole``: the whole-image configuration). TPS fits use at most
     ``reg_conf.tps_max_points`` controls, as ``register``."""

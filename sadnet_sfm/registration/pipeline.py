@@ -5,7 +5,7 @@ Stages: sROI of each image -> resize to a working size (+ CLAHE) -> sROI grid fe
 (:func:`sadnet_sfm.matching.guided.guided_hdm_match`, the same code and defaults as the
 Table II protocol of ``eval_matching.py``) -> RANSAC gate on the grid matches -> fine level:
 the infrared end of each inlier refined at 1 px steps with a sub-pixel fit
-(:func:`sadnet_sfm.matching.guided.refine_matches`) -> dense coarse-to-fine stage: visible
+(:func:`sadnet_sfm.matching.fine.refine_matches`) -> dense coarse-to-fine stage: visible
 points every 4 px re-matched by orientation correlation around the prediction of a TPS on
 those inliers (:mod:`sadnet_sfm.registration.dense`) -> TPS (eq. 24, regularisation by
 generalised cross-validation; or a homography for the ablation) fitted in ORIGINAL pixel
@@ -49,13 +49,8 @@ import numpy as np
 from sadnet_sfm.config import to_dict, write_config
 from sadnet_sfm.fusion.classical import fuse
 from sadnet_sfm.fusion.metrics import fusion_metrics
-from sadnet_sfm.matching.guided import (
-    DenseConfig,
-    FineConfig,
-    GuidedConfig,
-    guided_hdm_match,
-    refine_matches,
-)
+from sadnet_sfm.matching.fine import FineConfig, refine_matches
+from sadnet_sfm.matching.guided import DenseConfig, GuidedConfig, guided_hdm_match
 from sadnet_sfm.registration.dense import RemeasureConfig, dense_control_points
 from sadnet_sfm.registration.ransac import ransac_inliers
 from sadnet_sfm.registration.select import fit_control_transform, sroi_coverage
@@ -152,7 +147,7 @@ class RegisterConfig:
         guided: the two-stage HDM matcher (``matching.guided.GuidedConfig``: stage-1 HDM
             options of eqs. 13-16, consistency check, guided stage; ``enabled=False`` =
             the paper's one-shot HDM).
-        fine: the sub-cell fine level of the inlier matches (``matching.guided.FineConfig``;
+        fine: the sub-cell fine level of the inlier matches (``matching.fine.FineConfig``;
             ``radius=0`` = off, control points stay on the 8 px grid).
         dense: the dense coarse-to-fine stage (``matching.guided.DenseConfig``,
             ``registration.dense``): visible points every ``stride`` px re-matched by
