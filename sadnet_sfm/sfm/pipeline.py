@@ -52,6 +52,7 @@ from sadnet_sfm.sfm.resume import (
     write_stage,
 )
 from sadnet_sfm.sfm.stages import (
+    Expansion,
     database_stage,
     expansion_stage,
     finish_matches,
@@ -114,10 +115,29 @@ def _features(images_dir: Path, names: list[str], masks: dict[str, np.ndarray],
     return fs, False
 
 
+def _match(fs: FeatureSet, names: list[str], pairs: list[tuple[str, str]],
+           cameras: dict[str, Any], out_dir: Path, stage: dict[str, Any],
+           conf: ReconstructConfig, resume: bool
+           ) -> tuple[dict[tuple[str, str], np.ndarray], Expansion, int]:
+    """(matches of every pair with any, the pair expansion, pairs read back when resuming):
+    ``pairs`` matched, expanded (:func:`expansion_stage`), ``matches.h5`` written; the
+    in-memory features are freed after."""
+    store = MatchStore(out_dir / "matches.h5", stage, {n: len(k) for n, k in
+                                                       fs.keypoints.items()}, pairs, resume)
+    num_back = len(store.found)
+    match_stage(fs, pairs, store, conf, finish=False)
+    expansion = expansion_stage(fs, names, pairs, store, cameras, out_dir, conf)
+    matches = finish_matches(store, expansion.pairs)
+    fs.feats.clear()
+    fs.sift.clear()
+    return matches, expansion, num_back
+
+
 def _summary(conf: ReconstructConfig, images_dir: Path, masks_dir: Path | None, auto: bool,
-             pairs: list, num_candidates: int, matches: dict, num_verified: int,
+             expansion: Expansion, num_candidates: int, matches: dict, num_verified: int,
              num_kps: dict[str, int], shared: bool, fs: FeatureSet) -> dict[str, Any]:
     """The run's ``report.json`` ``extra`` before mapping."""
+    pairs = expansion.pairs
     extra: dict[str, Any] = {
         "matcher": conf.matcher,
         "images_dir": str(images_dir.resolve()),  # read by `export` / `mesh` / `viz`
@@ -135,6 +155,8 @@ def _summary(conf: ReconstructConfig, images_dir: Path, masks_dir: Path | None, 
     }
     if fs.canonical is not None:
         extra["canonical"] = fs.canonical
+    if expansion.rounds:
+        extra["pair_expansion"] = {"rounds": expansion.rounds, "added_pairs": expansion.added}
     return extra
 
 
@@ -156,15 +178,13 @@ def reconstruct(
         out_dir: output folder; a non-empty one is refused unless ``overwrite`` or
             ``resume``.
         conf: options (defaults when None).
-        overwrite: start afresh in a non-empty ``out_dir`` (only this tool's products
-            are removed).
+        overwrite: start afresh in a non-empty ``out_dir`` (removes this tool's products).
         resume: continue the run in ``out_dir`` (:mod:`sadnet_sfm.sfm.resume`): features
             and verified database with the same stage hash are reused, matching keeps the
             pairs already written, mapping starts again from the verified database; an
             output made with other options or inputs raises StageMismatchError.
 
-    Returns:
-        the :class:`Report` (also written to ``out_dir/report.json``).
+    Returns the :class:`Report` (also written to ``out_dir/report.json``).
 
     Raises:
         ReconstructionError: no model was produced; the message says why (pair counts,
@@ -197,25 +217,17 @@ def reconstruct(
 
     t = time.perf_counter()
     pairs, num_candidates = pairs_stage(fs, names, cameras, out_dir, conf, timings)
-    store = MatchStore(out_dir / "matches.h5", values["matches"], num_kps, pairs, resume)
-    num_matched_before = len(store.found)
-    match_stage(fs, pairs, store, conf, finish=False)
-    expansion = expansion_stage(fs, names, pairs, store, cameras, out_dir, conf)
-    pairs = expansion.pairs
-    matches = finish_matches(store, pairs)
+    matches, expansion, num_matched_before = _match(fs, names, pairs, cameras, out_dir,
+                                                    values["matches"], conf, resume)
     timings["matching"] = time.perf_counter() - t
-    fs.feats.clear()
-    fs.sift.clear()
 
     t = time.perf_counter()
     database, num_verified, verified, database_back = database_stage(
         out_dir, cameras, fs.keypoints, matches, shared, conf, values["database"], resume,
         expansion if expansion.checked else None)
     timings["verification"] = time.perf_counter() - t
-    extra = _summary(conf, images_dir, masks_dir, auto, pairs, num_candidates, matches,
+    extra = _summary(conf, images_dir, masks_dir, auto, expansion, num_candidates, matches,
                      num_verified, num_kps, shared, fs)
-    if expansion.rounds:
-        extra["pair_expansion"] = {"rounds": expansion.rounds, "added_pairs": expansion.added}
     if resume:
         extra["resumed"] = {"features": features_back, "matched_pairs": num_matched_before,
                             "database": database_back}
