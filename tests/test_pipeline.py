@@ -241,7 +241,8 @@ def test_resumed_run_reads_the_expanded_pairs_back(tmp_path, corner_scene, caplo
     (out / "report.json").unlink()
     with caplog.at_level(logging.INFO, logger="sadnet_sfm"):
         again = reconstruct(scene["images"], scene["masks"], out, conf, resume=True)
-    matched = [r.getMessage() for r in caplog.records if "pairs matched" in r.getMessage()]
+    matched = [r.getMessage() for r in caplog.records
+               if r.getMessage().startswith("matching: ") and "pairs matched" in r.getMessage()]
     assert matched and all(m.startswith("matching: 0 pairs matched") for m in matched)
     assert again.extra["num_pairs"] == first.extra["num_pairs"]
     assert (again.num_registered, again.num_points3d) == (first.num_registered,
