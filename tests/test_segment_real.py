@@ -1,7 +1,7 @@
 """``segment`` (default method) on the shared multi-view sets against the issue's targets.
 
-Slow; skipped without ../shared/data. Targets not reached are ``xfail(strict=True)`` with
-the measured figure in the reason.
+Slow; skipped without ../shared/data. Targets not reached are ``xfail`` (strict where the
+figure repeats) with the measured figure in the reason.
 """
 
 from __future__ import annotations
