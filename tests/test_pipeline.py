@@ -239,6 +239,7 @@ def test_resumed_run_reads_the_expanded_pairs_back(tmp_path, corner_scene, caplo
     assert first.extra["pair_expansion"]["added_pairs"] > 0
     (out / "database_verified.db").unlink()  # as if killed before the verification ended
     (out / "report.json").unlink()
+    caplog.clear()  # only the resumed run's records
     with caplog.at_level(logging.INFO, logger="sadnet_sfm"):
         again = reconstruct(scene["images"], scene["masks"], out, conf, resume=True)
     matched = [r.getMessage() for r in caplog.records
