@@ -125,7 +125,7 @@ def _match(fs: FeatureSet, names: list[str], pairs: list[tuple[str, str]],
     store = MatchStore(out_dir / "matches.h5", stage, {n: len(k) for n, k in
                                                        fs.keypoints.items()}, pairs, resume)
     num_back = len(store.found)
-    match_stage(fs, pairs, store, conf, finish=False)
+    match_stage(fs, pairs, store, conf)
     expansion = expansion_stage(fs, names, pairs, store, cameras, out_dir, conf)
     matches = finish_matches(store, expansion.pairs)
     fs.feats.clear()

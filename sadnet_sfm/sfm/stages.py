@@ -77,15 +77,14 @@ def pairs_stage(fs: FeatureSet, names: list[str], cameras: dict[str, Any], out_d
 
 
 def match_stage(fs: FeatureSet, pairs: list[Pair], store: MatchStore,
-                conf: ReconstructConfig, finish: bool = True) -> dict[Pair, np.ndarray]:
-    """The pairs not yet in ``store`` matched and added to it as they come; ``finish``:
-    :func:`finish_matches` (else {})."""
+                conf: ReconstructConfig) -> None:
+    """The pairs not yet in ``store`` matched and added to it as they come
+    (:func:`finish_matches` writes ``matches.h5``)."""
     backend = backend_for(conf)
     todo = [p for p in pairs if p not in store]
     parallel_map(lambda pair: backend.match(fs, pair, conf), todo, conf.num_workers,
                  "matching", on_result=lambda pair, r: store.add(pair, *r))
     logger.info("matching: %d pairs matched, %d read back", len(todo), len(pairs) - len(todo))
-    return finish_matches(store, pairs) if finish else {}
 
 
 def finish_matches(store: MatchStore, pairs: list[Pair]) -> dict[Pair, np.ndarray]:
@@ -137,7 +136,7 @@ def expansion_stage(fs: FeatureSet, names: list[str], pairs: list[Pair], store: 
         tried.update(frozenset(p) for p in new)
         out.pairs += new
         store.load(new)
-        match_stage(fs, new, store, conf, finish=False)
+        match_stage(fs, new, store, conf)
     write_pairs_txt(out.pairs, out_dir / "pairs.txt")
     return out
 
