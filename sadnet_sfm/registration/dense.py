@@ -157,6 +157,25 @@ def _quadratic_offset(sm: np.ndarray, s0: np.ndarray, sp: np.ndarray) -> np.ndar
     return np.clip(off, -0.5, 0.5)
 
 
+def _subpixel_peaks(surf: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(dx, dy, peak, inner, bx, by) of each surface of ``surf`` (K, m, m), m odd: the
+    integer argmax (bx, by), its value, whether it lies inside the border, and its offset
+    from the centre refined by a parabola per axis where it does."""
+    k, m = surf.shape[0], surf.shape[1]
+    radius = (m - 1) // 2
+    best = surf.reshape(k, -1).argmax(1)
+    by, bx = np.divmod(best, m)
+    rows = np.arange(k)
+    peak = surf[rows, by, bx]
+    inner = (bx > 0) & (bx < m - 1) & (by > 0) & (by < m - 1)
+    cx, cy = np.clip(bx, 1, m - 2), np.clip(by, 1, m - 2)
+    dx = bx - radius + _quadratic_offset(surf[rows, cy, cx - 1], surf[rows, cy, cx],
+                                         surf[rows, cy, cx + 1]) * inner
+    dy = by - radius + _quadratic_offset(surf[rows, cy - 1, cx], surf[rows, cy, cx],
+                                         surf[rows, cy + 1, cx]) * inner
+    return dx, dy, peak, inner, bx, by
+
+
 def refine_controls_warped(
     ir: np.ndarray, vis: np.ndarray, vis_pts: np.ndarray, ir_pts: np.ndarray, radius: int,
     conf: DenseConfig, max_points: int = 1000, min_score: float = 0.0, half_patch: int = 0,
@@ -211,16 +230,7 @@ def refine_controls_warped(
         reg = fw[y - rr : y + rr + 1, x - rr : x + rr + 1]
         if np.any(tpl) and np.any(reg):
             surf[i] = cv2.matchTemplate(reg, tpl, cv2.TM_CCORR_NORMED)
-    best = surf.reshape(k, -1).argmax(1)
-    by, bx = np.divmod(best, n)
-    rows = np.arange(k)
-    peak = surf[rows, by, bx]
-    inner = (bx > 0) & (bx < n - 1) & (by > 0) & (by < n - 1)
-    cx, cy = np.clip(bx, 1, n - 2), np.clip(by, 1, n - 2)
-    dx = bx - radius + _quadratic_offset(surf[rows, cy, cx - 1], surf[rows, cy, cx],
-                                         surf[rows, cy, cx + 1]) * inner
-    dy = by - radius + _quadratic_offset(surf[rows, cy - 1, cx], surf[rows, cy, cx],
-                                         surf[rows, cy + 1, cx]) * inner
+    dx, dy, peak, inner, _, _ = _subpixel_peaks(surf)
     # the visible point p matches the warped field at p + d, i.e. infrared bmap(p + d)
     q = np.stack([vis_pts[:, 0] + dx, vis_pts[:, 1] + dy], 1).astype(np.float32)
     q[:, 0] = np.clip(q[:, 0], 0, w1 - 1)
@@ -347,17 +357,7 @@ def peak_stats(surf: np.ndarray, radius: int) -> dict[str, np.ndarray]:
     if not 1 <= radius <= c:
         raise ValueError(f"peak_stats: radius must be in [1, {c}], got {radius}")
     sub = surf[:, c - radius : c + radius + 1, c - radius : c + radius + 1]
-    m = 2 * radius + 1
-    best = sub.reshape(k, -1).argmax(1)
-    by, bx = np.divmod(best, m)
-    rows = np.arange(k)
-    peak = sub[rows, by, bx]
-    inner = (bx > 0) & (bx < m - 1) & (by > 0) & (by < m - 1)
-    cx, cy = np.clip(bx, 1, m - 2), np.clip(by, 1, m - 2)
-    dx = bx - radius + _quadratic_offset(sub[rows, cy, cx - 1], sub[rows, cy, cx],
-                                         sub[rows, cy, cx + 1]) * inner
-    dy = by - radius + _quadratic_offset(sub[rows, cy - 1, cx], sub[rows, cy, cx],
-                                         sub[rows, cy + 1, cx]) * inner
+    dx, dy, peak, inner, bx, by = _subpixel_peaks(sub)
     # local maxima of the whole surface (3 x 3, borders padded low)
     pad = np.pad(surf, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
     neigh = np.max(np.stack([pad[:, 1 + oy : 1 + oy + n, 1 + ox : 1 + ox + n]
