@@ -12,7 +12,8 @@ the paper's head) adds skips from the backbone's 1/4 (/ 1/2) features before the
 object: a random labelled pixel, or with ``--sample objects`` each object equally likely,
 so small people count as much as large ones)
 with scale 0.8-1.25, horizontal flips and contrast 0.8-1.25 / brightness +-0.1; targets
-are the labels averaged over each output cell; weighted BCE (w = 0.7), Adam with cosine
+are the labels averaged over each output cell; weighted BCE (w = 0.7; ``--loss`` focal /
++dice: its focal form, plus a soft Dice per labelled object), Adam with cosine
 decay. At the end the decision threshold
 and minimum component area are chosen on the training infrared images (best person box
 F1) and stored in the weights (``--no-calibrate``: 0.5 / none). Checkpoints every
@@ -52,7 +53,18 @@ from datasets.msrs_seg import (  # noqa: E402
     parse_classes,
     split_names,
 )
-from sadnet_sfm.models.sam import SAM, SamConfig, save_sam, standardise, weighted_bce  # noqa: E402
+from sadnet_sfm.models.sam import (  # noqa: E402
+    SAM,
+    SamConfig,
+    focal_bce,
+    object_dice,
+    object_regions,
+    save_sam,
+    standardise,
+    weighted_bce,
+)
+
+LOSSES = ("bce", "focal", "bce+dice", "focal+dice")
 
 
 def object_centres(lab: np.ndarray) -> np.ndarray:
@@ -126,6 +138,12 @@ def main() -> None:
     ap.add_argument("--crop", default="256,256", help="crop height,width (multiples of 8)")
     ap.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (paper: 1e-3)")
     ap.add_argument("--w", type=float, default=0.7, help="positive weight of the BCE")
+    ap.add_argument("--loss", choices=LOSSES, default="bce",
+                    help="bce: the paper's weighted BCE; focal: its focal form; +dice: plus a "
+                         "soft Dice per labelled object (every person counts the same)")
+    ap.add_argument("--gamma", type=float, default=2.0, help="focal exponent (--loss focal*)")
+    ap.add_argument("--dice-weight", type=float, default=1.0,
+                    help="weight of the per-object Dice term (--loss *+dice)")
     ap.add_argument("--modalities", default="ir,vi")
     ap.add_argument("--input-scale", type=float, default=2.0,
                     help="images are resized by this factor before the network")
@@ -187,6 +205,10 @@ def main() -> None:
         if state.get("config") != conf.__dict__ | {"classes": classes}:
             sys.exit(f"error: {ckpt_path} was written with another configuration "
                      f"({state.get('config')}); drop --resume or match its options")
+        loss_opts = {"loss": args.loss, "gamma": args.gamma, "dice_weight": args.dice_weight}
+        if state.get("loss", {"loss": "bce", "gamma": 2.0, "dice_weight": 1.0}) != loss_opts:
+            sys.exit(f"error: {ckpt_path} was trained with {state.get('loss')}, not "
+                     f"{loss_opts}; resume with the same --loss / --gamma / --dice-weight")
         if state.get("steps") != args.steps:
             sys.exit(f"error: {ckpt_path} is a run of --steps {state.get('steps')}, not "
                      f"{args.steps}; resume with the same --steps")
@@ -210,7 +232,11 @@ def main() -> None:
                        for i in rng.integers(len(images), size=args.batch)), strict=True)
         x = torch.from_numpy(np.stack(xs)).to(device)
         y = torch.from_numpy(np.stack(ys)).to(device)
-        loss = weighted_bce(model(x), y, args.w)
+        out = model(x)
+        loss = (focal_bce(out, y, args.w, args.gamma) if args.loss.startswith("focal")
+                else weighted_bce(out, y, args.w))
+        if args.loss.endswith("+dice"):
+            loss = loss + args.dice_weight * object_dice(out, y, [object_regions(c) for c in ys])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -227,6 +253,8 @@ def main() -> None:
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
                         "sched": sched.state_dict(), "rng": rng.bit_generator.state,
                         "torch_rng": torch.get_rng_state(), "step": step, "steps": args.steps,
+                        "loss": {"loss": args.loss, "gamma": args.gamma,
+                                 "dice_weight": args.dice_weight},
                         "config": conf.__dict__ | {"classes": classes}}, ckpt_path)
             if args.snapshots and step < args.steps:
                 snap = copy.deepcopy(model).cpu().eval()
@@ -235,7 +263,8 @@ def main() -> None:
     bar.close()
     model.eval()
     meta = {"data": str(args.data), "steps": args.steps, "batch": args.batch, "crop": crop,
-            "lr": args.lr, "w": args.w, "seed": args.seed, "modalities": args.modalities,
+            "lr": args.lr, "w": args.w, "loss": args.loss, "gamma": args.gamma,
+            "dice_weight": args.dice_weight, "seed": args.seed, "modalities": args.modalities,
             "vi_labels": args.vi_labels, "sample": args.sample,
             "train_pairs": len(train_names), "validation_pairs": len(val_names),
             "seconds": time.perf_counter() - t0, "device": device}

@@ -23,7 +23,9 @@ paper's head exactly.
 Ablation (i) (``attention``): ``"both"`` (the paper), ``"lws"`` or ``"aesp"``; the missing
 branch is replaced by F itself, so the prediction head is the same in all three. Windows at
 the border are zero-padded and the padded tokens are masked out of the attention.
-Loss: the weighted BCE of Sec. III-D with w = 0.7 (:func:`weighted_bce`). Masks are
+Loss: the weighted BCE of Sec. III-D with w = 0.7 (:func:`weighted_bce`); training options
+(not the paper): its focal form (:func:`focal_bce`) and a per-object Dice term
+(:func:`object_dice`). Masks are
 ``R > conf.threshold`` after bilinear upsampling of the 1/``out_stride`` logits, on the
 image resized by ``conf.input_scale``, without components under ``conf.min_area`` pixels
 (``segment.learned.sam_masks``).
@@ -43,9 +45,9 @@ from torch import nn
 
 from sadnet_sfm.models.checkpoint import load_checkpoint, save_checkpoint
 
-__all__ = ["SamConfig", "SAM", "window_attention", "strip_means", "weighted_bce", "standardise",
-           "save_sam", "load_sam", "ATTENTION_MODES", "CHECKPOINT_FORMAT",
-           "DECISION_THRESHOLD", "OUT_STRIDES"]
+__all__ = ["SamConfig", "SAM", "window_attention", "strip_means", "weighted_bce", "focal_bce",
+           "object_regions", "object_dice", "standardise", "save_sam", "load_sam",
+           "ATTENTION_MODES", "CHECKPOINT_FORMAT", "DECISION_THRESHOLD", "OUT_STRIDES"]
 
 CHECKPOINT_FORMAT = "sadnet_sfm.sam.v1"
 ATTENTION_MODES = ("both", "lws", "aesp")
@@ -331,6 +333,63 @@ def weighted_bce(logits: torch.Tensor, target: torch.Tensor, w: float = 0.7,
     if weight is None:
         return per.mean()
     return (per * weight).sum() / weight.sum().clamp(min=1e-6)
+
+
+def focal_bce(logits: torch.Tensor, target: torch.Tensor, w: float = 0.7,
+              gamma: float = 2.0) -> torch.Tensor:
+    """:func:`weighted_bce` with each cell's term scaled by |target - r|^gamma (focal loss
+    for soft targets; gamma 0 = :func:`weighted_bce`): the many easy background cells count
+    less than the hard ones (small people, warm clutter). Shapes (B, K, h, w)."""
+    if logits.shape != target.shape:
+        raise ValueError(f"logits {tuple(logits.shape)} and target {tuple(target.shape)} differ")
+    if gamma < 0:
+        raise ValueError(f"gamma must be >= 0, got {gamma}")
+    r = torch.sigmoid(logits)
+    per = -(w * target * F.logsigmoid(logits) + (1.0 - w) * (1.0 - target) * F.logsigmoid(-logits))
+    return (per * (target - r).abs().pow(gamma)).mean()
+
+
+def object_regions(cells: np.ndarray, margin: float = 0.5, min_mass: float = 0.05
+                   ) -> list[tuple[int, int, int, int, int]]:
+    """Regions (k, y0, y1, x0, x1) (cell slices) of the labelled objects of float (K, h, w)
+    cell targets: the bounding box of each 8-connected component of ``cells[k] > min_mass``,
+    grown by ``margin`` x its size (at least one cell) on every side, clipped to the map."""
+    from scipy import ndimage
+
+    out = []
+    kk, h, w = cells.shape
+    for k in range(kk):
+        comps, _ = ndimage.label(cells[k] > min_mass, structure=np.ones((3, 3), bool))
+        for sl in ndimage.find_objects(comps):
+            if sl is None:
+                continue
+            (y0, y1), (x0, x1) = (sl[0].start, sl[0].stop), (sl[1].start, sl[1].stop)
+            gy = max(1, round(margin * (y1 - y0)))
+            gx = max(1, round(margin * (x1 - x0)))
+            out.append((k, max(0, y0 - gy), min(h, y1 + gy), max(0, x0 - gx), min(w, x1 + gx)))
+    return out
+
+
+def object_dice(logits: torch.Tensor, target: torch.Tensor,
+                regions: list[list[tuple[int, int, int, int, int]]], eps: float = 1.0
+                ) -> torch.Tensor:
+    """Mean over labelled objects of the soft Dice loss 1 - (2 sum r y + eps) / (sum r +
+    sum y + eps) inside each object's region (:func:`object_regions`; ``regions[b]`` for
+    batch item b): every person counts the same whatever its size, and spill into the
+    region around it (merging, too-big components) is penalised. Shapes (B, K, h, w);
+    0 when there is no object."""
+    if logits.shape != target.shape or len(regions) != logits.shape[0]:
+        raise ValueError(f"logits {tuple(logits.shape)}, target {tuple(target.shape)} and "
+                         f"{len(regions)} region lists do not agree")
+    r = torch.sigmoid(logits)
+    losses = []
+    for b, regs in enumerate(regions):
+        for k, y0, y1, x0, x1 in regs:
+            rr, yy = r[b, k, y0:y1, x0:x1], target[b, k, y0:y1, x0:x1]
+            losses.append(1.0 - (2.0 * (rr * yy).sum() + eps) / (rr.sum() + yy.sum() + eps))
+    if not losses:
+        return logits.sum() * 0.0
+    return torch.stack(losses).mean()
 
 
 def save_sam(model: SAM, path: str | Path, meta: dict[str, Any] | None = None) -> None:
