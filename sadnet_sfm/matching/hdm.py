@@ -31,6 +31,7 @@ from sadnet_sfm.matching.hdm_pair import (
     sroi_sigma,
 )
 from sadnet_sfm.matching.hol import hol_descriptors
+from sadnet_sfm.matching.kernels import chi2_candidate_scores, resolve_kernel, shortlist_rows
 from sadnet_sfm.sroi.grid import sroi_grid_keypoints
 from sadnet_sfm.types import ImageFeatures
 
@@ -88,6 +89,10 @@ class HDMConfig:
             :func:`bf16_matmul_is_faster`). The candidates' S_deep is then computed again
             in float32, so only the choice of the k candidates can differ (bfloat16 keeps
             8 bits of mantissa: a cosine is off by about 0.004).
+        kernel: "shortlist" search in float32: "numba" (the compiled top-k and candidate
+            chi^2 of :mod:`sadnet_sfm.matching.kernels`), "torch" (``torch.topk`` and
+            gathered tensors) or "auto" (numba where it imports). The same candidates; the
+            chi^2 sums differ by float rounding only.
     """
 
     delta: float = 0.01
@@ -103,6 +108,7 @@ class HDMConfig:
     candidates: int = 8
     search: str = "exact"
     shortlist_precision: str = "float32"
+    kernel: str = "auto"
 
 
 def decay_lambda(
@@ -240,6 +246,7 @@ def bf16_matmul_is_faster() -> bool:
 
 
 _BF16_BUCKET = 256
+_NUMBA_CHUNK = 512
 
 
 def _padded_rows(x: torch.Tensor, multiple: int) -> torch.Tensor:
@@ -260,6 +267,9 @@ def _shortlist_match(pair: PairTensors, conf: HDMConfig) -> tuple[np.ndarray, np
     k = min(n, max(conf.candidates, 2))
     need_second = conf.ratio is not None and n > 1
     low = _low_precision(conf)
+    kern = resolve_kernel(conf.kernel)
+    # the compiled kernels read each chunk of S_deep while it is still in the cache
+    step = min(conf.chunk, _NUMBA_CHUNK) if kern == "numba" and not low else conf.chunk
     if low:
         # oneDNN keeps a kernel per matmul shape (bfloat16 on AMX): zero-padded to multiples
         # of _BF16_BUCKET rows / columns, a run over 1,225 fox pairs of ~2,600 points each
@@ -267,8 +277,8 @@ def _shortlist_match(pair: PairTensors, conf: HDMConfig) -> tuple[np.ndarray, np
         d0_low = _padded_rows(pair.d0.bfloat16(), _BF16_BUCKET)
         d1_low = _padded_rows(pair.d1.bfloat16(), _BF16_BUCKET)
     rows_all, cols_all, vals_all = [], [], []
-    for i in range(0, m, conf.chunk):
-        j = min(m, i + conf.chunk)
+    for i in range(0, m, step):
+        j = min(m, i + step)
         if low:
             # candidates from a bfloat16 S_deep, their S_deep again in float32
             r = -(-(j - i) // _BF16_BUCKET) * _BF16_BUCKET
@@ -284,9 +294,16 @@ def _shortlist_match(pair: PairTensors, conf: HDMConfig) -> tuple[np.ndarray, np
             vals.masked_fill_(torch.isneginf(vals_low), -torch.inf)
         else:
             sd = pair.deep_rows(i, j, numpy_blas=True)
-            vals, idx = torch.topk(sd, k, dim=1)
+            vals, idx = shortlist_rows(sd, k, kern)
         rows = torch.arange(i, j)[:, None].expand(-1, k)
-        sc = pair.candidate_scores(i, j, vals, idx) if pair.has_hol else vals
+        if not pair.has_hol:
+            sc = vals
+        elif kern == "numba":
+            sc = torch.from_numpy(chi2_candidate_scores(
+                vals.numpy(), idx.numpy(), pair.t0[i:j].numpy(), pair.t1.numpy(),
+                pair.w0[i:j].numpy(), pair.w1.numpy()))
+        else:
+            sc = pair.candidate_scores(i, j, vals, idx)
         rows_all.append(rows.reshape(-1))
         cols_all.append(idx.reshape(-1))
         vals_all.append(sc.reshape(-1))
@@ -350,6 +367,7 @@ def _check_conf(conf: HDMConfig) -> None:
         raise ValueError(f"HDMConfig.window_px must be > 0 or None, got {conf.window_px}")
     if conf.search not in ("exact", "shortlist"):
         raise ValueError(f"HDMConfig.search must be 'exact' or 'shortlist', got {conf.search!r}")
+    resolve_kernel(conf.kernel)
     if conf.shortlist_precision not in ("float32", "bfloat16", "auto"):
         raise ValueError("HDMConfig.shortlist_precision must be 'float32', 'bfloat16' or "
                          f"'auto', got {conf.shortlist_precision!r}")
