@@ -18,6 +18,9 @@ class ModelCheckConfig:
             on large images).
         max_error_rel: see ``max_error_px``.
         border_px: see :class:`sadnet_sfm.sfm.check.geometry.SilhouetteConfig`.
+        border_rel: outline vertices within this share of the image diagonal from the
+            border are also cut-off silhouette (a mask is least sure where the object
+            leaves the image: an automatic mask ends short of the border there).
         min_agreement: a camera belongs to the consistent group when it is consistent with
             at least this share of the group's other members, else it is *misplaced*.
         max_rounds: re-mapping rounds at most.
@@ -79,6 +82,7 @@ class ModelCheckConfig:
     max_error_px: float = 10.0
     max_error_rel: float = 0.01
     border_px: float = 2.0
+    border_rel: float = 0.03
     min_agreement: float = 0.5
     max_rounds: int = 5
     support_px: float = 4.0

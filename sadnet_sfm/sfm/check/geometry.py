@@ -95,8 +95,13 @@ class TangencyResult:
         return float(e.max()) if len(e) else float("nan")
 
 
-def mask_outline(mask: np.ndarray, border_px: float = 2.0) -> Outline | None:
-    """Convex hull of the object pixels of ``mask`` (bool (H, W)); None for an empty mask."""
+def mask_outline(mask: np.ndarray, border_px: float = 2.0,
+                 border_rel: float = 0.0) -> Outline | None:
+    """Convex hull of the object pixels of ``mask`` (bool (H, W)); None for an empty mask.
+
+    Vertices within max(``border_px``, ``border_rel`` x the image diagonal) of the image
+    border are marked ``on_border`` (cut-off silhouette: their tangents are not used).
+    """
     mask = np.asarray(mask, dtype=bool)
     if mask.ndim != 2:
         raise ValueError(f"mask must be 2-D (H, W), got shape {mask.shape}")
@@ -110,7 +115,7 @@ def mask_outline(mask: np.ndarray, border_px: float = 2.0) -> Outline | None:
     # pixel (col, row) covers [col, col+1] x [row, row+1] in COLMAP coordinates
     corners = np.concatenate([centres + d for d in ((0, 0), (1, 0), (0, 1), (1, 1))])
     hull = cv2.convexHull(corners.astype(np.float32)).reshape(-1, 2).astype(np.float64)
-    b = float(border_px)
+    b = max(float(border_px), float(border_rel) * float(np.hypot(w, h)))
     on_border = (
         (hull[:, 0] <= b) | (hull[:, 1] <= b) | (hull[:, 0] >= w - b) | (hull[:, 1] >= h - b)
     )

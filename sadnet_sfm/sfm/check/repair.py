@@ -124,7 +124,8 @@ class _Rounds:
     @functools.cached_property
     def outlines(self) -> dict[str, Outline | None]:
         """Mask outline of every image (:func:`mask_outline`), computed once."""
-        return {n: mask_outline(m, self.conf.border_px) for n, m in self.masks.items()}
+        return {n: mask_outline(m, self.conf.border_px, self.conf.border_rel)
+                for n, m in self.masks.items()}
 
     def candidates(self, contents: DatabaseContents) -> Geometries:
         """Every verified pair, kept in the database (``contents``) or deleted so far.

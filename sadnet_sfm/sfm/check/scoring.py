@@ -57,7 +57,7 @@ def model_consistency(
     names = [im.name for im in images]
     outlines = []
     for im in images:
-        o = mask_outline(masks[im.name], conf.border_px)
+        o = mask_outline(masks[im.name], conf.border_px, conf.border_rel)
         outlines.append(None if o is None else normalised_outline(o, rec.cameras[im.camera_id]))
     focal = [float(rec.cameras[im.camera_id].mean_focal_length()) for im in images]
     d = np.array([np.hypot(rec.cameras[im.camera_id].width, rec.cameras[im.camera_id].height)
@@ -174,7 +174,8 @@ def supporting_pairs(
                           conf.support_px) < conf.support_fraction:
             continue
         if masks is not None and conf.protect_consistent:
-            o0, o1 = mask_outline(masks[a], conf.border_px), mask_outline(masks[b], conf.border_px)
+            o0 = mask_outline(masks[a], conf.border_px, conf.border_rel)
+            o1 = mask_outline(masks[b], conf.border_px, conf.border_rel)
             if o0 is not None and o1 is not None and tangency_errors(
                 np.asarray(tvg.F, dtype=np.float64), o0, o1, conf.pair_max_error_px
             ).consistent:
