@@ -127,13 +127,19 @@ def bench_calibrate(out: Path, weights: list[Path], data: Path, device: str) -> 
     import dataclasses
 
     from datasets.msrs_seg import calibrate, list_names, split_names
-    from sadnet_sfm.models.sam import load_sam, save_sam
+    from sadnet_sfm.models.sam import (
+        CALIBRATION_MIN_AREAS,
+        CALIBRATION_THRESHOLDS,
+        load_sam,
+        save_sam,
+    )
 
     res = {}
     train = split_names(list_names(data))[0]
     for w in weights:
         model = load_sam(w)
-        cal = calibrate(model, data, train, device)
+        cal = calibrate(model, data, train, device, CALIBRATION_THRESHOLDS,
+                        CALIBRATION_MIN_AREAS)
         model.conf = dataclasses.replace(model.conf, threshold=cal["threshold"],
                                          min_area=cal["min_area"])
         dst = out / w.name

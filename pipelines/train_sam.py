@@ -16,8 +16,9 @@ are the labels averaged over each output cell; weighted BCE (w = 0.7; ``--loss``
 +dice: its focal form, plus a soft Dice per labelled object), Adam with cosine
 decay. At the end the decision threshold
 and minimum component area are chosen on the training infrared images (best person box
-F1) and stored in the weights (``--no-calibrate``: 0.5 / none). Checkpoints every
-``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` continues from it;
+F1; thresholds 0.2-0.9 x minimum areas 0-320 px, ``--calibrate-thresholds`` /
+``--calibrate-min-areas``) and stored in the weights (``--no-calibrate``: 0.5 / none).
+Checkpoints every ``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` continues from it;
 ``--snapshots`` also writes ``OUT.stepN.pt``), the loss every ``--log-every`` steps to
 ``OUT.log.jsonl``.
 
@@ -54,6 +55,8 @@ from datasets.msrs_seg import (  # noqa: E402
     split_names,
 )
 from sadnet_sfm.models.sam import (  # noqa: E402
+    CALIBRATION_MIN_AREAS,
+    CALIBRATION_THRESHOLDS,
     SAM,
     SamConfig,
     focal_bce,
@@ -65,6 +68,7 @@ from sadnet_sfm.models.sam import (  # noqa: E402
 )
 
 LOSSES = ("bce", "focal", "bce+dice", "focal+dice")
+THRESHOLDS, MIN_AREAS = CALIBRATION_THRESHOLDS, CALIBRATION_MIN_AREAS
 
 
 def object_centres(lab: np.ndarray) -> np.ndarray:
@@ -162,6 +166,10 @@ def main() -> None:
     ap.add_argument("--no-calibrate", action="store_true",
                     help="keep threshold 0.5 / no minimum area instead of choosing them on "
                          "the training infrared images (person box F1)")
+    ap.add_argument("--calibrate-thresholds", default=",".join(map(str, THRESHOLDS)),
+                    help="comma separated thresholds tried by the calibration")
+    ap.add_argument("--calibrate-min-areas", default=",".join(map(str, MIN_AREAS)),
+                    help="comma separated minimum component areas tried by the calibration")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args()
@@ -173,6 +181,11 @@ def main() -> None:
         conf = SamConfig(in_channels=args.in_channels, width=args.width, dim=args.dim,
                          attention=args.attention, classes=classes,
                          input_scale=args.input_scale, out_stride=args.out_stride)
+        cal_t = tuple(float(v) for v in args.calibrate_thresholds.split(","))
+        cal_a = tuple(int(v) for v in args.calibrate_min_areas.split(","))
+        if not all(0 < t < 1 for t in cal_t) or min(cal_a) < 0:
+            raise ValueError("--calibrate-thresholds must lie in (0, 1) and "
+                             "--calibrate-min-areas be >= 0")
         names = list_names(args.data)
     except (ValueError, FileNotFoundError) as exc:
         sys.exit(f"error: {exc}")
@@ -270,7 +283,7 @@ def main() -> None:
             "seconds": time.perf_counter() - t0, "device": device}
     model = model.cpu()
     if "person" in classes and not args.no_calibrate:
-        cal = calibrate(model, args.data, train_names)
+        cal = calibrate(model, args.data, train_names, thresholds=cal_t, min_areas=cal_a)
         model.conf = dataclasses.replace(model.conf, threshold=cal["threshold"],
                                          min_area=cal["min_area"])
         best = [r for r in cal["table"] if r[:2] == [cal["threshold"], cal["min_area"]]][0]

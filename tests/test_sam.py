@@ -382,10 +382,13 @@ def test_train_sam_script_checkpoints_resumes_and_logs(tmp_path: Path):
     run = subprocess.run(base, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert load_sam(out).conf.classes == ("person",)
-    from datasets.msrs_seg import CALIBRATION_MIN_AREAS, CALIBRATION_THRESHOLDS
+    import importlib.util
 
+    spec = importlib.util.spec_from_file_location("train_sam", base[1])
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
     conf = load_sam(out).conf
-    assert conf.threshold in CALIBRATION_THRESHOLDS and conf.min_area in CALIBRATION_MIN_AREAS
+    assert conf.threshold in mod.THRESHOLDS and conf.min_area in mod.MIN_AREAS
     assert "calibrated on the training images" in run.stdout
     log = [json.loads(line) for line in (tmp_path / "w.pt.log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3, 4]

@@ -47,7 +47,8 @@ from sadnet_sfm.models.checkpoint import load_checkpoint, save_checkpoint
 
 __all__ = ["SamConfig", "SAM", "window_attention", "strip_means", "weighted_bce", "focal_bce",
            "object_regions", "object_dice", "standardise", "save_sam", "load_sam",
-           "ATTENTION_MODES", "CHECKPOINT_FORMAT", "DECISION_THRESHOLD", "OUT_STRIDES"]
+           "ATTENTION_MODES", "CHECKPOINT_FORMAT", "DECISION_THRESHOLD", "OUT_STRIDES",
+           "CALIBRATION_THRESHOLDS", "CALIBRATION_MIN_AREAS"]
 
 CHECKPOINT_FORMAT = "sadnet_sfm.sam.v1"
 ATTENTION_MODES = ("both", "lws", "aesp")
@@ -55,6 +56,10 @@ STRIDE = 8
 OUT_STRIDES = (8, 4, 2)
 #: default threshold of the upsampled sROI probability R (``SamConfig.threshold``)
 DECISION_THRESHOLD = 0.5
+#: grid searched for ``SamConfig.threshold`` x ``min_area`` (original pixels) on training
+#: images (``pipelines/train_sam.py``, ``bench_sam.py calibrate``)
+CALIBRATION_THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.7, 0.8, 0.9)
+CALIBRATION_MIN_AREAS = (0, 40, 80, 160, 320)
 
 
 @dataclass(frozen=True)
