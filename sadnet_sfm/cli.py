@@ -333,23 +333,26 @@ def _sam_classes(text: str | None) -> tuple[str, ...] | None:
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     from .confs import merge, preset_values, read_config_file
+    from .sfm.config import nest_legacy_options
     from .sfm.pipeline import reconstruct, reconstruct_config_from_dict
 
-    values = _options(args, {
-        "matcher": "matcher", "mapper": "mapper", "max_image_size": "max_image_size",
-        "descriptor": "descriptor", "pairs": "pairs", "num_neighbors": "num_neighbors",
-        "orientation": "orientation", "expansion_min_inliers": "expansion_min_inliers",
-    })
+    values = _options(args, {"matcher": "matcher", "mapper": "mapper"})
+    features = _options(args, {"max_image_size": "max_image_size", "descriptor": "descriptor",
+                               "orientation": "orientation"})
+    pairs = _options(args, {"pairs": "selection", "num_neighbors": "num_neighbors",
+                            "expansion_min_inliers": "expansion_min_inliers",
+                            "screen": "screen"})
+    if args.screen_min_inliers is not None:
+        pairs["screening"] = {"min_inliers": args.screen_min_inliers}
+    if args.remove_outliers:
+        values["export"] = {"remove_outliers": True}
+    for group, given in (("features", features), ("pairs", pairs)):
+        if given:
+            values[group] = given
     if args.camera is not None:
         values["shared_camera"] = {"auto": None, "single": True, "per-image": False}[args.camera]
-    if args.screen is not None:
-        values["screen"] = args.screen
-    if args.screen_min_inliers is not None:
-        values["screening"] = {"min_inliers": args.screen_min_inliers}
     if getattr(args, "pose_refine", None) is not None:
         values["pose_refine"] = {"method": args.pose_refine}
-    if args.remove_outliers:
-        values["remove_outliers"] = True
     if args.refine_intrinsics is not None:
         values["refine_intrinsics"] = args.refine_intrinsics
     model, params = _camera(args)
@@ -357,7 +360,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         values["intrinsics"] = {"model": model or "PINHOLE", "params": params}
     base = preset_values("reconstruct", args.preset)
     if args.config is not None:
-        base = merge(base, read_config_file(args.config))
+        base = merge(base, nest_legacy_options(read_config_file(args.config)))
     conf = reconstruct_config_from_dict(merge(base, values))
     report = reconstruct(args.images, args.masks, args.out, conf, overwrite=args.overwrite,
                          resume=args.resume)

@@ -21,7 +21,7 @@ RECONSTRUCT: dict[str, dict[str, Any]] = {
     # the default: HDM in canonical frames + pair frames, incremental mapping, model check
     "hdm": {},
     # views matched as they are (no canonical / pair frames): only for sets taken upright
-    "hdm-upright": {"orientation": "upright"},
+    "hdm-upright": {"features": {"orientation": "upright"}},
     # HDM matches, GLOMAP's global mapper
     "hdm-global": {"mapper": "global"},
     # classical: OpenCV SIFT inside the masks, RootSIFT, mutual NN + ratio
@@ -77,10 +77,10 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
 def reconstruct_conf(name: str = "hdm", override: dict[str, Any] | None = None) -> Any:
     """:class:`~sadnet_sfm.sfm.config.ReconstructConfig` of preset ``name`` with
     ``override`` merged in."""
-    from sadnet_sfm.sfm.config import reconstruct_config_from_dict
+    from sadnet_sfm.sfm.config import nest_legacy_options, reconstruct_config_from_dict
 
     return reconstruct_config_from_dict(merge(preset_values("reconstruct", name),
-                                              override or {}))
+                                              nest_legacy_options(override or {})))
 
 
 def register_conf(name: str = "irvis", override: dict[str, Any] | None = None) -> Any:

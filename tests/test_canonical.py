@@ -11,6 +11,7 @@ import pytest
 
 from datasets.rotated import rotate_camera, rotate_image
 from sadnet_sfm.io.reference import CameraReference
+from sadnet_sfm.sfm.config import FeaturesConfig
 from sadnet_sfm.sroi.canonical import (
     Canonical,
     CanonicalConfig,
@@ -230,13 +231,13 @@ def test_dropped_views_say_why() -> None:
 
 
 def test_orientation_option_is_checked() -> None:
-    from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct_config_from_dict
+    from sadnet_sfm.sfm.pipeline import reconstruct_config_from_dict
 
     with pytest.raises(ValueError, match="orientation"):
-        ReconstructConfig(orientation="rotated")
+        FeaturesConfig(orientation="rotated")
     conf = reconstruct_config_from_dict({"orientation": "upright",
                                          "canonical": {"snap_deg": 10.0}})
-    assert conf.canonical.snap_deg == 10.0
+    assert conf.features.canonical.snap_deg == 10.0
     with pytest.raises(ValueError, match="unknown option"):
         reconstruct_config_from_dict({"canonical": {"snap": 1.0}})
 

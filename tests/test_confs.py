@@ -51,6 +51,7 @@ def test_cli_preset_then_file_then_flags(tmp_path, monkeypatch):
 
     monkeypatch.setattr("sadnet_sfm.sfm.pipeline.reconstruct", fake_reconstruct)
     config = tmp_path / "c.json"
+    # a flat option name of earlier releases ("num_neighbors") still loads into its group
     config.write_text(json.dumps({"mapper": "global", "verify": {"max_error_px": 3.0},
                                   "num_neighbors": 7}))
     code = cli.main(["reconstruct", str(tmp_path), "--masks", str(tmp_path),
@@ -59,7 +60,7 @@ def test_cli_preset_then_file_then_flags(tmp_path, monkeypatch):
     assert code == 2
     conf = seen["conf"]
     assert conf.matcher == "sift" and conf.mapper == "global"  # preset, file
-    assert conf.verify.max_error_px == 3.0 and conf.num_neighbors == 9  # file, flag wins
+    assert conf.verify.max_error_px == 3.0 and conf.pairs.num_neighbors == 9  # file, flag wins
     assert conf.verify.min_num_inliers == ReconstructConfig().verify.min_num_inliers
 
 

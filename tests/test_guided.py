@@ -13,7 +13,7 @@ import pytest
 
 from sadnet_sfm.io.reference import load_reference
 from sadnet_sfm.scenes.synthetic import render_scene, scene_config, write_scene
-from sadnet_sfm.sfm.config import ReconstructConfig
+from sadnet_sfm.sfm.config import CheckConfig, ReconstructConfig
 from sadnet_sfm.sfm.evaluate import pose_error
 from sadnet_sfm.sfm.guided import GuidedConfig, guided_pair_matches
 from sadnet_sfm.sfm.mapping import MappingConfig
@@ -57,7 +57,8 @@ def test_twelve_views_30_deg_apart_join_one_model(tmp_path: Path) -> None:
     # several models (3 to 6 views in the largest); reconstruct's guided fallback joins them
     scene = write_scene(render_scene(scene_config(num_views=12, seed=0)), tmp_path / "scene")
     conf = ReconstructConfig(mapping=MappingConfig(num_threads=1))
-    off = dataclasses.replace(conf, guided_fallback=GuidedConfig(min_model_fraction=0.0))
+    off = dataclasses.replace(conf, check=CheckConfig(
+        guided_fallback=GuidedConfig(min_model_fraction=0.0)))
     try:
         first = reconstruct(scene / "images", scene / "masks", tmp_path / "off", off).num_registered
     except ReconstructionError:

@@ -11,6 +11,7 @@ import pytest
 from sadnet_sfm.cli import build_parser
 from sadnet_sfm.matching.hol import hol_descriptors
 from sadnet_sfm.matching.pairs import ScreenConfig, grid_subsample, screen_pairs
+from sadnet_sfm.sfm.config import PairsConfig
 from sadnet_sfm.sfm.pipeline import (
     SFM_HDM,
     ReconstructConfig,
@@ -114,11 +115,11 @@ def test_screen_config_rejects_bad_values(values, option):
 
 def test_reconstruct_config_screen_options():
     conf = reconstruct_config_from_dict({"screen": True, "screening": {"min_inliers": 20}})
-    assert conf.screen and conf.screening == ScreenConfig(min_inliers=20)
+    assert conf.pairs.screen and conf.pairs.screening == ScreenConfig(min_inliers=20)
     with pytest.raises(ValueError, match="bogus"):
         reconstruct_config_from_dict({"screening": {"bogus": 1}})
     with pytest.raises(ValueError, match="screening"):
-        ReconstructConfig(screening={"min_inliers": 20})  # type: ignore[arg-type]
+        PairsConfig(screening={"min_inliers": 20})  # type: ignore[arg-type]
 
 
 def test_cli_screen_flags():
@@ -134,7 +135,7 @@ def test_cli_screen_flags():
 def test_reconstruct_with_screen(tmp_path, corner_scene):
     scene = corner_scene(tmp_path / "scene")
     out = tmp_path / "out"
-    conf = ReconstructConfig(matcher="hdm", screen=True)
+    conf = ReconstructConfig(matcher="hdm", pairs=PairsConfig(screen=True))
     rep = reconstruct(scene["images"], scene["masks"], out, conf)
     assert rep.num_registered == 6
     assert rep.extra["num_candidate_pairs"] == 15

@@ -11,8 +11,10 @@ import numpy as np
 import pycolmap
 import pytest
 
+from sadnet_sfm.sfm.config import CheckConfig, ExportConfig, FeaturesConfig, PairsConfig
 from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct, reconstruct_config_from_dict
+from sadnet_sfm.sroi.canonical import CanonicalConfig
 
 OUTPUTS = ("database.db", "pairs.txt", "sparse/0/images.bin", "points.ply", "points.glb",
            "report.json", "config.json")
@@ -49,7 +51,8 @@ def test_reconstruct_recovers_cameras(scene, tmp_path, conf, centre_error):
 
 def test_keypoints_written_in_original_pixels(scene, tmp_path):
     out = tmp_path / "out"
-    conf = ReconstructConfig(matcher="sift", max_image_size=160)  # half resolution
+    # half resolution
+    conf = ReconstructConfig(matcher="sift", features=FeaturesConfig(max_image_size=160))
     reconstruct(scene["images"], scene["masks"], out, conf)
     with pycolmap.Database.open(out / "database.db") as db:
         kps = np.concatenate(
@@ -73,13 +76,24 @@ def test_config_from_dict():
     assert conf.mapping.min_num_matches == 20 and conf.verify.max_error_px == 3
     with pytest.raises(ValueError, match="unknown option"):
         reconstruct_config_from_dict({"matchr": "sift"})
-    with pytest.raises(ValueError, match="unknown option.*'dleta'.*at 'hdm'"):
-        reconstruct_config_from_dict({"hdm": {"dleta": 1}})
+    with pytest.raises(ValueError, match="unknown option.*'dleta'.*at 'matching.hdm'"):
+        reconstruct_config_from_dict({"matching": {"hdm": {"dleta": 1}}})
     # one recursive from_dict builds every nested stage option, at any depth
-    assert reconstruct_config_from_dict({"canonical": {"max_features": 99},
-                                         "pose_refine": {"method": "sift"}}) == ReconstructConfig(
-        canonical=dataclasses.replace(ReconstructConfig().canonical, max_features=99),
+    nested = reconstruct_config_from_dict({"features": {"canonical": {"max_features": 99}},
+                                           "pose_refine": {"method": "sift"}})
+    assert nested == ReconstructConfig(
+        features=FeaturesConfig(canonical=dataclasses.replace(CanonicalConfig(),
+                                                              max_features=99)),
         pose_refine=dataclasses.replace(ReconstructConfig().pose_refine, method="sift"))
+    # the flat options of earlier releases' config.json files land in their groups
+    flat = reconstruct_config_from_dict({"canonical": {"max_features": 99}, "pairs": "retrieval",
+                                         "silhouette_check": False, "remove_outliers": True,
+                                         "pose_refine": {"method": "sift"}})
+    assert flat == dataclasses.replace(nested, pairs=PairsConfig(selection="retrieval"),
+                                       check=CheckConfig(silhouette=False),
+                                       export=ExportConfig(remove_outliers=True))
+    with pytest.raises(ValueError, match="given twice"):
+        reconstruct_config_from_dict({"stride": 6, "features": {"stride": 4}})
     with pytest.raises(ValueError, match="matcher"):
         ReconstructConfig(matcher="loftr")
 
@@ -102,7 +116,7 @@ def test_fox_first_12_views(tmp_path, matcher, centre_error):
         (masks / f"{n}.png").symlink_to((FOX / "masks" / f"{n}.png").resolve())
     frames = json.loads((FOX / "transforms.json").read_text())["frames"]
     centres = {Path(f["file_path"]).name: np.array(f["transform_matrix"])[:3, 3] for f in frames}
-    conf = ReconstructConfig(matcher=matcher, max_image_size=1024)
+    conf = ReconstructConfig(matcher=matcher, features=FeaturesConfig(max_image_size=1024))
     rep = reconstruct(images, masks, tmp_path / "out", conf)
     assert rep.num_registered == 12
     assert rep.object_fraction > 0.95
@@ -133,7 +147,7 @@ def test_strongest_keeps_the_top_fraction_of_candidates():
     np.testing.assert_array_equal(keep, [True, True, False, True, False, False])
     assert not strongest(scores, np.zeros(6, bool), 0.5).any()
     with pytest.raises(ValueError, match="keypoint_fraction"):
-        ReconstructConfig(keypoint_fraction=0.0)
+        FeaturesConfig(keypoint_fraction=0.0)
 
 
 def test_empty_mask_is_reported(tmp_path, caplog):
@@ -212,8 +226,8 @@ def test_retrieval_pairs_are_expanded_through_verified_neighbours(tmp_path, corn
     scene = corner_scene(tmp_path / "scene", n_images=8)
     runs = {}
     for name, expand in (("on", 30), ("off", 0)):
-        conf = ReconstructConfig(matcher="hdm", pairs="retrieval", num_neighbors=1,
-                                 expansion_min_inliers=expand)
+        conf = ReconstructConfig(matcher="hdm", pairs=PairsConfig(
+            selection="retrieval", num_neighbors=1, expansion_min_inliers=expand))
         out = tmp_path / name
         runs[name] = (reconstruct(scene["images"], scene["masks"], out, conf),
                       len((out / "pairs.txt").read_text().split("\n")))
@@ -232,7 +246,8 @@ def test_resumed_run_reads_the_expanded_pairs_back(tmp_path, corner_scene, caplo
     """A run resumed after its matching finished reads the pairs the expansion added from
     matches.h5 instead of matching them again, and ends with the same model."""
     scene = corner_scene(tmp_path / "scene", n_images=8)
-    conf = ReconstructConfig(matcher="hdm", pairs="retrieval", num_neighbors=1,
+    conf = ReconstructConfig(matcher="hdm", pairs=PairsConfig(selection="retrieval",
+                                                              num_neighbors=1),
                              mapping=MappingConfig(num_threads=1))
     out = tmp_path / "out"
     first = reconstruct(scene["images"], scene["masks"], out, conf)

@@ -18,6 +18,7 @@ import pycolmap
 import pytest
 
 from sadnet_sfm.cli import main
+from sadnet_sfm.sfm.config import FeaturesConfig
 from sadnet_sfm.sfm.database import read_database
 from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct
@@ -191,7 +192,8 @@ def test_resume_with_other_options_names_the_file_and_touches_nothing(reference,
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
     with pytest.raises(StageMismatchError, match=r"features\.h5.*stride.*--overwrite"):
         reconstruct(scene / "images", scene / "masks", out,
-                    ReconstructConfig(stride=6, mapping=CONF.mapping), resume=True)
+                    ReconstructConfig(features=FeaturesConfig(stride=6), mapping=CONF.mapping),
+                    resume=True)
     mapping = MappingConfig(num_threads=1, min_num_matches=20)
     with pytest.raises(StageMismatchError, match=r"stages\.json.*min_num_matches"):
         reconstruct(scene / "images", scene / "masks", out,

@@ -12,6 +12,7 @@ import pytest
 from datasets.multiview import multiview_root, prepare_lego
 from datasets.rotated import rotate_set
 from sadnet_sfm.scenes.synthetic import render_scene, scene_config, write_scene
+from sadnet_sfm.sfm.config import FeaturesConfig
 from sadnet_sfm.sfm.evaluate import evaluate_output
 from sadnet_sfm.sfm.mapping import MappingConfig
 from sadnet_sfm.sfm.pipeline import ReconstructConfig, reconstruct
@@ -33,7 +34,7 @@ def rolled_demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
     scene = write_scene(render_scene(scene_config(roll_deg=360.0, distance_range=2.0)),
                         tmp / "scene")
     return _run(scene / "images", scene / "masks", scene / "reference.json", tmp / "ours",
-                ReconstructConfig(orientation="auto"))
+                ReconstructConfig(features=FeaturesConfig(orientation="auto")))
 
 
 def test_demo_scene_with_roll_and_distance_registers_every_view(rolled_demo: dict) -> None:
@@ -63,7 +64,7 @@ def test_lego_with_a_third_rotated(tmp_path_factory: pytest.TempPathFactory) -> 
     angles = rotate_set(up.images_dir, up.masks_dir, up.reference, tmp / "rot", fill=128)
     assert len(angles) == 17
     rep = _run(tmp / "rot" / "images", tmp / "rot" / "masks", tmp / "rot" / "reference.json",
-               tmp / "ours", ReconstructConfig(orientation="auto",
+               tmp / "ours", ReconstructConfig(features=FeaturesConfig(orientation="auto"),
                                  mapping=MappingConfig(num_threads=1)))
     assert rep["num_registered"] == 50, rep["extra"].get("dropped_views")
     assert rep["pose_error"]["num_compared"] == 50
@@ -83,7 +84,7 @@ def test_demo_views_rotated_among_upright_ones(tmp_path_factory: pytest.TempPath
     upright = CanonicalConfig(upright_fraction=1.0)
     rot = tmp / "rot"
     rep = _run(rot / "images", rot / "masks", rot / "reference.json", tmp / "ours",
-               ReconstructConfig(orientation="auto", canonical=upright))
+               ReconstructConfig(features=FeaturesConfig(orientation="auto", canonical=upright)))
     assert rep["extra"]["canonical"]["warped"] == {}
     assert rep["extra"]["canonical"]["num_pair_frames"] >= 6
     assert rep["num_registered"] == 24, rep["extra"].get("dropped_views")
@@ -91,5 +92,5 @@ def test_demo_views_rotated_among_upright_ones(tmp_path_factory: pytest.TempPath
     assert rep["pose_error"]["rotation_deg_median"] <= 0.25  # measured 0.15
     off = dataclasses.replace(upright, pair_frames=False)
     rep = _run(rot / "images", rot / "masks", rot / "reference.json", tmp / "off",
-               ReconstructConfig(orientation="auto", canonical=off))
+               ReconstructConfig(features=FeaturesConfig(orientation="auto", canonical=off)))
     assert rep["num_registered"] <= 22

@@ -291,7 +291,7 @@ def screen_pairs(
 ) -> tuple[list[Pair], dict[Pair, int]]:
     """The pairs worth a full match, by HDM on a subsample of each image's grid points.
 
-    Not a lossless screen, hence off by default (``ReconstructConfig.screen``): the pairs
+    Not a lossless screen, hence off by default (``ReconstructConfig.pairs.screen``): the pairs
     that verify with few inliers cannot be told from pairs that do not overlap on a
     subsample, and dropping them costs accuracy (see ``ScreenConfig.min_inliers``).
 

@@ -61,11 +61,12 @@ class HDMBackend:
                 conf: ReconstructConfig, timings: dict[str, float]) -> FeatureSet:
         """Features of every image in its canonical frame and of the pairs' extra frames;
         ``timings["canonical"]`` is the cost of the frames (orientation "auto")."""
-        descriptor = get_descriptor(conf.descriptor)
+        descriptor = get_descriptor(conf.features.descriptor)
         dim = int(descriptor.dim)
-        if conf.orientation != "auto":
+        if conf.features.orientation != "auto":
             def upright(n: str) -> tuple[Any, np.ndarray, np.ndarray]:
-                grey, scale, mask = read_working(images_dir, n, masks[n], conf.max_image_size)
+                grey, scale, mask = read_working(images_dir, n, masks[n],
+                                                 conf.features.max_image_size)
                 return hdm_image_features(images_dir, n, grey, scale, mask, masks[n],
                                           descriptor, dim, conf, Canonical())
 
@@ -101,12 +102,12 @@ class HDMBackend:
 
     def screen(self, pairs: list[Pair], fs: FeatureSet, cameras: dict[str, Any],
                conf: ReconstructConfig) -> list[Pair] | None:
-        """``pairs`` left after the screening pass (``conf.screen``); None = not screened."""
-        if not conf.screen or not pairs:
+        """``pairs`` left after the screening pass (``conf.pairs.screen``); None = not screened."""
+        if not conf.pairs.screen or not pairs:
             return None
         base = {n: fs.feats[(n, None)] for n in fs.keypoints}
-        kept, _ = screen_pairs(pairs, base, fs.keypoints, cameras, conf.hdm, conf.screening,
-                               conf.verify, conf.num_workers)
+        kept, _ = screen_pairs(pairs, base, fs.keypoints, cameras, conf.matching.hdm,
+                               conf.pairs.screening, conf.verify, conf.num_workers)
         return kept
 
     def match(self, fs: FeatureSet, pair: Pair,
@@ -114,11 +115,11 @@ class HDMBackend:
         """Matches int64 (K, 2) into ``fs.keypoints`` and their S, float32 (K,): the pair
         in the canonical frames, then in each extra frame it has (other keypoint rows)."""
         a, b = pair
-        found = [hdm_match(fs.feats[(a, None)], fs.feats[(b, None)], conf.hdm)]
+        found = [hdm_match(fs.feats[(a, None)], fs.feats[(b, None)], conf.matching.hdm)]
         extra = fs.pair_frames.get(pair, []) + [
             (kb, ka) for ka, kb in fs.pair_frames.get((b, a), [])]
         for ka, kb in extra:
-            m, sc = hdm_match(fs.feats[ka], fs.feats[kb], conf.hdm)
+            m, sc = hdm_match(fs.feats[ka], fs.feats[kb], conf.matching.hdm)
             found.append((m + np.array([fs.offsets[ka], fs.offsets[kb]], m.dtype), sc))
         if len(found) == 1:
             return found[0]
@@ -135,8 +136,8 @@ class SIFTBackend:
         """RootSIFT keypoints of every image inside its mask (``timings`` unused)."""
 
         def sift(n: str) -> tuple[Any, np.ndarray, np.ndarray]:
-            grey, scale, mask = read_working(images_dir, n, masks[n], conf.max_image_size)
-            found = detect_rootsift(grey, mask, conf.sift_max_features)
+            grey, scale, mask = read_working(images_dir, n, masks[n], conf.features.max_image_size)
+            found = detect_rootsift(grey, mask, conf.features.sift_max_features)
             xy_orig = ((found.keypoints + 0.5) / scale - 0.5).astype(np.float32)
             inside = inside_mask(masks[n], xy_orig)
             return found.descriptors[inside], xy_orig[inside], found.descriptors[inside]
@@ -157,7 +158,7 @@ class SIFTBackend:
     def match(self, fs: FeatureSet, pair: Pair,
               conf: ReconstructConfig) -> tuple[np.ndarray, np.ndarray]:
         """Mutual NN + ratio matches int64 (K, 2); the scores are ones (no S)."""
-        m = match_mutual_ratio(fs.sift[pair[0]], fs.sift[pair[1]], conf.sift_ratio)
+        m = match_mutual_ratio(fs.sift[pair[0]], fs.sift[pair[1]], conf.matching.sift_ratio)
         return m, np.ones(len(m), np.float32)
 
 
@@ -243,24 +244,25 @@ def hdm_image_features(images_dir: Path, name: str, grey: np.ndarray, scale: flo
     if canon.is_identity:
         M = None
     else:
-        grey, mask, M = canonical_warp(grey, mask, canon, conf.canonical,
+        grey, mask, M = canonical_warp(grey, mask, canon, conf.features.canonical,
                                        max_side=2 * max(grey.shape))
         work_scale = float(np.hypot(M[0, 0], M[1, 0]))
-    f = extract_features(grey, mask, descriptor, conf.stride, conf.refine, conf.min_coverage)
+    fc = conf.features
+    f = extract_features(grey, mask, descriptor, fc.stride, fc.refine, fc.min_coverage)
     f.scale = scale
     if M is None:
         kps = f.keypoints_original()
     else:
         kps = (to_source(f.keypoints, M) + 0.5) / scale - 0.5
     total = scale * work_scale  # working-frame px per original px
-    if conf.refine_original and total < 1.0 and conf.refine == "dog":
+    if fc.refine_original and total < 1.0 and fc.refine == "dog":
         full, _ = read_grey(images_dir / name, None)
-        kps = refine_keypoints(full, kps, conf.stride / 4.0 / total, max(1, round(0.5 / total)))
+        kps = refine_keypoints(full, kps, fc.stride / 4.0 / total, max(1, round(0.5 / total)))
     # The grid lives on the resized (and warped) mask; keep only points whose
     # original-resolution pixel is in the original mask: every observation is an object pixel.
     inside = inside_mask(orig_mask, kps)
-    if conf.keypoint_fraction < 1.0 and f.scores is not None:
-        inside &= strongest(f.scores, inside, conf.keypoint_fraction)
+    if conf.features.keypoint_fraction < 1.0 and f.scores is not None:
+        inside &= strongest(f.scores, inside, conf.features.keypoint_fraction)
     f = f.subset(inside)
     desc = f.descriptors if f.descriptors is not None else np.zeros((0, dim), np.float32)
     return f, kps[inside].astype(np.float32), desc
@@ -273,15 +275,15 @@ def canonical_frames(images_dir: Path, names: list[str], masks: dict[str, np.nda
     canonical`), with a summary for the report."""
 
     def load(n: str) -> tuple[np.ndarray, float, np.ndarray, CoarseFeatures]:
-        grey, scale, mask = read_working(images_dir, n, masks[n], conf.max_image_size)
+        grey, scale, mask = read_working(images_dir, n, masks[n], conf.features.max_image_size)
         # uint8 keeps the grey exactly (read_grey divides 8-bit values by 255)
         g8 = np.rint(grey * 255.0).astype(np.uint8)
-        return g8, scale, mask, coarse_features(g8, mask, conf.canonical)
+        return g8, scale, mask, coarse_features(g8, mask, conf.features.canonical)
 
     loaded = parallel_map(load, names, conf.num_workers, "coarse", "img")
-    edges = pair_similarities([x[3] for x in loaded], conf.canonical)
-    canon = average_similarities(len(names), edges, conf.canonical)
-    extra_frames = pair_frames(edges, canon, conf.canonical)
+    edges = pair_similarities([x[3] for x in loaded], conf.features.canonical)
+    canon = average_similarities(len(names), edges, conf.features.canonical)
+    extra_frames = pair_frames(edges, canon, conf.features.canonical)
     frames = {n: c for n, c in zip(names, canon, strict=True)}
     moved = {n: [round(c.angle_deg, 2), round(c.scale, 4)] for n, c in frames.items()
              if not c.is_identity}

@@ -45,15 +45,14 @@ Pair = tuple[str, str]
 FrameKey = tuple[str, Canonical | None]  # (image, extra frame); None = its canonical frame
 
 # options of ReconstructConfig that each stage's output depends on
-_FEATURE_KEYS = {"hdm": ("matcher", "max_image_size", "stride", "descriptor", "refine",
-                         "min_coverage", "refine_original", "keypoint_fraction", "orientation"),
-                 "sift": ("matcher", "max_image_size", "sift_max_features")}
-_MATCH_KEYS = ("pairs", "max_exhaustive", "num_neighbors", "expansion_min_inliers",
-               "expansion_rounds")
+_FEATURE_KEYS = {"hdm": ("max_image_size", "stride", "descriptor", "refine", "min_coverage",
+                         "refine_original", "keypoint_fraction", "orientation"),
+                 "sift": ("max_image_size", "sift_max_features")}
+_PAIR_KEYS = ("selection", "max_exhaustive", "num_neighbors", "expansion_min_inliers",
+              "expansion_rounds")
 _DATABASE_KEYS = ("verification", "verify", "shared_camera", "intrinsics")
-_MAPPING_KEYS = ("mapper", "mapping", "refine_intrinsics", "intrinsics", "silhouette_check",
-                 "guided_fallback", "pose_refine", "remove_outliers", "outlier_nb_neighbors",
-                 "outlier_std_ratio")
+_MAPPING_KEYS = ("mapper", "mapping", "refine_intrinsics", "intrinsics", "check", "pose_refine",
+                 "export")
 
 
 class StageMismatchError(ValueError):
@@ -99,20 +98,22 @@ def stage_values(conf: dict[str, Any], fingerprint: dict[str, Any]) -> dict[str,
     holding the previous one's hash (the first the package version and the inputs);
     ``conf`` = the resolved ReconstructConfig as a dict."""
     hdm = conf["matcher"] == "hdm"
-    feats = {k: conf[k] for k in _FEATURE_KEYS[conf["matcher"]]}
-    if hdm and conf["orientation"] == "auto":
-        feats["canonical"] = conf["canonical"]
+    fconf, pconf = conf["features"], conf["pairs"]
+    feats = {"matcher": conf["matcher"], **{k: fconf[k] for k in _FEATURE_KEYS[conf["matcher"]]}}
+    if hdm and fconf["orientation"] == "auto":
+        feats["canonical"] = fconf["canonical"]
     # the package version: a run resumed by another release of this code starts afresh
     features = {"stage": "features", "version": __version__, "inputs": fingerprint,
                 "options": feats}
-    match = {k: conf[k] for k in _MATCH_KEYS}
+    match = {k: pconf[k] for k in _PAIR_KEYS}
     if hdm:
-        match.update(hdm=conf["hdm"], screen=conf["screen"])
-        if conf["screen"]:
-            match.update(screening=conf["screening"])
+        match.update(hdm=conf["matching"]["hdm"], screen=pconf["screen"])
+        if pconf["screen"]:
+            match.update(screening=pconf["screening"])
     else:
-        match["sift_ratio"] = conf["sift_ratio"]
-    if (hdm and conf["screen"]) or (conf["expansion_min_inliers"] and conf["expansion_rounds"]):
+        match["sift_ratio"] = conf["matching"]["sift_ratio"]
+    if (hdm and pconf["screen"]) or (pconf["expansion_min_inliers"]
+                                     and pconf["expansion_rounds"]):
         match["verify"] = conf["verify"]  # the screening and the expansion verify pairs
     matches = {"stage": "matches", "features": stage_hash(features), "options": match}
     database = {"stage": "database", "matches": stage_hash(matches),

@@ -62,8 +62,8 @@ def pairs_stage(fs: FeatureSet, names: list[str], cameras: dict[str, Any], out_d
     screening): exhaustive or retrieval, screened when asked, plus every pair that asked for
     a frame of its own (those overlap even if the retrieval or the screening left them out)."""
     t = time.perf_counter()
-    pairs = select_pairs(names, lambda: vlad_descriptors(fs.local_descs), conf.max_exhaustive,
-                         conf.num_neighbors, mode=conf.pairs)
+    pairs = select_pairs(names, lambda: vlad_descriptors(fs.local_descs), conf.pairs.max_exhaustive,
+                         conf.pairs.num_neighbors, mode=conf.pairs.selection)
     fs.local_descs.clear()
     num_candidates = len(pairs)
     screened = backend_for(conf).screen(pairs, fs, cameras, conf)
@@ -116,23 +116,24 @@ def expansion_stage(fs: FeatureSet, names: list[str], pairs: list[Pair], store: 
     pair of ``names`` or the expansion is off."""
     out = Expansion(list(pairs))
     complete = len(pairs) == len(names) * (len(names) - 1) // 2
-    if complete or not (conf.expansion_min_inliers and conf.expansion_rounds):
+    if complete or not (conf.pairs.expansion_min_inliers and conf.pairs.expansion_rounds):
         return out
     tried = {frozenset(p) for p in pairs}
     new = list(pairs)
-    for _ in range(conf.expansion_rounds):
+    for _ in range(conf.pairs.expansion_rounds):
         found = {p: store.found[p][0] for p in new if len(store.found[p][0])}
         out.geometries.update(estimate_two_view_geometries(
             cameras, fs.keypoints, found, conf.verify, False, conf.num_workers))
         out.checked.update(new)
         inliers = {p: len(g.inlier_matches) for p, g in out.geometries.items()}
-        new = transitive_pairs(names, inliers, tried, conf.expansion_min_inliers)
+        new = transitive_pairs(names, inliers, tried, conf.pairs.expansion_min_inliers)
         if not new:
             break
         out.rounds += 1
         out.added += len(new)
         logger.info("pairs: expansion round %d: %d pairs (images verified with a common "
-                    "third by >= %d inliers)", out.rounds, len(new), conf.expansion_min_inliers)
+                    "third by >= %d inliers)", out.rounds, len(new),
+                    conf.pairs.expansion_min_inliers)
         tried.update(frozenset(p) for p in new)
         out.pairs += new
         store.load(new)
@@ -204,7 +205,7 @@ def map_stage(database: Path, images_dir: Path, out_dir: Path, names: list[str],
     refinement, export and ``report.json`` from a verified ``database``; ``verified`` =
     inliers per pair; ``method`` names the run in the report (None: from ``conf``);
     ``descriptors``: the database keypoints' descriptors per image, for the guided
-    re-matching fallback of a model that leaves views out (``conf.guided_fallback``,
+    re-matching fallback of a model that leaves views out (``conf.check.guided_fallback``,
     :func:`sadnet_sfm.sfm.guided.map_with_guided_fallback`; None = no fallback).
     Raises ReconstructionError when no model was produced."""
     best_inliers: dict[str, int] = {}
@@ -216,11 +217,11 @@ def map_stage(database: Path, images_dir: Path, out_dir: Path, names: list[str],
     mapping = mapping_options(conf)
     logger.info("mapping (%s) from %s", conf.mapper, database)
     try:
-        if conf.silhouette_check and masks_dir is not None and descriptors is not None:
+        if conf.check.silhouette and masks_dir is not None and descriptors is not None:
             recs, extra["silhouette_check"] = map_with_guided_fallback(
                 database, images_dir, out_dir, masks, descriptors, conf.mapper, mapping,
-                conf.guided_fallback, conf.num_workers)
-        elif conf.silhouette_check and masks_dir is not None:
+                conf.check.guided_fallback, conf.num_workers)
+        elif conf.check.silhouette and masks_dir is not None:
             recs, extra["silhouette_check"] = map_with_silhouette_check(
                 database, images_dir, out_dir, masks, conf.mapper, mapping
             )
@@ -243,9 +244,9 @@ def map_stage(database: Path, images_dir: Path, out_dir: Path, names: list[str],
         info = export_points(
             recs[0],
             out_dir,
-            conf.remove_outliers,
-            conf.outlier_nb_neighbors,
-            conf.outlier_std_ratio,
+            conf.export.remove_outliers,
+            conf.export.outlier_nb_neighbors,
+            conf.export.outlier_std_ratio,
         )
         extra["num_exported_points"] = info["num_points"]
         timings["export"] = time.perf_counter() - t
