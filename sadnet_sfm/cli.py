@@ -236,6 +236,7 @@ def _add_viz(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--baseline", type=Path, default=None,
                    help="a baseline output folder to compare with (e.g. OUT_DEMO/baseline)")
     _add_recorded_inputs(p)
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier viewer.html")
 
 
 def _add_mesh(sub: argparse._SubParsersAction) -> None:
@@ -254,6 +255,8 @@ def _add_mesh(sub: argparse._SubParsersAction) -> None:
                    help="also write OUT/mesh_views.jpg: this many views, each photo beside "
                    "the mesh rendered by its camera (default 0: none)")
     _add_recorded_inputs(p)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier mesh.ply / mesh.glb / mesh_views.jpg")
 
 
 def _add_segment(sub: argparse._SubParsersAction) -> None:
@@ -512,9 +515,18 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _keep_earlier(out: Path, names: tuple[str, ...], overwrite: bool, command: str) -> None:
+    """Refuse to replace files an earlier ``command`` wrote into ``out`` unless --overwrite."""
+    found = [n for n in names if (Path(out) / n).exists()]
+    if found and not overwrite:
+        raise FileExistsError(f"{Path(out) / found[0]} exists (an earlier `sadnet-sfm "
+                              f"{command}`); pass --overwrite to replace it")
+
+
 def cmd_viz(args: argparse.Namespace) -> int:
     from .handoff.viewer import write_viewer
 
+    _keep_earlier(args.out, ("viewer.html",), args.overwrite, "viz")
     print(write_viewer(args.out, baseline_dir=args.baseline, images_dir=args.images,
                        masks_dir=args.masks))
     return 0
@@ -527,6 +539,7 @@ def cmd_mesh(args: argparse.Namespace) -> int:
     conf = from_dict(MeshConfig, _options(args, {
         "resolution": "resolution", "max_outside_fraction": "max_outside_fraction",
         "trim_unseen": "trim_unseen"}))
+    _keep_earlier(args.out, ("mesh.ply", "mesh.glb", "mesh_views.jpg"), args.overwrite, "mesh")
     res = mesh_reconstruction(args.out, conf, images_dir=args.images, masks_dir=args.masks)
     write_mesh_report(Path(args.out), res)
     if args.pictures > 0:
