@@ -72,8 +72,11 @@ def test_masks_naming_and_shape(tmp_path):
     assert mask_path_for(tmp_path / "masks", "other.jpg").name == "other.png"
     with pytest.raises(FileNotFoundError, match="missing.jpg.png"):
         mask_path_for(tmp_path / "masks", "missing.jpg")
-    with pytest.raises(ValueError, match=r"img.jpg.png.*\(6, 8\).*\(12, 16\)"):
+    with pytest.raises(ValueError, match=r"img.jpg.png.*\(6, 8\).*\(12, 16\).*nearest"):
         read_mask(p, (12, 16))
+    # a mask of the image turned by 90 deg (a sideways-stored phone photo): say so
+    with pytest.raises(ValueError, match=r"\(6, 8\).*\(8, 6\).*EXIF orientation"):
+        read_mask(p, (8, 6))
 
 
 def test_camera_for_image(tmp_path):

@@ -141,11 +141,16 @@ def read_mask(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndar
         arr = np.asarray(img)
         mask = (arr.max(axis=-1) if arr.ndim == 3 else arr) > 0
     if shape is not None and tuple(mask.shape) != tuple(shape[:2]):
-        raise ValueError(
-            f"mask {path} has size (H, W) = {tuple(mask.shape)} but its image has "
-            f"{tuple(shape[:2])}; masks must have the size of the original image "
-            "(resize the mask with nearest-neighbour interpolation)"
-        )
+        if tuple(mask.shape) == tuple(shape[:2])[::-1]:
+            hint = ("the mask is the image turned by 90 deg: a phone photo stored sideways "
+                    "with an EXIF orientation tag shows upright in viewers, but COLMAP and "
+                    "this tool read the stored pixels; draw or rotate the mask on the stored "
+                    "pixels (or save the photos upright first, e.g. `mogrify -auto-orient`)")
+        else:
+            hint = ("masks must have the size of the original image (resize the mask with "
+                    "nearest-neighbour interpolation)")
+        raise ValueError(f"mask {path} has size (H, W) = {tuple(mask.shape)} but its image "
+                         f"has {tuple(shape[:2])}; {hint}")
     return mask.astype(bool)
 
 
