@@ -474,3 +474,26 @@ def test_examples_method_dispatches_to_the_sam_fine_tuning(scene: Path, tmp_path
     assert report["images"]["0005.png"]["source"] == "examples"
     assert np.array_equal(np.asarray(Image.open(out / "0002.png.png")) > 0, drawn > 0)
     assert (np.asarray(Image.open(out / "0005.png.png")) > 0).all()
+
+
+def test_carve_votes_with_a_budget_keep_what_the_full_count_keeps() -> None:
+    """The early drop of ``carve_votes(..., budget)`` (the mesh hull's) keeps exactly the
+    points the full count keeps at that tolerance; a point off-image is no evidence."""
+    from sadnet_sfm.segment.multiview import carve_votes, vote_keeps
+
+    rng = np.random.default_rng(0)
+    inside = rng.random((9, 500)) < 0.9  # per view: the point projects into the image
+    miss = inside & (rng.random((9, 500)) < 0.15)
+
+    def lookup(i: int, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = pts[:, 0].astype(int)
+        return inside[i, idx], miss[i, idx]
+
+    pts = np.stack([np.arange(500.0), np.zeros(500), np.zeros(500)], axis=1)
+    seen, misses = carve_votes(pts, range(9), lookup)
+    assert np.array_equal(seen, inside.sum(0)) and np.array_equal(misses, miss.sum(0))
+    for tol in (0.0, 0.2, 0.35):
+        budget = int(np.floor(tol * 9 + 1e-9))
+        s2, m2 = carve_votes(pts, range(9), lookup, budget)
+        assert np.array_equal(vote_keeps(s2, m2, tol, 3), vote_keeps(seen, misses, tol, 3))
+    assert vote_keeps(np.array([20]), np.array([7]), 0.35, 3)[0]  # 0.35 x 20 = 7 misses

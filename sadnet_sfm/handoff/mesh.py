@@ -6,7 +6,8 @@ Stages (each a function below):
 1. :func:`visual_hull`: a voxel grid over the object points' box, carved by the
    silhouettes: a voxel is removed when it projects (through the real camera model,
    distortion included) outside the (slightly dilated) mask of more than
-   ``max_outside_fraction`` of the views that see it;
+   ``max_outside_fraction`` of the views that see it (the vote of
+   :func:`sadnet_sfm.segment.multiview.carve_votes`, shared with ``segment``'s hull);
 2. :func:`hull_samples`: points on the hull's surface (the 0.5 level of the smoothed
    occupancy) with outward normals (minus its gradient);
 3. :func:`poisson_mesh`: screened Poisson (open3d) on the hull samples plus the object
@@ -33,6 +34,8 @@ from typing import Any
 import cv2  # before pycolmap (PNG writing)
 import numpy as np
 import pycolmap
+
+from sadnet_sfm.segment.multiview import carve_votes, vote_keeps
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -169,27 +172,21 @@ def visual_hull(views: list[View], lo: np.ndarray, hi: np.ndarray,
     if conf.mask_dilation_px > 0:
         k = 2 * conf.mask_dilation_px + 1
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-    n = int(np.prod(shape))
-    alive = np.arange(n)
-    outside = np.zeros(n, np.int32)
-    seen = np.zeros(n, np.int32)
+    masks = [view.mask if kernel is None else
+             cv2.dilate(view.mask.astype(np.uint8), kernel).astype(bool) for view in views]
+
+    def lookup(i: int, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cr, ok = _project(views[i], xyz)
+        inside = np.zeros(len(xyz), bool)
+        inside[ok] = masks[i][cr[ok, 1], cr[ok, 0]]
+        return ok, ok & ~inside
+
+    idx = np.indices(tuple(shape)).reshape(3, -1).T
     budget = max(0, int(np.floor(conf.max_outside_fraction * len(views))))
-    for view in views:
-        mask = view.mask if kernel is None else cv2.dilate(view.mask.astype(np.uint8),
-                                                            kernel).astype(bool)
-        idx = np.stack(np.unravel_index(alive, shape), axis=1)
-        cr, ok = _project(view, origin + idx * step)
-        inside = np.zeros(len(alive), bool)
-        inside[ok] = mask[cr[ok, 1], cr[ok, 0]]
-        seen[alive[ok]] += 1
-        outside[alive[ok & ~inside]] += 1
-        alive = alive[outside[alive] <= budget]
+    seen, outside = carve_votes(origin + idx * step, range(len(views)), lookup, budget)
     # the views that see a voxel decide; allow max_outside_fraction of them
-    frac_ok = outside[alive] <= np.floor(conf.max_outside_fraction * seen[alive])
     need = max(conf.min_views, int(np.ceil(conf.min_view_fraction * len(views))))
-    alive = alive[frac_ok & (seen[alive] >= need)]
-    occ = np.zeros(n, bool)
-    occ[alive] = True
+    occ = vote_keeps(seen, outside, conf.max_outside_fraction, need)
     return Grid(origin, step, occ.reshape(tuple(shape)))
 
 

@@ -221,6 +221,49 @@ def _grabcut_refine(rgb: np.ndarray, prob: np.ndarray, band: int, threshold: flo
     return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
 
 
+def _training_set(images: Mapping[str, np.ndarray], examples: Mapping[str, np.ndarray],
+                  conf: ExamplesConfig
+                  ) -> tuple[dict[str, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+    """(every image as RGB at ``conf.max_side``, the examples as (standardised float image,
+    float32 mask) at that size); checks the images and the masks."""
+    for name, img in images.items():
+        _check_image(name, img)
+    rgb_work: dict[str, np.ndarray] = {}
+    for name, img in images.items():
+        rgb = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2)
+        rgb_work[name] = _resize_to(rgb, conf.max_side, cv2.INTER_AREA)
+    train = []
+    for name, mask in examples.items():
+        mask = np.asarray(mask).astype(bool)
+        if not mask.any() or mask.all():
+            raise ValueError(f"example mask of {name!r} is {'empty' if not mask.any() else 'full'}")
+        work = rgb_work[name]
+        m = cv2.resize(mask.astype(np.uint8), (work.shape[1], work.shape[0]),
+                       interpolation=cv2.INTER_NEAREST).astype(np.float32)
+        train.append((standardise(work.astype(np.float32) / 255.0), m))
+    return rgb_work, train
+
+
+def _predict(model: SAM, img: np.ndarray, work: np.ndarray, conf: ExamplesConfig
+             ) -> np.ndarray:
+    """bool (H, W) mask of one image (``work``: it at ``conf.max_side``), GrabCut-refined
+    when ``conf.grabcut``."""
+    prob = sam_probabilities(model, work)[0]
+    h, w = img.shape[:2]
+    if conf.grabcut:
+        gside = min(conf.grabcut_side, max(h, w))
+        g_rgb = _resize_to(work if gside == conf.max_side else
+                           (img if img.ndim == 3 else np.repeat(img[..., None], 3, 2)),
+                           gside, cv2.INTER_AREA)
+        g_prob = cv2.resize(prob, (g_rgb.shape[1], g_rgb.shape[0]),
+                            interpolation=cv2.INTER_LINEAR)
+        band = max(1, round(conf.band * gside / conf.max_side))
+        soft = _grabcut_refine(g_rgb, g_prob, band, DECISION_THRESHOLD).astype(np.float32)
+    else:
+        soft = (prob > DECISION_THRESHOLD).astype(np.float32)
+    return cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
+
+
 def segment_from_examples(images: Mapping[str, np.ndarray], examples: Mapping[str, np.ndarray],
                           seed: int = 0, conf: ExamplesConfig = ExamplesConfig()
                           ) -> dict[str, np.ndarray]:
@@ -248,21 +291,7 @@ def segment_from_examples(images: Mapping[str, np.ndarray], examples: Mapping[st
     if missing:
         raise ValueError(f"example masks {missing} name no image (images: "
                          f"{sorted(images)[:5]}{' ...' if len(images) > 5 else ''})")
-    for name, img in images.items():
-        _check_image(name, img)
-    rgb_work: dict[str, np.ndarray] = {}
-    for name, img in images.items():
-        rgb = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2)
-        rgb_work[name] = _resize_to(rgb, conf.max_side, cv2.INTER_AREA)
-    train = []
-    for name, mask in examples.items():
-        mask = np.asarray(mask).astype(bool)
-        if not mask.any() or mask.all():
-            raise ValueError(f"example mask of {name!r} is {'empty' if not mask.any() else 'full'}")
-        work = rgb_work[name]
-        m = cv2.resize(mask.astype(np.uint8), (work.shape[1], work.shape[0]),
-                       interpolation=cv2.INTER_NEAREST).astype(np.float32)
-        train.append((standardise(work.astype(np.float32) / 255.0), m))
+    rgb_work, train = _training_set(images, examples, conf)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     old_threads = torch.get_num_threads()
@@ -287,23 +316,8 @@ def segment_from_examples(images: Mapping[str, np.ndarray], examples: Mapping[st
         stats = fit(model, batch_loss, conf.steps, conf.lr, log_every=max(conf.steps, 1))
         logger.info("examples: SAM fitted on %d views in %.0f s (loss %.4f)", len(train),
                     stats["seconds"], stats["final_loss"])
-        out = {}
-        for name, img in images.items():
-            work = rgb_work[name]
-            prob = sam_probabilities(model, work)[0]
-            h, w = img.shape[:2]
-            if conf.grabcut:
-                gside = min(conf.grabcut_side, max(h, w))
-                g_rgb = _resize_to(rgb_work[name] if gside == conf.max_side else
-                                   (img if img.ndim == 3 else np.repeat(img[..., None], 3, 2)),
-                                   gside, cv2.INTER_AREA)
-                g_prob = cv2.resize(prob, (g_rgb.shape[1], g_rgb.shape[0]),
-                                    interpolation=cv2.INTER_LINEAR)
-                band = max(1, round(conf.band * gside / conf.max_side))
-                soft = _grabcut_refine(g_rgb, g_prob, band, DECISION_THRESHOLD).astype(np.float32)
-            else:
-                soft = (prob > DECISION_THRESHOLD).astype(np.float32)
-            out[name] = cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR) > 0.5
+        out = {name: _predict(model, img, rgb_work[name], conf)
+               for name, img in images.items()}
         logger.info("examples: %d views predicted in %.0f s", len(out), time.perf_counter() - t0)
         return out
     finally:

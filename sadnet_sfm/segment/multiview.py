@@ -15,7 +15,9 @@ projected back into every view as the prior of the refinement.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -24,6 +26,8 @@ from scipy import ndimage
 from sadnet_sfm.segment.cameras import ViewCamera
 
 logger = logging.getLogger("sadnet_sfm")
+
+V = TypeVar("V")
 
 
 @dataclass(frozen=True)
@@ -119,35 +123,49 @@ class VoxelHull:
         return int(self.occupied.sum())
 
 
-def _lookup(mask: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(inside image, mask value) of pixel positions uv (N, 2) (NaN = not visible)."""
-    h, w = mask.shape
-    ok = np.isfinite(uv).all(axis=1)
-    col = np.full(len(uv), -1, np.int64)
-    row = np.full(len(uv), -1, np.int64)
-    col[ok] = np.floor(uv[ok, 0] + 0.5).astype(np.int64)
-    row[ok] = np.floor(uv[ok, 1] + 0.5).astype(np.int64)
-    inside = ok & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    value = np.zeros(len(uv), bool)
-    value[inside] = mask[row[inside], col[inside]]
-    return inside, value
+def carve_votes(points: np.ndarray, views: Sequence[V],
+                lookup: Callable[[V, np.ndarray], tuple[np.ndarray, np.ndarray]],
+                budget: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """int32 (N,) twice: per world point (N, 3) how many ``views`` see it and how many of
+    those leave it out of their mask: ``lookup(view, pts)`` gives bool (n,) twice, (the
+    point projects into the view's image, it falls outside the view's mask there). A
+    point that projects outside an image is no evidence either way in that view.
+
+    With ``budget``, points left out by more than ``budget`` views are not looked up in
+    the later views (a vote that allows at most ``budget`` misses drops them anyway).
+    Shared by this module's hull and :mod:`sadnet_sfm.handoff.mesh`.
+    """
+    seen = np.zeros(len(points), np.int32)
+    misses = np.zeros(len(points), np.int32)
+    alive = np.arange(len(points))
+    for view in views:
+        inside, miss = lookup(view, points[alive])
+        seen[alive] += inside
+        misses[alive] += miss
+        if budget is not None:
+            alive = alive[misses[alive] <= budget]
+    return seen, misses
+
+
+def vote_keeps(seen: np.ndarray, misses: np.ndarray, tolerance: float, min_views: int
+               ) -> np.ndarray:
+    """bool: the points the vote keeps (seen by ``min_views``, left out by at most
+    ``tolerance`` of the views that see them)."""
+    return (seen >= min_views) & (misses <= np.floor(tolerance * seen + 1e-9))
 
 
 def _votes(points: np.ndarray, radius: float, cameras: dict[str, ViewCamera],
            dist: dict[str, np.ndarray], scales: dict[str, float]
            ) -> tuple[np.ndarray, np.ndarray]:
-    """int32 (N,) twice: per voxel (centres (N, 3), half side ``radius``) how many views
-    see it (it projects into their image) and how many of those leave it out.
+    """:func:`carve_votes` of voxels (centres (N, 3), half side ``radius``).
 
     A voxel counts as inside a view's mask when the disc of its projected half side meets the
     mask (``dist``: per view, the distance of each pixel to the nearest mask pixel), so
-    that parts thinner than a voxel are kept. A voxel that projects outside a view's image
-    is no evidence either way in that view (the object may leave the image there).
+    that parts thinner than a voxel are kept.
     """
-    seen = np.zeros(len(points), np.int32)
-    misses = np.zeros(len(points), np.int32)
-    for name, cam in cameras.items():
-        uv, depth = cam.project(points)
+    def lookup(name: str, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cam = cameras[name]
+        uv, depth = cam.project(pts)
         s = scales[name]
         d = dist[name]
         h, w = d.shape
@@ -160,16 +178,9 @@ def _votes(points: np.ndarray, radius: float, cameras: dict[str, ViewCamera],
         r_px = radius * float(cam.camera.mean_focal_length()) * s / np.maximum(depth, 1e-9)
         miss = np.zeros(len(uv), bool)
         miss[inside] = d[row[inside], col[inside]] > r_px[inside]
-        seen += inside
-        misses += miss
-    return seen, misses
+        return inside, miss
 
-
-def _kept(seen: np.ndarray, misses: np.ndarray, tolerance: float, min_views: int
-          ) -> np.ndarray:
-    """bool: the voxels the vote keeps (seen by ``min_views``, left out by at most
-    ``tolerance`` of the views that see them)."""
-    return (seen >= min_views) & (misses <= np.floor(tolerance * seen + 1e-9))
+    return carve_votes(points, list(cameras), lookup)
 
 
 def _distance_maps(masks: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -298,7 +309,7 @@ def visual_hulls(cameras: dict[str, ViewCamera], masks: dict[str, np.ndarray],
     out: dict[float, VoxelHull] = {}
     coarse: dict[float, np.ndarray] = {}
     for tol in tolerances:
-        keep = _kept(seen, misses, tol, conf.min_views)
+        keep = vote_keeps(seen, misses, tol, conf.min_views)
         if not keep.any():
             out[tol] = VoxelHull(np.zeros((1, 1, 1), bool), fixation.point.copy(), size)
             continue
@@ -330,7 +341,7 @@ def visual_hulls(cameras: dict[str, ViewCamera], masks: dict[str, np.ndarray],
         rays = free_space(points, observed, cams, origin, size, shape, conf.free_margin)
         free = rays < conf.max_free_rays
     for t in coarse:
-        occ = (cand_of[t] & _kept(fine_seen, fine_misses, t, conf.min_views)).reshape(shape)
+        occ = (cand_of[t] & vote_keeps(fine_seen, fine_misses, t, conf.min_views)).reshape(shape)
         if free is not None:
             occ &= free
         labels, num = ndimage.label(occ)
