@@ -81,7 +81,9 @@ def test_cli_mesh(meshed, capsys):
     from sadnet_sfm.cli import main
 
     run, _ = meshed
-    assert main(["mesh", str(run["out"]), "--resolution", "64"]) == 0
+    # the fixture's run already wrote OUT/mesh.ply: the CLI keeps it unless --overwrite
+    assert main(["mesh", str(run["out"]), "--resolution", "64"]) == 2
+    assert main(["mesh", str(run["out"]), "--resolution", "64", "--overwrite"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["vertices"] > 0
     assert json.loads((run["out"] / "report.json").read_text())["mesh"]["num_vertices"] > 0
