@@ -12,8 +12,9 @@ the paper's head) adds skips from the backbone's 1/4 (/ 1/2) features before the
 object: a random labelled pixel, or with ``--sample objects`` each object equally likely,
 so small people count as much as large ones)
 with scale 0.8-1.25, horizontal flips and contrast 0.8-1.25 / brightness +-0.1; targets
-are the labels averaged over each output cell; weighted BCE (w = 0.7; ``--loss`` focal /
-+dice: its focal form, plus a soft Dice per labelled object), Adam with cosine
+are the labels averaged over each output cell; loss: the paper's weighted BCE (w = 0.7)
+plus a soft Dice per labelled object (default ``--loss bce+dice``; ``--loss bce``: the
+BCE alone, the previous recipe; ``focal*``: its focal form), Adam with cosine
 decay. At the end the decision threshold
 and minimum component area are chosen on the training infrared images (best person box
 F1; thresholds 0.2-0.9 x minimum areas 0-320 px, ``--calibrate-thresholds`` /
@@ -24,6 +25,10 @@ Checkpoints every ``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` con
 
     python pipelines/train_sam.py --data ../shared/data/ir_vis/msrs_seg --out W.pt \
         [--classes person,car] [--attention both|lws|aesp]
+    # the previous recipe (weighted BCE alone, the narrower calibration grid)
+    python pipelines/train_sam.py ... --loss bce \
+        --calibrate-thresholds 0.2,0.25,0.3,0.35,0.4,0.45,0.5,0.55,0.6,0.7 \
+        --calibrate-min-areas 0,40,80,160
     sadnet-sfm register IR VIS --out OUT --roi sam --sam-weights W.pt
 """
 
@@ -142,9 +147,10 @@ def main() -> None:
     ap.add_argument("--crop", default="256,256", help="crop height,width (multiples of 8)")
     ap.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (paper: 1e-3)")
     ap.add_argument("--w", type=float, default=0.7, help="positive weight of the BCE")
-    ap.add_argument("--loss", choices=LOSSES, default="bce",
-                    help="bce: the paper's weighted BCE; focal: its focal form; +dice: plus a "
-                         "soft Dice per labelled object (every person counts the same)")
+    ap.add_argument("--loss", choices=LOSSES, default="bce+dice",
+                    help="bce: the paper's weighted BCE alone (the previous recipe); focal: its "
+                         "focal form; +dice: plus a soft Dice per labelled object (every "
+                         "person counts the same)")
     ap.add_argument("--gamma", type=float, default=2.0, help="focal exponent (--loss focal*)")
     ap.add_argument("--dice-weight", type=float, default=1.0,
                     help="weight of the per-object Dice term (--loss *+dice)")
