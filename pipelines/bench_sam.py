@@ -6,7 +6,8 @@
     python pipelines/bench_sam.py calibrate --weights W.pt --out outputs/sam_cal
     # infrared/visible SAM on the msrs_seg validation split (box recall / precision, IoU);
     # without --weights: the weight-free `hot` sROI source on the validation infrared images
-    python pipelines/bench_sam.py validate --weights W.pt [W2.pt ...] --out outputs/sam_val
+    python pipelines/bench_sam.py validate --weights W.pt [W2.pt ...] --out outputs/sam_val \
+        [--split train]   # the same on the training split (fit vs generalisation)
     # msrs_flow: eval-matching with SAM sROIs vs box sROIs, and Table I (decay, omega)
     python pipelines/bench_sam.py matching --weights W.pt --out outputs/sam_matching \
         [--rows boxes,sam,sam_grow0,nodecay,omega0.3,...,omega1.0]
@@ -152,12 +153,17 @@ def bench_calibrate(out: Path, weights: list[Path], data: Path, device: str) -> 
 
 
 def bench_validate(out: Path, weights: list[Path], data: Path, device: str,
-                   cache: Path | None) -> dict:
-    from datasets.msrs_seg import evaluate_split
+                   cache: Path | None, split: str = "validation") -> dict:
+    """``evaluate_split`` of each ``weights`` on the ``split`` ("validation" or "train")
+    part of the name split of ``data``."""
+    from datasets.msrs_seg import evaluate_split, list_names, split_names
 
+    train, val = split_names(list_names(data))
+    names = train if split == "train" else val
     results = {}
     for w in weights:
-        results[str(w)] = evaluate_split(w, data, device=device, cache=cache)
+        results[str(w)] = evaluate_split(w, data, names, device=device, cache=cache) | {
+            "split": split}
         print(w, json.dumps({k: v for k, v in results[str(w)].items() if k != "per_image"}),
               flush=True)
     return results
@@ -221,7 +227,10 @@ def main() -> None:
     ap.add_argument("--grow", type=int, default=8, help="growth (px) of the SAM sROIs")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--label-cache", type=Path, default=None,
-                    help="validate: pseudo-label cache (.npz) of the validation images")
+                    help="validate: pseudo-label cache (.npz) of the images scored")
+    ap.add_argument("--split", choices=["validation", "train"], default="validation",
+                    help="validate: the msrs_seg part scored (train: to compare fit with "
+                         "generalisation)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     if args.what == "examples":
@@ -234,7 +243,7 @@ def main() -> None:
         else:
             res = bench_validate(args.out, args.weights,
                                  args.data or SHARED / "ir_vis" / "msrs_seg", args.device,
-                                 args.label_cache)
+                                 args.label_cache, args.split)
     elif args.what == "calibrate":
         res = bench_calibrate(args.out, args.weights,
                               args.data or SHARED / "ir_vis" / "msrs_seg", args.device)
@@ -245,6 +254,8 @@ def main() -> None:
                              args.data or SHARED / "ir_vis" / "msrs_flow",
                              args.rows.split(","), args.grow, args.device)
     tag = args.what if args.what != "matching" else "matching_" + args.rows.replace(",", "_")
+    if args.what == "validate" and args.weights and args.split == "train":
+        tag = "validate_train"
     (args.out / f"{tag}.json").write_text(json.dumps(res, indent=2, default=float))
     print(f"wrote {args.out / (tag + '.json')}")
 

@@ -1,5 +1,6 @@
 """SAM training losses beside the paper's weighted BCE: the focal form and the per-object
-Dice (``models/sam.py``), against hand computations, and ``train_sam.py --loss``."""
+Dice (``models/sam.py``), against hand computations; ``train_sam.py --loss`` and
+``bench_sam.py validate --split train``."""
 
 from __future__ import annotations
 
@@ -108,3 +109,18 @@ def test_train_sam_with_focal_dice_loss_and_resume_guard(tmp_path: Path):
     other = subprocess.run(base + ["--loss", "bce", "--resume"], capture_output=True,
                            text=True, timeout=300)
     assert other.returncode != 0 and "--loss" in other.stderr
+    # bench_sam.py validate scores the training split too (fit vs generalisation)
+    import json
+
+    bench = Path(__file__).resolve().parents[1] / "pipelines" / "bench_sam.py"
+    res_dir = tmp_path / "val"
+    val = subprocess.run([sys.executable, str(bench), "validate", "--weights", str(out),
+                          "--data", str(root), "--split", "train", "--out", str(res_dir)],
+                         capture_output=True, text=True, timeout=300)
+    assert val.returncode == 0, val.stderr[-2000:]
+    res = json.loads((res_dir / "validate_train.json").read_text())[str(out)]
+    from datasets.msrs_seg import list_names, split_names
+
+    train = split_names(list_names(root))[0]
+    assert res["split"] == "train" and res["num_pairs"] == len(train) > 0
+    assert res["ir"]["person_boxes"] == len(train)  # one box per synthetic image
