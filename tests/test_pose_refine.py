@@ -56,6 +56,8 @@ def test_pose_refine_config_is_checked() -> None:
         PoseRefineConfig(grid_tracks="some")
     with pytest.raises(ValueError, match="max_epipolar_px"):
         PoseRefineConfig(max_epipolar_px=0.0)
+    with pytest.raises(ValueError, match="contrast"):
+        PoseRefineConfig(contrast=0.0)
 
 
 @pytest.mark.slow
@@ -102,3 +104,26 @@ def test_sift_pose_refinement_on_the_demo_scene(tmp_path) -> None:
     with pycolmap.Database.open(tmp_path / "sift" / "database.db") as db:
         for image in rec.images.values():
             assert len(image.points2D) == db.read_keypoints(image.image_id).shape[0]
+
+
+def test_sift_on_the_mask_box_finds_the_full_image_keypoints(tmp_path, monkeypatch) -> None:
+    """SIFT runs on the mask's bounding box (plus a margin): the keypoints come back in the
+    image's pixels, where SIFT on the whole image finds them."""
+    import cv2
+
+    from sadnet_sfm.sfm import pose_refine
+
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur((rng.random((300, 400)) * 255).astype(np.uint8), (0, 0), 2.0)
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    mask = np.zeros((300, 400), bool)
+    mask[120:260, 150:330] = True
+    conf = PoseRefineConfig(method="sift")
+    crop, _ = pose_refine._sift_in_mask(tmp_path / "a.png", mask, conf)
+    monkeypatch.setattr(pose_refine, "_CROP_MARGIN_PX", 10_000)
+    full, _ = pose_refine._sift_in_mask(tmp_path / "a.png", mask, conf)
+    assert len(full) > 50 and abs(len(crop) - len(full)) < 0.2 * len(full)
+    d = np.linalg.norm(crop[:, None] - full[None], axis=2).min(axis=1)
+    assert np.median(d) < 0.05 and (d < 1.0).mean() > 0.8
+    r, c = np.rint(crop[:, 1]).astype(int), np.rint(crop[:, 0]).astype(int)
+    assert mask[r, c].all()

@@ -46,7 +46,7 @@ def rootsift_normalise(desc: np.ndarray) -> np.ndarray:
 
 
 def detect_rootsift(image: np.ndarray, mask: np.ndarray | None, max_features: int = 4096,
-                    min_keypoints: int = 1) -> SiftFeatures:
+                    min_keypoints: int = 1, contrast: float = 0.04) -> SiftFeatures:
     """OpenCV SIFT keypoints inside ``mask`` with RootSIFT descriptors.
 
     Args:
@@ -54,6 +54,8 @@ def detect_rootsift(image: np.ndarray, mask: np.ndarray | None, max_features: in
         mask: bool (H, W), True = where keypoints may lie; None = the whole image.
         max_features: OpenCV's ``nfeatures`` (the strongest kept; 0 = all).
         min_keypoints: fewer keypoints than this give an empty result.
+        contrast: OpenCV's ``contrastThreshold`` (its default 0.04; COLMAP's SIFT peak
+            threshold corresponds to about 0.02).
 
     Returns:
         :class:`SiftFeatures` (empty when fewer than ``min_keypoints`` were found).
@@ -65,7 +67,8 @@ def detect_rootsift(image: np.ndarray, mask: np.ndarray | None, max_features: in
     img8 = image if image.dtype == np.uint8 else (
         np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8))
     m8 = None if mask is None else np.asarray(mask, bool).astype(np.uint8) * 255
-    kps, desc = cv2.SIFT_create(nfeatures=int(max_features)).detectAndCompute(img8, m8)
+    sift = cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=float(contrast))
+    kps, desc = sift.detectAndCompute(img8, m8)
     if desc is None or len(kps) == 0 or len(kps) < min_keypoints:
         return SiftFeatures.empty()
     xy = np.array([k.pt for k in kps], np.float32)

@@ -26,6 +26,7 @@ import torch
 from sadnet_sfm.features.sift import detect_rootsift
 from sadnet_sfm.io.images import read_grey
 from sadnet_sfm.io.masks import resize_mask
+from sadnet_sfm.matching.kernels import have_numba, topk_rows
 from sadnet_sfm.sfm.database import read_database, write_database
 from sadnet_sfm.sfm.mapping import MappingConfig, final_bundle_adjustment, incremental_options
 from sadnet_sfm.utils import parallel_map
@@ -35,6 +36,7 @@ __all__ = ["POSE_REFINE_METHODS", "PoseRefineConfig", "guided_matches", "refine_
 logger = logging.getLogger("sadnet_sfm")
 
 POSE_REFINE_METHODS = ("none", "sift")
+_CROP_MARGIN_PX = 64  # SIFT runs on the mask's bounding box grown by this (working px)
 
 
 @dataclass(frozen=True)
@@ -43,8 +45,11 @@ class PoseRefineConfig:
 
     Attributes:
         method: "sift" (pose-guided SIFT tracks added before the final adjustment) or
-            "none" (the default: the gain is not general yet, see BENCHMARKS.md).
+            "none" (the default: the stage costs about a third of a fox run, BENCHMARKS.md).
         max_features: SIFT keypoints per image (inside its mask).
+        contrast: SIFT contrast threshold (OpenCV's ``contrastThreshold``; 0.02, about
+            COLMAP's peak threshold, finds several times OpenCV's default 0.04 keypoints on
+            low-contrast surfaces such as fur).
         max_image_size: SIFT runs on the image downscaled to this long side (px; None =
             full resolution).
         ratio: Lowe ratio of the SIFT matches.
@@ -58,8 +63,9 @@ class PoseRefineConfig:
     """
 
     method: str = "none"
-    max_features: int = 4096
-    max_image_size: int | None = 1600
+    max_features: int = 8192
+    contrast: float = 0.02
+    max_image_size: int | None = None
     ratio: float = 0.8
     max_epipolar_px: float = 1.5
     grid_tracks: str = "weak"
@@ -72,9 +78,10 @@ class PoseRefineConfig:
         if self.grid_tracks not in ("all", "weak", "none"):
             raise ValueError("pose_refine.grid_tracks must be 'all', 'weak' or 'none', got "
                              f"{self.grid_tracks!r}")
-        if self.max_features < 16 or not 0.0 < self.ratio <= 1.0 or self.max_epipolar_px <= 0:
-            raise ValueError("PoseRefineConfig: max_features >= 16, ratio in (0, 1] and "
-                             f"max_epipolar_px > 0, got {self}")
+        if (self.max_features < 16 or not 0.0 < self.ratio <= 1.0 or self.max_epipolar_px <= 0
+                or self.contrast <= 0):
+            raise ValueError("PoseRefineConfig: max_features >= 16, ratio in (0, 1], "
+                             f"max_epipolar_px > 0 and contrast > 0, got {self}")
 
 
 def _normalised(cam: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
@@ -100,22 +107,28 @@ def guided_matches(x0: np.ndarray, d0: np.ndarray, x1: np.ndarray, d1: np.ndarra
     """
     if len(x0) < 2 or len(x1) < 2:
         return np.zeros((0, 2), np.int64)
-    with torch.no_grad():
-        t0, t1 = torch.from_numpy(x0), torch.from_numpy(x1)
-        line1 = t0 @ torch.from_numpy(E).T  # (N0, 3): epipolar lines in image 1
-        line0 = t1 @ torch.from_numpy(E)  # (N1, 3): in image 0
-        alg = line1 @ t1.T  # (N0, N1): x1^T E x0
-        d_in1 = alg.abs() / line1[:, :2].norm(dim=1, keepdim=True).clamp_min(1e-12)
-        d_in0 = alg.abs() / line0[:, :2].norm(dim=1)[None, :].clamp_min(1e-12)
-        near = (torch.maximum(d_in0, d_in1) * focal) < max_px
-        dist = (2.0 - 2.0 * (torch.from_numpy(d0) @ torch.from_numpy(d1).T)).clamp_min(0.0)
-        top = torch.topk(dist, 2, dim=1, largest=False)
-        arg = top.indices[:, 0]
-        ok = top.values[:, 0] < ratio**2 * top.values[:, 1]  # squared distances
-        ok &= dist.argmin(dim=0)[arg] == torch.arange(len(x0))
-        ok &= near[torch.arange(len(x0)), arg]
-    rows = torch.nonzero(ok).flatten()
-    return torch.stack([rows, arg[rows]], 1).numpy().astype(np.int64)
+    d0 = np.ascontiguousarray(d0, np.float32)
+    d1 = np.ascontiguousarray(d1, np.float32)
+    sim = np.matmul(d0, d1.T)  # (N0, N1); squared distance = 2 - 2 sim for unit descriptors
+    if have_numba():
+        vals, idx = topk_rows(sim, 2)
+    else:  # pragma: no cover - the torch path of matching.kernels
+        top = torch.topk(torch.from_numpy(sim), 2, dim=1)
+        vals, idx = top.values.numpy(), top.indices.numpy()
+    arg = idx[:, 0]
+    dist = np.maximum(2.0 - 2.0 * vals, 0.0)
+    ok = dist[:, 0] < ratio**2 * dist[:, 1]
+    ok &= vals[:, 0] >= sim.max(axis=0)[arg]  # mutual: the best of its column too
+    # epipolar distances of each row's candidate only, both directions
+    xa, xb = np.asarray(x0, np.float64), np.asarray(x1, np.float64)[arg]
+    line1 = xa @ E.T  # epipolar lines in image 1
+    line0 = xb @ E  # in image 0
+    alg = np.abs(np.einsum("ij,ij->i", line1, xb))
+    d_in1 = alg / np.maximum(np.linalg.norm(line1[:, :2], axis=1), 1e-12)
+    d_in0 = alg / np.maximum(np.linalg.norm(line0[:, :2], axis=1), 1e-12)
+    ok &= np.maximum(d_in0, d_in1) * focal < max_px
+    rows = np.nonzero(ok)[0]
+    return np.stack([rows, arg[rows]], 1).astype(np.int64)
 
 
 def _essential(rec: pycolmap.Reconstruction, a: Any, b: Any) -> np.ndarray:
@@ -131,9 +144,17 @@ def _sift_in_mask(path: Path, mask: np.ndarray, conf: PoseRefineConfig
     """(keypoints float32 (N, 2) in original pixels, RootSIFT (N, 128)) of one image, inside
     its original-resolution ``mask``."""
     grey, scale = read_grey(path, conf.max_image_size)
-    found = detect_rootsift(grey, resize_mask(mask, grey.shape), conf.max_features,
-                            min_keypoints=2)
-    xy, desc = found.keypoints, found.descriptors
+    work = resize_mask(mask, grey.shape)
+    rows, cols = np.nonzero(work.any(axis=1))[0], np.nonzero(work.any(axis=0))[0]
+    if not len(rows):
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+    # the pyramid of the mask's box only (with a margin for the descriptor windows)
+    m = _CROP_MARGIN_PX
+    r0, r1 = max(0, rows[0] - m), min(grey.shape[0], rows[-1] + 1 + m)
+    c0, c1 = max(0, cols[0] - m), min(grey.shape[1], cols[-1] + 1 + m)
+    found = detect_rootsift(grey[r0:r1, c0:c1], work[r0:r1, c0:c1], conf.max_features,
+                            min_keypoints=2, contrast=conf.contrast)
+    xy, desc = found.keypoints + np.array([c0, r0], np.float32), found.descriptors
     xy = ((xy + 0.5) / scale - 0.5).astype(np.float32)  # original pixels
     h, w = mask.shape
     r = np.clip(np.rint(xy[:, 1]).astype(int), 0, h - 1)
