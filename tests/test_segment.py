@@ -497,3 +497,35 @@ def test_carve_votes_with_a_budget_keep_what_the_full_count_keeps() -> None:
         s2, m2 = carve_votes(pts, range(9), lookup, budget)
         assert np.array_equal(vote_keeps(s2, m2, tol, 3), vote_keeps(seen, misses, tol, 3))
     assert vote_keeps(np.array([20]), np.array([7]), 0.35, 3)[0]  # 0.35 x 20 = 7 misses
+
+
+def test_recropped_guesses_replace_a_guess_on_a_background_object(monkeypatch) -> None:
+    """A view whose first guess is a background object gets the salient net's guess on the
+    crop around the hull's silhouette; a view whose guess agrees keeps it (no net run)."""
+    import sadnet_sfm.segment.loop as loop
+
+    inputs = []
+
+    class FakeNet:
+        def __init__(self, num_threads: int = 0) -> None:
+            pass
+
+        def predict(self, rgb: np.ndarray, normalise: bool = False) -> np.ndarray:
+            inputs.append(rgb.shape[:2])
+            h, w = rgb.shape[:2]
+            out = np.full((h, w), 0.1, np.float32)  # salient: the crop's middle 2/3
+            out[h // 6:h - h // 6, w // 6:w - w // 6] = 0.9
+            return out
+
+    monkeypatch.setattr(loop, "SalientNet", FakeNet)
+    h, w = 200, 300
+    sil = np.zeros((h, w), bool)
+    sil[80:140, 120:200] = True
+    wrong = np.zeros((h, w), bool)
+    wrong[10:40, 10:40] = True  # e.g. the rose on the wallpaper
+    rgbs = {n: np.zeros((h, w, 3), np.uint8) for n in ("a", "b")}
+    conf = SegmentConfig()
+    out = loop.recropped_guesses(rgbs, {"a": sil, "b": sil}, {"a": wrong, "b": sil.copy()},
+                                 ["a", "b"], conf)
+    assert list(out) == ["a"] and inputs == [(60 + 2 * 14, 80 + 2 * 19)]
+    assert _iou(out["a"], sil) > 0.9 and not (out["a"] & wrong).any()

@@ -65,6 +65,10 @@ class SegmentConfig:
             the first guess and the hull agree and a ring around them,
             :func:`sadnet_sfm.segment.refine.colour_models`), "view" (GrabCut's own models
             per view), "suspect" (per view, shared for the views whose camera is suspect).
+        recrop_margin: ``auto``, round 1: a view whose first guess disagrees with the hull
+            is guessed again by the salient net on the crop around the hull's silhouette
+            (its box grown by this share of its size per side), and the hull is carved
+            again at the chosen tolerance with those guesses; 0 = off.
         replaced_sure: for a view whose first guess the hull replaces, where the
             object is sure before the band's erosion: "guess" (the hull's silhouette
             where the guess agrees with it) or "hull" (all of the silhouette).
@@ -99,6 +103,7 @@ class SegmentConfig:
     cache_dir: str | None = None
     colour_model: str = "shared"
     replaced_sure: str = "guess"
+    recrop_margin: float = 0.25
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -115,6 +120,8 @@ class SegmentConfig:
         if self.replaced_sure not in ("guess", "hull"):
             raise ValueError(f"replaced_sure must be 'guess' or 'hull', got "
                              f"{self.replaced_sure!r}")
+        if self.recrop_margin < 0:
+            raise ValueError(f"recrop_margin must be >= 0, got {self.recrop_margin}")
         if self.work_size < 32 or self.hull_size < 32 or self.support_side < 32:
             raise ValueError(f"work_size, hull_size and support_side must be >= 32, got "
                              f"{self}")

@@ -1,8 +1,10 @@
 """The multi-view loop of ``--method auto`` / ``carve`` on the registered views.
 
 Per round: a voxel hull of the current masks (round 1: the tolerance whose silhouettes
-agree best with the first guesses), re-projected into every view; a view whose first guess
-disagrees with it gets the silhouette as its prior; colour models learned over all views;
+agree best with the first guesses; then the views whose guess disagrees with it are
+guessed again on the crop around their silhouette and the hull carved again), re-projected
+into every view; a view whose first guess still disagrees with it gets the silhouette as
+its prior; colour models learned over all views;
 every view refined against its image (:mod:`.refine`). After round 1, a view whose
 re-projection does not fit its image (a suspect camera) keeps its own refined guess and
 leaves the hull.
@@ -39,6 +41,7 @@ from sadnet_sfm.segment.refine import (
     hull_support,
     shrink,
 )
+from sadnet_sfm.segment.salient import SalientNet
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -169,6 +172,46 @@ def _priors(silhouettes: Masks, current: Masks, active: list[str], conf: Segment
     return priors, sure
 
 
+def _disagrees(guess: np.ndarray, sil: np.ndarray, conf: SegmentConfig) -> bool:
+    """The first guess covers too little of the hull's silhouette or lies outside it (the
+    test of :func:`_priors`)."""
+    grown = grow(sil, max(2, round(0.01 * max(sil.shape))))
+    cov = float((guess & sil).sum() / max(sil.sum(), 1))
+    outside = float((guess & ~grown).sum() / max(guess.sum(), 1))
+    return cov < conf.replace_below or outside > conf.outside_above
+
+
+def recropped_guesses(rgbs: Masks, silhouettes: Masks, current: Masks, active: list[str],
+                      conf: SegmentConfig) -> Masks:
+    """New first guesses for the views whose guess disagrees with the hull: the salient
+    net on the crop around the hull's silhouette (its box grown by ``conf.recrop_margin``
+    of its size per side), where the object fills the input and a salient background
+    object elsewhere in the frame no longer wins. A new guess is kept only when it agrees
+    better (IoU) with the silhouette than the old one."""
+    todo = [n for n in active if silhouettes[n].any() and
+            _disagrees(current[n], silhouettes[n], conf)]
+    if not todo:
+        return {}
+    net = SalientNet(num_threads=conf.num_threads)
+    out = {}
+    for n in todo:
+        sil = silhouettes[n]
+        h, w = sil.shape
+        rows, cols = np.nonzero(sil)
+        py = int(conf.recrop_margin * (rows.max() - rows.min()))
+        px = int(conf.recrop_margin * (cols.max() - cols.min()))
+        r0, r1 = max(0, rows.min() - py), min(h, rows.max() + py + 1)
+        c0, c1 = max(0, cols.min() - px), min(w, cols.max() + px + 1)
+        raw = net.predict(rgbs[n][r0:r1, c0:c1], normalise=False)
+        if float(raw.max()) < conf.min_saliency:
+            continue
+        guess = np.zeros((h, w), bool)
+        guess[r0:r1, c0:c1] = raw > conf.salient_threshold * float(raw.max())
+        if iou(guess, sil) > iou(current[n], sil):
+            out[n] = guess
+    return out
+
+
 def _check_cameras(rgbs: Masks, silhouettes: Masks, guesses: Masks, current: Masks,
                    active: list[str], refined: Masks, results: dict[str, ViewResult],
                    models: ColourModels | None, conf: SegmentConfig, info: dict[str, Any],
@@ -221,6 +264,14 @@ def multiview_masks(rgbs: Masks, sizes: dict[str, tuple[int, int]], model: Quick
         t = time.perf_counter()
         tol, hull, silhouettes = _best_hull(rgbs, sizes, model, fix, current, active, conf,
                                             info, rnd)
+        if rnd == 0 and salient and conf.recrop_margin > 0:
+            recropped = recropped_guesses(rgbs, silhouettes, current, active, conf)
+            info["recropped"] = sorted(recropped)
+            if recropped:  # the hull again at the chosen tolerance, the new guesses voting
+                current.update(recropped)
+                tol, hull, silhouettes = _best_hull(
+                    rgbs, sizes, model, fix, current, active,
+                    dataclasses.replace(conf, tolerance_candidates=(tol,)), info, rnd)
         info.setdefault("hull_tolerance", []).append(tol)
         info.setdefault("hull_voxels", []).append(hull.num_occupied)
         info.setdefault("hull_s", []).append(time.perf_counter() - t)
