@@ -203,6 +203,10 @@ def _add_eval_matching(sub: argparse._SubParsersAction) -> None:
                    "needs --descriptor-weights)")
     p.add_argument("--descriptor-weights", type=Path, default=None,
                    help="checkpoint of pipelines/train_xdesc.py for --descriptor learned_xmodal")
+    p.add_argument("--register-config", type=Path, default=None,
+                   help="JSON of registration options (RegisterConfig, e.g. "
+                   '{"whole_image_grow": {"rounds": 30}}) for the HDM rows\' dense stage and '
+                   "transform (default: register's defaults)")
     p.add_argument("--overwrite", action="store_true")
 
 
@@ -490,6 +494,14 @@ def cmd_eval_matching(args: argparse.Namespace) -> int:
         extra["sam_options"] = {"classes": _sam_classes(args.classes)}
     elif args.classes is not None:
         raise ValueError("--classes is for --roi sam (the box protocol uses person boxes)")
+    if args.register_config is not None:
+        from .config import from_dict
+        from .registration.config import RegisterConfig
+
+        if not args.register_config.is_file():
+            raise FileNotFoundError(f"--register-config {args.register_config} does not exist")
+        extra["register_conf"] = from_dict(RegisterConfig,
+                                           json.loads(args.register_config.read_text()))
     results = eval_matching(args.data, args.out, roi=args.roi, window_px=args.window_px,
                             overwrite=args.overwrite, **extra)
     print((Path(args.out) / "results.md").read_text())

@@ -189,3 +189,39 @@ def test_guided_matcher_and_fine_level_on_synthetic_pair() -> None:
     off = refine_matches(ir, vi, p0, p1, FineConfig(radius=0))
     np.testing.assert_array_equal(off, p0)
     assert local_consistency(p0, p0 + [3.0, 0.0]).all()
+
+
+def test_config_json_and_register_options_reach_the_hdm_rows(tmp_path: Path, monkeypatch) -> None:
+    """eval-matching writes the options it ran with, and its "EPE register" column uses the
+    whole-image options of the given RegisterConfig (seed and grow, fade), through the
+    same helpers as ``register`` (registration/controls.py)."""
+    from sadnet_sfm.registration import controls
+    from sadnet_sfm.registration.config import RegisterConfig
+    from sadnet_sfm.registration.grow import GrowConfig
+
+    calls: dict[str, list] = {"grow": [], "fade": []}
+    real_grow, real_fit = controls.grow_controls, controls.fit_control_transform
+
+    def grow(*args, **kwargs):
+        calls["grow"].append(args[5].rounds)
+        return real_grow(*args, **kwargs)
+
+    def fit(*args, **kwargs):
+        calls["fade"].append(args[12] if len(args) > 12 else kwargs.get("fade_px", 0.0))
+        return real_fit(*args, **kwargs)
+
+    monkeypatch.setattr(controls, "grow_controls", grow)
+    monkeypatch.setattr(controls, "fit_control_transform", fit)
+    root = write_msrs_like(tmp_path / "data", shift=(2.0, 1.0))
+    eval_matching(root, tmp_path / "default", roi="full", methods=["hdm"], names=["a.png"])
+    conf = json.loads((tmp_path / "default" / "config.json").read_text())
+    assert conf["roi"] == "full" and conf["methods"] == ["hdm"] and conf["names"] == ["a.png"]
+    assert conf["register"]["whole_image_grow"]["rounds"] == 0
+    assert calls == {"grow": [], "fade": [0.0]}
+    reg = RegisterConfig(whole_image_grow=GrowConfig(rounds=2), whole_image_fade_px=30.0)
+    eval_matching(root, tmp_path / "opts", roi="full", methods=["hdm"], names=["a.png"],
+                  register_conf=reg)
+    conf = json.loads((tmp_path / "opts" / "config.json").read_text())
+    assert conf["register"]["whole_image_grow"]["rounds"] == 2
+    assert conf["register"]["whole_image_fade_px"] == 30.0
+    assert calls == {"grow": [2], "fade": [0.0, 30.0]}

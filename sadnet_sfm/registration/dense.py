@@ -117,23 +117,33 @@ def dense_control_points(
             if int(ok.sum()) >= MIN_DENSE:
                 out = (b[ok], a[ok], True)
         if out[2] and remeasure is not None and remeasure.half_patch > 0:
-            if remeasure.warp == "dense":
-                grid_tps = fit_tps(*subsample_controls(out[0], out[1], max_points), reg="ubre",
-                                   noise_std=conf.noise_std_px)
-            else:
-                grid_tps = fit_tps(*subsample_controls(vis_pts, ir_pts, max_points),
-                                   reg="ubre", noise_std=grid_noise_std)
-            bmap = grid_tps.grid(vis.shape[0], vis.shape[1], step=2).astype(np.float32)
-            b, a, ok = remeasure_controls(ir, vis, out[0], bmap, remeasure, conf.smoothing,
-                                          conf.norm_sigma)
-            logger.debug("re-measured %d dense controls, %d pass", len(ok), int(ok.sum()))
-            if not remeasure.drop:
-                out = (out[0], np.where(ok[:, None], a, out[1]).astype(np.float32), True)
-            elif int(ok.sum()) >= MIN_DENSE:
-                out = (b[ok], a[ok], True)
+            out = _remeasured(ir, vis, out, (vis_pts, ir_pts, grid_noise_std), remeasure,
+                              conf, max_points)
     except ValueError as exc:  # degenerate fit: keep the grid points
         logger.info("dense stage skipped (%s)", exc)
         return keep
+    return out
+
+
+def _remeasured(ir: np.ndarray, vis: np.ndarray, out: tuple[np.ndarray, np.ndarray, bool],
+                grid: tuple[np.ndarray, np.ndarray, float], remeasure: RemeasureConfig,
+                conf: DenseConfig, max_points: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The dense matches ``out`` (vis, ir, True) after :func:`remeasure_controls`, warped by
+    the TPS of the dense matches or of the grid inliers ``grid`` (vis, ir, noise std)."""
+    if remeasure.warp == "dense":
+        grid_tps = fit_tps(*subsample_controls(out[0], out[1], max_points), reg="ubre",
+                           noise_std=conf.noise_std_px)
+    else:
+        grid_tps = fit_tps(*subsample_controls(grid[0], grid[1], max_points), reg="ubre",
+                           noise_std=grid[2])
+    bmap = grid_tps.grid(vis.shape[0], vis.shape[1], step=2).astype(np.float32)
+    b, a, ok = remeasure_controls(ir, vis, out[0], bmap, remeasure, conf.smoothing,
+                                  conf.norm_sigma)
+    logger.debug("re-measured %d dense controls, %d pass", len(ok), int(ok.sum()))
+    if not remeasure.drop:
+        return out[0], np.where(ok[:, None], a, out[1]).astype(np.float32), True
+    if int(ok.sum()) >= MIN_DENSE:
+        return b[ok], a[ok], True
     return out
 
 

@@ -71,9 +71,8 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -81,22 +80,23 @@ from typing import Any
 import cv2
 import numpy as np
 
+from sadnet_sfm.config import to_dict
 from sadnet_sfm.features import get_descriptor
 from sadnet_sfm.features import orient_ms as _orient_ms  # noqa: F401  (registers the backend)
 from sadnet_sfm.io.outputs import prepare_output_dir
-from sadnet_sfm.matching.fine import FineConfig, refine_matches
+from sadnet_sfm.matching.fine import FineConfig
 from sadnet_sfm.matching.guided import (
     DenseConfig,
     GuidedConfig,
     guided_hdm_match,
     local_consistency,
 )
-from sadnet_sfm.matching.hdm import HDMConfig, extract_features, hdm_match
-from sadnet_sfm.registration.dense import dense_control_points
-from sadnet_sfm.registration.pipeline import RegisterConfig, is_whole_image
-from sadnet_sfm.registration.ransac import ransac_inliers
-from sadnet_sfm.registration.select import fit_control_transform, subsample_controls
-from sadnet_sfm.registration.warp import homography_backward_map, tps_backward_map
+from sadnet_sfm.matching.hdm import HDMConfig, extract_features
+from sadnet_sfm.registration.config import RegisterConfig
+from sadnet_sfm.registration.controls import is_whole_image
+from sadnet_sfm.registration.eval_baselines import METHODS, available_methods, runners
+from sadnet_sfm.registration.eval_report import PAPER_ROWS, json_safe, markdown, summarise
+from sadnet_sfm.registration.eval_scoring import CORRECT_PX, NO_EPE, STRIDE, epe_after
 
 logger = logging.getLogger("sadnet_sfm")
 
@@ -110,253 +110,7 @@ __all__ = [
     "local_consistency",  # re-exported from sadnet_sfm.matching.guided
 ]
 
-#: every method, in report order
-METHODS = (
-    "hdm", "hdm_plain", "identity", "dense_sift",
-    "sift_roi", "orb_roi", "akaze_roi", "sift_full", "orb_full", "akaze_full",
-)
-#: the paper's Table II (38 registered MSRS pairs): mean matches, mean correct, accuracy
-PAPER_ROWS = {
-    "SA-DNet": (105.9, 72.4, 0.684),
-    "MatchFormer": (58.4, 35.6, 0.610),
-    "LoFTR": (26.7, 10.5, 0.393),
-    "SP+SG": (16.9, 11.4, 0.675),
-    "RIFT": (18.7, 14.5, 0.775),
-    "R2D2": (0.9, 0.4, 0.444),
-}
-STRIDE = 8
-CORRECT_PX = 8.0
-TPS_REG = "ubre"
-TPS_REG_FIXED = 0.05
-#: per-axis noise of a grid-quantised match end (uniform over an 8 px cell): 8 / sqrt(12)
-QUANT_STD = STRIDE / math.sqrt(12.0)
-RANSAC_PX = 10.0
 HDM_DESCRIPTOR = "folded_orient_ms"
-
-
-# ----------------------------------------------------------------------------- baselines
-
-
-def available_methods() -> tuple[str, ...]:
-    """The methods of :data:`METHODS` this OpenCV build can run (OpenCV 5 moved AKAZE out of
-    the main modules)."""
-    return tuple(m for m in METHODS if not m.startswith("akaze") or hasattr(cv2, "AKAZE_create"))
-
-
-def _mutual_bf(d0: np.ndarray, d1: np.ndarray, norm: int) -> np.ndarray:
-    if d0 is None or d1 is None or len(d0) == 0 or len(d1) == 0:
-        return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(norm, crossCheck=True)
-    ms = bf.match(d0, d1)
-    return np.asarray([(m.queryIdx, m.trainIdx) for m in ms], np.int64).reshape(-1, 2)
-
-
-def _opencv_detector(name: str):
-    if name == "sift":
-        return cv2.SIFT_create(), cv2.NORM_L2
-    if name == "orb":
-        return cv2.ORB_create(nfeatures=5000), cv2.NORM_HAMMING
-    if name == "akaze" and hasattr(cv2, "AKAZE_create"):
-        return cv2.AKAZE_create(threshold=1e-4), cv2.NORM_HAMMING
-    raise ValueError(f"unknown OpenCV method {name!r}")
-
-
-def _opencv_match(name: str, ir: np.ndarray, vi: np.ndarray, mask0: np.ndarray,
-                  mask1: np.ndarray, restrict: bool) -> tuple[np.ndarray, np.ndarray]:
-    """OpenCV keypoints + mutual NN; (pts0 (K, 2), pts1 (K, 2)) inside the sROIs."""
-    det, norm = _opencv_detector(name)
-    u0 = np.ascontiguousarray(np.clip(ir * 255.0 + 0.5, 0, 255).astype(np.uint8))
-    u1 = np.ascontiguousarray(np.clip(vi * 255.0 + 0.5, 0, 255).astype(np.uint8))
-    mk0 = mask0.astype(np.uint8) * 255 if restrict else None
-    mk1 = mask1.astype(np.uint8) * 255 if restrict else None
-    k0, d0 = det.detectAndCompute(u0, mk0)
-    k1, d1 = det.detectAndCompute(u1, mk1)
-    m = _mutual_bf(d0, d1, norm)
-    if len(m) == 0:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
-    p0 = np.asarray([k0[i].pt for i in m[:, 0]], np.float32)
-    p1 = np.asarray([k1[j].pt for j in m[:, 1]], np.float32)
-    inside = _in_mask(mask0, p0) & _in_mask(mask1, p1)
-    return p0[inside], p1[inside]
-
-
-def _in_mask(mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    h, w = mask.shape
-    xi = np.floor(pts[:, 0] + 0.5).astype(np.int64)
-    yi = np.floor(pts[:, 1] + 0.5).astype(np.int64)
-    ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    out = np.zeros(len(pts), dtype=bool)
-    out[ok] = mask[yi[ok], xi[ok]]
-    return out
-
-
-# ----------------------------------------------------------------------------- scoring
-
-
-def _epe_after(p0: np.ndarray, p1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
-               inv_gt: np.ndarray, vi_mask: np.ndarray, none_epe: float,
-               fine: FineConfig, dense: DenseConfig | None = None,
-               min_inliers: int = RegisterConfig.min_inliers, whole: bool = False,
-               reg_conf: RegisterConfig | None = None) -> dict:
-    """Median EPE inside the visible sROI of transforms fitted on the RANSAC inliers of the
-    matches (p0 in ir_warp, p1 in vi): TPS (reg by UBRE with the grid quantisation noise
-    8 / sqrt(12) px), TPS (fixed reg 0.05, the former setting), least-squares
-    homography, each on the grid positions and after the fine level (the infrared end of
-    every inlier refined, :func:`sadnet_sfm.matching.fine.refine_matches`); with the dense
-    stage also ``epe_registered``: the transform ``register`` fits by default
-    (``whole``: the whole-image configuration). TPS fits use at most
-    ``reg_conf.tps_max_points`` controls, as ``register``."""
-    from sadnet_sfm.fusion.metrics import epe
-
-    reg_conf = RegisterConfig() if reg_conf is None else reg_conf
-    keys = ("epe_tps", "epe_tps_fixed", "epe_hom", "epe_tps_fine", "epe_tps_fixed_fine",
-            "epe_hom_fine", "epe_tps_dense", "epe_hom_dense", "epe_registered")
-    out = dict.fromkeys(keys, none_epe)
-    out["epe_fallback"] = True
-    out["num_dense"] = 0
-    dense = DenseConfig(stride=0) if dense is None else dense
-    if dense.stride <= 0:  # not run for this method
-        out["epe_tps_dense"] = out["epe_hom_dense"] = out["epe_registered"] = None
-    # min_inliers: what `register` accepts (else it fails); below it, scored unregistered
-    if len(p0) < min_inliers:
-        return out
-    inl = ransac_inliers(p0, p1, model="homography", threshold=RANSAC_PX)
-    if inl.sum() < min_inliers:
-        return out
-    out["epe_fallback"] = False
-    vis = p1[inl].astype(np.float64)
-    grid_ir = p0[inl].astype(np.float64)
-    fine_ir = refine_matches(ir, vi, p0[inl], p1[inl], fine).astype(np.float64)
-    d_vis, d_ir, used = dense_control_points(
-        ir, vi, vi_mask, vis, fine_ir, dense, QUANT_STD, reg_conf.tps_max_points,
-        reg_conf.whole_image_dense_max_dist_px if whole else 0.0,
-        refine_radius=reg_conf.whole_image_refine_radius if whole else 0,
-        refine_half_patch=reg_conf.whole_image_refine_half_patch,
-        grow_rounds=reg_conf.whole_image_grow_rounds if whole else 0)
-    out["num_dense"] = int(len(d_vis)) if used else 0
-    sets = [("", vis, grid_ir, QUANT_STD), ("_fine", vis, fine_ir, QUANT_STD)]
-    if dense.stride > 0:
-        noise = dense.noise_std_px if used else QUANT_STD
-        sets.append(("_dense", d_vis.astype(np.float64), d_ir.astype(np.float64), noise))
-    for suffix, vis_pts, irp, noise in sets:
-        for key, reg in (("epe_tps", TPS_REG), ("epe_tps_fixed", TPS_REG_FIXED)):
-            if key + suffix not in out:
-                continue
-            try:
-                bmap, _ = tps_backward_map(*subsample_controls(vis_pts, irp,
-                                                               reg_conf.tps_max_points),
-                                           vi_mask.shape, reg=reg, noise_std=noise)
-                out[key + suffix] = float(epe(bmap, inv_gt, vi_mask)["median"])
-            except ValueError as exc:
-                logger.info("TPS fit failed (%s); scored as unregistered", exc)
-        hom, _ = cv2.findHomography(vis_pts, irp, 0)
-        if hom is not None:
-            out["epe_hom" + suffix] = float(
-                epe(homography_backward_map(hom, vi_mask.shape), inv_gt, vi_mask)["median"])
-        if suffix == "_dense":
-            try:
-                bmap, name, _, _ = fit_control_transform(
-                    vis_pts, irp, vi_mask.shape,
-                    reg_conf.whole_image_transform if whole else reg_conf.transform, noise,
-                    reg_conf.tps_reg, reg_conf.tps_step, reg_conf.tps_max_points,
-                    reg_conf.homography_threshold, reg_conf.auto_gate_px,
-                    reject_k=reg_conf.auto_reject_k)
-                out["epe_registered"] = float(epe(bmap, inv_gt, vi_mask)["median"])
-                out["registered_transform"] = name
-            except ValueError as exc:
-                logger.info("registration fit failed (%s); scored as unregistered", exc)
-    return out
-
-
-_NO_EPE = {k: None for k in ("epe_tps", "epe_tps_fixed", "epe_hom", "epe_tps_fine",
-                              "epe_tps_fixed_fine", "epe_hom_fine", "epe_tps_dense",
-                              "epe_hom_dense", "epe_registered")} | {"epe_fallback": False,
-                                                                    "num_dense": 0}
-
-
-def _summarise(rows: list[dict]) -> dict:
-    n = len(rows)
-    tm = sum(r["matches"] for r in rows)
-    tc = sum(r["correct"] for r in rows)
-    ratios = [r["correct"] / r["matches"] for r in rows if r["matches"]]
-
-    def med(key: str) -> float | None:
-        v = [r[key] for r in rows if r[key] is not None and math.isfinite(r[key])]
-        return float(np.median(v)) if v else None
-
-    return {
-        "mean_matches": tm / n if n else 0.0,
-        "mean_correct": tc / n if n else 0.0,
-        "accuracy": tc / tm if tm else 0.0,
-        "accuracy_mean_per_pair": float(np.mean(ratios)) if ratios else 0.0,
-        "pairs_without_matches": int(sum(1 for r in rows if r["matches"] == 0)),
-        "epe_median_px": med("epe_tps"),
-        "epe_homography_median_px": med("epe_hom"),
-        "epe_tps_fixed_reg_median_px": med("epe_tps_fixed"),
-        "epe_fine_median_px": med("epe_tps_fine"),
-        "epe_fine_homography_median_px": med("epe_hom_fine"),
-        "epe_fine_tps_fixed_reg_median_px": med("epe_tps_fixed_fine"),
-        "epe_dense_median_px": med("epe_tps_dense"),
-        "epe_dense_homography_median_px": med("epe_hom_dense"),
-        "epe_registered_median_px": med("epe_registered"),
-        "epe_dense_tps_per_pair_px": [r["epe_tps_dense"] for r in rows],
-        "num_dense_per_pair": float(np.mean([r["num_dense"] for r in rows])) if n else 0.0,
-        "epe_fallback_pairs": int(sum(1 for r in rows if r["epe_fallback"])),
-        "seconds_per_pair": float(np.mean([r["seconds"] for r in rows])) if n else 0.0,
-    }
-
-
-def _json_safe(obj):
-    """NaN / inf -> None (strict JSON), recursively."""
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float | np.floating):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
-
-def _fmt(v: float | None, nd: int = 1) -> str:
-    return "-" if v is None else f"{v:.{nd}f}"
-
-
-def _markdown(res: dict) -> str:
-    lines = [
-        f"# Table II protocol: matching inside the sROI ({res['roi']})",
-        "",
-        f"Data: `{res['data_dir']}`; {res['num_pairs']} pairs evaluated, "
-        f"{res['num_skipped']} skipped (no person box on both sides). sROI grid points per "
-        f"pair (infrared, = most matches possible): {res['grid_points_per_pair']:.1f} "
-        f"(visible: {res['grid_points_vi_per_pair']:.1f}). Window prior: "
-        f"{res['window_px'] if res['window_px'] is not None else 'none'}. Correct = < 8 px. "
-        "Accuracy = total correct / total matches (pooled). EPE: median over pairs of the "
-        "median end-point error in the visible sROI after TPS (reg by UBRE with the grid "
-        "quantisation noise) and a homography on the same RANSAC inliers, on the grid "
-        "positions and after the fine level (infrared ends refined; the match counts are "
-        f"the grid matches); no registration: {_fmt(res['epe_none_median_px'])} px.",
-        "",
-        "| method | matches | correct | accuracy | pairs w/o matches | EPE TPS px | EPE hom. px "
-        "| EPE TPS fine px | EPE hom. fine px | EPE TPS dense px | EPE hom. dense px "
-        "| EPE register px |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for name, r in res["methods"].items():
-        lines.append(
-            f"| {name} | {r['mean_matches']:.1f} | {r['mean_correct']:.1f} | "
-            f"{r['accuracy']:.3f} | {r['pairs_without_matches']} | "
-            f"{_fmt(r['epe_median_px'])} | {_fmt(r['epe_homography_median_px'])} | "
-            f"{_fmt(r['epe_fine_median_px'])} | {_fmt(r['epe_fine_homography_median_px'])} | "
-            f"{_fmt(r['epe_dense_median_px'], 2)} | "
-            f"{_fmt(r['epe_dense_homography_median_px'], 2)} | "
-            f"{_fmt(r['epe_registered_median_px'], 2)} |")
-    lines += ["", "Paper, Table II (38 registered MSRS pairs, learned sROI, not this data):", "",
-              "| method | matches | correct | accuracy |", "|---|---:|---:|---:|"]
-    for name, (m, c, a) in PAPER_ROWS.items():
-        lines.append(f"| {name} (paper) | {m:.1f} | {c:.1f} | {a:.3f} |")
-    return "\n".join(lines) + "\n"
 
 
 # ----------------------------------------------------------------------------- main
@@ -378,8 +132,8 @@ class _Confs:
 
 
 def _confs(window_px: float | None, stage1_options: dict | None, descriptor: str,
-           descriptor_options: dict | None) -> _Confs:
-    reg = RegisterConfig()
+           descriptor_options: dict | None, reg: RegisterConfig | None = None) -> _Confs:
+    reg = RegisterConfig() if reg is None else reg
     guided = replace(reg.guided, stage1=replace(reg.guided.stage1, window_px=window_px,
                                                 **(stage1_options or {})), enabled=True)
     return _Confs(reg, guided, guided.stage1,
@@ -468,41 +222,12 @@ def _no_sroi_rows(pair: Any, mask1: np.ndarray, ir: np.ndarray, vi: np.ndarray,
     for meth in methods:
         empty = np.zeros((0, 2), np.float32)
         rows[meth].append({"name": name, "matches": 0, "correct": 0, "seconds": 0.0,
-                           **_epe_after(empty, empty, ir, vi, None, vmask, none_epe,
+                           **epe_after(empty, empty, ir, vi, None, vmask, none_epe,
                                         confs.fine, confs.dense if meth.startswith("hdm")
                                         else DenseConfig(stride=0))})
     logger.info("eval-matching %s: SAM found no sROI on a side", name)
     return none_epe
 
-
-def _runners(base0: Any, base1: Any, ir: np.ndarray, vi: np.ndarray, mask0: np.ndarray,
-             mask1: np.ndarray, confs: _Confs
-             ) -> dict[str, Callable[[], tuple[np.ndarray, np.ndarray]]]:
-    """Per method: a function returning its matched points (infrared, visible)."""
-
-    def pts(m: np.ndarray, f0=base0, f1=base1) -> tuple[np.ndarray, np.ndarray]:
-        return f0.keypoints[m[:, 0]], f1.keypoints[m[:, 1]]
-
-    def identity() -> tuple[np.ndarray, np.ndarray]:
-        p = base0.keypoints[_in_mask(mask1, base0.keypoints)]
-        return p, p.copy()
-
-    def dense_sift() -> tuple[np.ndarray, np.ndarray]:
-        a = replace(base0, descriptors=confs.sift_desc(ir, base0.keypoints))
-        b = replace(base1, descriptors=confs.sift_desc(vi, base1.keypoints))
-        return pts(hdm_match(a, b, confs.sift)[0], a, b)
-
-    runners: dict[str, Callable[[], tuple[np.ndarray, np.ndarray]]] = {
-        "hdm": lambda: pts(guided_hdm_match(base0, base1, confs.guided)[0]),
-        "hdm_plain": lambda: pts(hdm_match(base0, base1, confs.plain)[0]),
-        "identity": identity,
-        "dense_sift": dense_sift,
-    }
-    for det in ("sift", "orb", "akaze"):
-        for restrict, tag in ((True, "roi"), (False, "full")):
-            runners[f"{det}_{tag}"] = (lambda det=det, restrict=restrict:
-                                       _opencv_match(det, ir, vi, mask0, mask1, restrict))
-    return runners
 
 
 def _score_pair(pair: Any, name: str, base0: Any, base1: Any, ir: np.ndarray, vi: np.ndarray,
@@ -517,16 +242,16 @@ def _score_pair(pair: Any, name: str, base0: Any, base1: Any, ir: np.ndarray, vi
     whole = is_whole_image(mask0, mask1, confs.reg)
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
     none_epe = float(epe(np.stack([xs, ys], axis=-1), inv_gt, mask1)["median"])
-    runners = _runners(base0, base1, ir, vi, mask0, mask1, confs)
+    run = runners(base0, base1, ir, vi, mask0, mask1, confs)
     for meth in methods:
         t0 = time.perf_counter()
-        p0, p1 = runners[meth]()
+        p0, p1 = run[meth]()
         secs = time.perf_counter() - t0
         ok = is_correct(p0, p1, pair.gt, CORRECT_PX) if len(p0) else np.zeros(0, bool)
-        scores = (_epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, confs.fine,
+        scores = (epe_after(p0, p1, ir, vi, inv_gt, mask1, none_epe, confs.fine,
                              confs.dense if meth.startswith("hdm") else DenseConfig(stride=0),
                              confs.reg.min_inliers, whole, confs.reg)
-                  if score_epe else _NO_EPE)
+                  if score_epe else NO_EPE)
         rows[meth].append({"name": name, "matches": int(len(p0)), "correct": int(ok.sum()),
                            **scores, "seconds": secs})
     logger.info("eval-matching %s: %s", name, {m: (rows[m][-1]["matches"],
@@ -597,8 +322,10 @@ def eval_matching(
     sam_options: dict | None = None,
     stage1_options: dict | None = None,
     score_epe: bool = True,
+    register_conf: RegisterConfig | None = None,
 ) -> dict:
-    """Run the Table II protocol on an msrs_flow-like folder and write OUT/results.{json,md}.
+    """Run the Table II protocol on an msrs_flow-like folder and write OUT/results.{json,md}
+    and OUT/config.json (the options it ran with).
 
     Args:
         data_dir: folder with ``vi/``, ``ir_warp/``, ``flow/``, ``boxes_vi/``, ``boxes_ir/``.
@@ -618,6 +345,10 @@ def eval_matching(
         stage1_options: overrides of the stage-1 HDM options (``matching.hdm.HDMConfig``,
             e.g. ``{"omega": 0.3}`` or ``{"use_decay": False}``: Table I).
         score_epe: False skips the transforms and EPEs (match counts only; EPE keys None).
+        register_conf: the registration options whose guided matcher, fine level, dense
+            stage, whole-image options (re-measurement, seed and grow, fade) and transform
+            the hdm rows use (the "EPE register" column is what ``register`` fits with
+            them); None = ``RegisterConfig()``.
 
     Returns:
         The results dict written to ``OUT/results.json`` (see the module docstring).
@@ -634,11 +365,38 @@ def eval_matching(
                                     "like ir_vis/msrs_flow (vi/, ir_warp/, flow/, boxes_*/)?")
     out_dir = prepare_output_dir(out_dir, overwrite=overwrite)
     names, skipped = _pair_names(data_dir, roi, classes, names)
-    confs = _confs(window_px, stage1_options, descriptor, descriptor_options)
+    confs = _confs(window_px, stage1_options, descriptor, descriptor_options, register_conf)
+    options = {"data_dir": str(data_dir), "roi": roi, "window_px": window_px,
+               "methods": list(methods), "classes": list(classes), "names": names,
+               "descriptor": descriptor, "stage1_options": dict(stage1_options or {}),
+               "score_epe": score_epe}
+    options = {**options, **_string_options(descriptor_options, sam_weights, sam_options),
+               "register": to_dict(confs.reg)}
+    (out_dir / "config.json").write_text(json.dumps(json_safe(options), indent=2) + "\n")
     run = _evaluate_pairs(data_dir, names, roi, classes, methods, confs, sam_weights,
                           sam_options, score_epe)
-    skipped += run.skipped
-    results = {
+    results = json_safe(_results(data_dir, roi, window_px, skipped + run.skipped, run,
+                                 methods, unavailable, descriptor, options))
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2, allow_nan=False))
+    (out_dir / "results.md").write_text(markdown(results))
+    return results
+
+
+def _string_options(descriptor_options: dict | None, sam_weights: str | Path | None,
+                    sam_options: dict | None) -> dict[str, Any]:
+    """The options that may hold paths or objects, as strings (JSON)."""
+    return {
+        "hdm_descriptor_options": {k: str(v) for k, v in (descriptor_options or {}).items()},
+        "sam_weights": None if sam_weights is None else str(sam_weights),
+        "sam_options": {k: str(v) for k, v in (sam_options or {}).items()},
+    }
+
+
+def _results(data_dir: Path, roi: str, window_px: float | None, skipped: list[str],
+             run: _PairRun, methods: Sequence[str], unavailable: list[str], descriptor: str,
+             options: dict[str, Any]) -> dict[str, Any]:
+    """The content of ``results.json`` (module docstring)."""
+    return {
         "data_dir": str(data_dir),
         "roi": roi,
         "num_pairs": len(run.used),
@@ -651,17 +409,13 @@ def eval_matching(
         "accuracy_averaging": "pooled: total correct / total matches over all pairs",
         "epe_none_median_px": float(np.median(run.none_epes)) if run.none_epes else None,
         "hdm_descriptor": descriptor,
-        "sam_weights": None if sam_weights is None else str(sam_weights),
-        "sam_options": {k: str(v) for k, v in (sam_options or {}).items()},
-        "stage1_options": dict(stage1_options or {}),
-        "hdm_descriptor_options": {k: str(v) for k, v in (descriptor_options or {}).items()},
-        "methods": {m: _summarise(run.rows[m]) for m in methods},
+        "sam_weights": options["sam_weights"],
+        "sam_options": options["sam_options"],
+        "stage1_options": options["stage1_options"],
+        "hdm_descriptor_options": options["hdm_descriptor_options"],
+        "methods": {m: summarise(run.rows[m]) for m in methods},
         "unavailable_methods": unavailable,
         "per_pair": {m: run.rows[m] for m in methods},
         "paper": {k: dict(zip(("mean_matches", "mean_correct", "accuracy"), v, strict=True))
                   for k, v in PAPER_ROWS.items()},
     }
-    results = _json_safe(results)
-    (out_dir / "results.json").write_text(json.dumps(results, indent=2, allow_nan=False))
-    (out_dir / "results.md").write_text(_markdown(results))
-    return results

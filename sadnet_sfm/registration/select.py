@@ -148,12 +148,51 @@ def select_transform(src: np.ndarray, dst: np.ndarray, noise_std: float,
     return name, errs
 
 
+def _auto_choice(vis_pts: np.ndarray, ir_pts: np.ndarray, noise_std: float,
+                 tps_max_points: int, homography_threshold: float, gate_px: float,
+                 reject_k: float, fade_px: float, fade_model: str, info: dict,
+                 trusted: np.ndarray | None = None) -> tuple[str, np.ndarray, np.ndarray]:
+    """``"auto"`` of :func:`fit_control_transform`: (the chosen candidate, the kept visible
+    and infrared controls) after the homography gate and the TPS rejection; writes
+    ``gated`` and ``cv_px`` into ``info``. ``fade_px`` > 0: the faded TPS is a candidate.
+    ``trusted``: bool (N,) controls the gate neither fits nor drops."""
+    from sadnet_sfm.registration.warp import fit_homography
+
+    name, t_vis, t_ir = "tps", vis_pts, ir_pts
+    if len(vis_pts) < 8:
+        return name, t_vis, t_ir
+    try:
+        if gate_px > 0 and trusted is not None and (~trusted).sum() >= 8:
+            cv2.setRNGSeed(0)
+            _, g = fit_homography(vis_pts[~trusted], ir_pts[~trusted], gate_px)
+            gate = trusted.copy()
+            gate[~trusted] = g
+            t_vis, t_ir = vis_pts[gate], ir_pts[gate]
+        elif gate_px > 0:
+            cv2.setRNGSeed(0)
+            _, gate = fit_homography(vis_pts, ir_pts, gate_px)
+            if gate.sum() >= 8:
+                t_vis, t_ir = vis_pts[gate], ir_pts[gate]
+        if reject_k > 0:
+            keep = reject_by_tps(t_vis, t_ir, noise_std, reject_k,
+                                 max_points=tps_max_points)
+            t_vis, t_ir = t_vis[keep], t_ir[keep]
+        info["gated"] = int(len(vis_pts) - len(t_vis))
+        name, errs = select_transform(t_vis, t_ir, noise_std, homography_threshold,
+                                      fade_px=fade_px, fade_model=fade_model)
+        info["cv_px"] = errs
+    except ValueError as exc:
+        logger.info("transform choice skipped (%s); TPS", exc)
+    return name, t_vis, t_ir
+
+
 def fit_control_transform(
     vis_pts: np.ndarray, ir_pts: np.ndarray, vis_shape: tuple[int, ...], transform: str,
     noise_std: float, tps_reg: float | str = "ubre", tps_step: int = 4,
     tps_max_points: int = 1000, homography_threshold: float = 3.0, gate_px: float = 5.0,
     tps_fallback: bool = True, reject_k: float = 0.0, fade_px: float = 0.0,
     fade_model: str = "homography", fade_select: bool = False,
+    trusted: np.ndarray | None = None,
 ) -> tuple[np.ndarray, str, float | None, dict]:
     """Backward map visible -> infrared from control points by ``transform``.
 
@@ -172,6 +211,10 @@ def fit_control_transform(
         vis_pts, ir_pts: float (N, 2) control points (visible, infrared), pixels.
         vis_shape: (H, W, ...) of the output map.
         noise_std: per-axis noise of ``ir_pts`` (px) for the UBRE choice of the TPS.
+        trusted: bool (N,) or None: ``"auto"``'s homography gate is fitted on the other
+            controls only and keeps these (e.g. controls grown with an acceptance test,
+            ``registration.grow``: a gate fitted on controls spread over a bent warp locks
+            onto a wrong plane).
 
     Returns:
         (map float32 (H, W, 2), the transform used (``"tps"``, ``"tps+fade"``,
@@ -197,25 +240,10 @@ def fit_control_transform(
     name = transform
     t_vis, t_ir = vis_pts, ir_pts
     if transform == "auto":
-        name = "tps"
-        if len(vis_pts) >= 8:
-            try:
-                if gate_px > 0:
-                    cv2.setRNGSeed(0)
-                    _, gate = fit_homography(vis_pts, ir_pts, gate_px)
-                    if gate.sum() >= 8:
-                        t_vis, t_ir = vis_pts[gate], ir_pts[gate]
-                if reject_k > 0:
-                    keep = reject_by_tps(t_vis, t_ir, noise_std, reject_k,
-                                         max_points=tps_max_points)
-                    t_vis, t_ir = t_vis[keep], t_ir[keep]
-                info["gated"] = int(len(vis_pts) - len(t_vis))
-                name, errs = select_transform(t_vis, t_ir, noise_std, homography_threshold,
-                                              fade_px=fade_px if fade_select else 0.0,
-                                              fade_model=fade_model)
-                info["cv_px"] = errs
-            except ValueError as exc:
-                logger.info("transform choice skipped (%s); TPS", exc)
+        name, t_vis, t_ir = _auto_choice(vis_pts, ir_pts, noise_std, tps_max_points,
+                                         homography_threshold, gate_px, reject_k,
+                                         fade_px if fade_select else 0.0, fade_model, info,
+                                         trusted)
     if transform == "auto" and fade_px > 0 and (name == "fade" or
                                                 (name == "tps" and not fade_select)):
         name = "tps"
