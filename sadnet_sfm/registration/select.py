@@ -186,6 +186,25 @@ def _auto_choice(vis_pts: np.ndarray, ir_pts: np.ndarray, noise_std: float,
     return name, t_vis, t_ir
 
 
+def _faded_map(t_vis: np.ndarray, t_ir: np.ndarray, vis_shape: tuple[int, ...],
+               fade_px: float, noise_std: float, fade_model: str, homography_threshold: float,
+               tps_reg: float | str, tps_step: int, tps_max_points: int
+               ) -> tuple[np.ndarray, float | None] | None:
+    """(map float32 (H, W, 2), residual TPS regularisation) of the faded TPS of
+    :func:`fit_control_transform`, or None when its fit fails."""
+    from sadnet_sfm.registration.warp import fit_faded_tps
+
+    try:
+        a, b = subsample_controls(t_vis, t_ir, tps_max_points)
+        cv2.setRNGSeed(0)
+        faded = fit_faded_tps(a, b, fade_px, noise_std, fade_model, homography_threshold,
+                              tps_reg, controls=t_vis)
+        return faded.grid(int(vis_shape[0]), int(vis_shape[1]), tps_step), faded.residual.reg
+    except ValueError as exc:
+        logger.info("faded TPS failed (%s); plain TPS", exc)
+        return None
+
+
 def fit_control_transform(
     vis_pts: np.ndarray, ir_pts: np.ndarray, vis_shape: tuple[int, ...], transform: str,
     noise_std: float, tps_reg: float | str = "ubre", tps_step: int = 4,
@@ -226,7 +245,6 @@ def fit_control_transform(
         ValueError: unknown ``transform``; the fit failed (without ``tps_fallback``).
     """
     from sadnet_sfm.registration.warp import (
-        fit_faded_tps,
         fit_homography,
         homography_backward_map,
         tps_backward_map,
@@ -247,15 +265,10 @@ def fit_control_transform(
     if transform == "auto" and fade_px > 0 and (name == "fade" or
                                                 (name == "tps" and not fade_select)):
         name = "tps"
-        try:
-            a, b = subsample_controls(t_vis, t_ir, tps_max_points)
-            cv2.setRNGSeed(0)
-            faded = fit_faded_tps(a, b, fade_px, noise_std, fade_model, homography_threshold,
-                                  tps_reg, controls=t_vis)
-            return (faded.grid(int(vis_shape[0]), int(vis_shape[1]), tps_step), "tps+fade",
-                    faded.residual.reg, info)
-        except ValueError as exc:
-            logger.info("faded TPS failed (%s); plain TPS", exc)
+        faded = _faded_map(t_vis, t_ir, vis_shape, fade_px, noise_std, fade_model,
+                           homography_threshold, tps_reg, tps_step, tps_max_points)
+        if faded is not None:
+            return faded[0], "tps+fade", faded[1], info
     if name == "tps":
         try:
             a, b = subsample_controls(t_vis, t_ir, tps_max_points)
