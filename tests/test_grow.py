@@ -136,3 +136,20 @@ def test_grow_off_and_config_validation(pair):
                 {"max_peak_ratio": 0.0}, {"max_tries": 0}, {"step_px": 0.0}):
         with pytest.raises(ValueError, match="GrowConfig"):
             GrowConfig(**bad)
+
+
+def test_auto_gate_keeps_trusted_controls():
+    """``fit_control_transform(..., trusted=...)``: the homography gate of "auto" is fitted
+    on the untrusted controls and never drops a trusted one."""
+    from sadnet_sfm.registration.select import fit_control_transform
+
+    rng = np.random.default_rng(0)
+    vis = rng.uniform(0, 200, (300, 2))
+    ir = vis + np.array([3.0, -2.0])
+    bent = vis[:, 0] > 150  # a bend the homography does not follow: 0 -> 20 px
+    ir[bent, 1] += 20.0 * (vis[bent, 0] - 150.0) / 50.0
+    trusted = bent.copy()
+    _, _, _, info = fit_control_transform(vis, ir, (200, 200), "auto", 1.0)
+    _, _, _, info_t = fit_control_transform(vis, ir, (200, 200), "auto", 1.0, trusted=trusted)
+    assert info["gated"] >= 0.6 * bent.sum()  # measured: the plain gate drops 69 of 85
+    assert info_t["gated"] == 0  # trusted: kept, and the rest fits the homography
