@@ -225,3 +225,29 @@ def test_config_json_and_register_options_reach_the_hdm_rows(tmp_path: Path, mon
     assert conf["register"]["whole_image_grow"]["rounds"] == 2
     assert conf["register"]["whole_image_fade_px"] == 30.0
     assert calls == {"grow": [2], "fade": [0.0, 30.0]}
+
+
+def test_cli_register_config(monkeypatch, tmp_path: Path) -> None:
+    import sadnet_sfm.registration.eval_matching as em
+    from sadnet_sfm.cli import main
+
+    seen = {}
+
+    def fake(data, out, **kw):
+        seen.update(kw)
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "results.md").write_text("ok\n")
+        return {"methods": {}}
+
+    monkeypatch.setattr(em, "eval_matching", fake)
+    reg = tmp_path / "reg.json"
+    reg.write_text(json.dumps({"whole_image_grow": {"rounds": 4}, "whole_image_fade_px": 20}))
+    assert main(["eval-matching", "--data", str(tmp_path), "--out", str(tmp_path / "o"),
+                 "--roi", "full", "--register-config", str(reg)]) == 0
+    conf = seen["register_conf"]
+    assert conf.whole_image_grow.rounds == 4 and conf.whole_image_fade_px == 20.0
+    reg.write_text(json.dumps({"whole_image_grow": {"roundz": 4}}))
+    seen.clear()
+    assert main(["eval-matching", "--data", str(tmp_path), "--out", str(tmp_path / "o2"),
+                 "--register-config", str(reg)]) == 2  # unknown option: error, no run
+    assert seen == {}
