@@ -109,7 +109,9 @@ def test_fox_object_only_beats_masked_colmap(fox: dict) -> None:
                    "grows with the baseline (a smooth deformation of the camera set, not "
                    "per-camera noise), and our observations fit our poses better than the "
                    "reference's under five losses (pipelines/diagnose_pose_bias.py, "
-                   "BENCHMARKS.md)")
+                   "BENCHMARKS.md). --pose-refine sift (off by default: it costs a third "
+                   "of the run) reaches 0.232 on all 50 and 0.148 on masked SIFT's 37 "
+                   "cameras (masked SIFT 0.168)")
 def test_fox_rotation_target(fox: dict) -> None:
     assert fox["ours"]["pose_error"]["rotation_deg_median"] <= 0.2
 
