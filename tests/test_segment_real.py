@@ -73,12 +73,7 @@ def test_fox_auto_masks_no_view_below_080(fox: dict) -> None:
     assert iou.min() >= 0.80, np.round(np.sort(iou), 3)
 
 
-@pytest.mark.xfail(strict=False, reason="issue 10: measured median 0.917-0.920 over quick "
-                   "models that are not bit-repeatable (min "
-                   "0.833-0.840, none below 0.80; salient alone 0.864) against GrabCut-made "
-                   "masks that are themselves loose in places (wallpaper beside the ears, the "
-                   "mirror frame); the views from above lack the ear where it leaves the "
-                   "image (the first guesses miss it, notes in BENCHMARKS)")
 def test_fox_auto_masks_median(fox: dict) -> None:
+    # issue 10's target (figures over quick models: BENCHMARKS.md)
     iou = fox["iou"]
     assert np.median(iou) >= 0.92, np.round(np.sort(iou), 3)
