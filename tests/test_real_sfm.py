@@ -116,6 +116,45 @@ def test_fox_rotation_target(fox: dict) -> None:
     assert fox["ours"]["pose_error"]["rotation_deg_median"] <= 0.2
 
 
+def test_fox_pose_refinement_beats_masked_colmap_on_its_cameras(fox: dict,
+                                                                 tmp_path: Path) -> None:
+    """Issue 13's fox target with ``--pose-refine sift``: on the cameras masked COLMAP SIFT
+    registers, our rotation median is no worse than its, and every view stays registered
+    (measured 0.148 vs 0.168 deg on its 37 cameras; without the refinement 0.285)."""
+    import dataclasses
+    import shutil
+
+    import cv2  # noqa: F401  (before pycolmap)
+    import pycolmap
+
+    from sadnet_sfm.io.masks import load_masks
+    from sadnet_sfm.io.reference import load_reference
+    from sadnet_sfm.sfm.config import mapping_options
+    from sadnet_sfm.sfm.evaluate import pose_error
+    from sadnet_sfm.sfm.pose_refine import PoseRefineConfig, refine_with_sift
+
+    data, ours_dir = fox["data"], fox["database"].parent
+    masked_dir = ours_dir.parent / "colmap_masked"
+    ref = load_reference(data.reference)
+    masked = pycolmap.Reconstruction(masked_dir / "sparse" / "0")
+    keep = {im.name for im in masked.images.values() if im.has_pose}
+    sub = dataclasses.replace(ref, cameras={n: c for n, c in ref.cameras.items() if n in keep})
+    names = sorted(ref.cameras)
+    masks, _ = load_masks(data.images_dir, data.masks_dir, names)
+    shutil.copy(ours_dir / "database_verified.db", tmp_path / "db.db")
+    rec = pycolmap.Reconstruction(ours_dir / "sparse" / "0")
+    refined, info = refine_with_sift(rec, tmp_path / "db.db", data.images_dir, masks,
+                                     PoseRefineConfig(method="sift"),
+                                     mapping_options(fox["conf"]))
+    assert refined.num_reg_images() == 50
+    assert info["mean_sift_keypoints"] > 1500  # contrast 0.02 on the fur (0.04: ~600)
+    ours_sub, masked_sub = pose_error(refined, sub), pose_error(masked, sub)
+    assert ours_sub["num_compared"] == masked_sub["num_compared"] == len(keep) >= 30
+    assert ours_sub["rotation_deg_median"] <= masked_sub["rotation_deg_median"]
+    assert (pose_error(refined, ref)["relative_rotation_deg_median"]
+            < fox["ours"]["pose_error"]["relative_rotation_deg_median"])
+
+
 def test_fox_global_mapper_places_every_camera(fox: dict, tmp_path: Path) -> None:
     # GLOMAP (mapping only, from the database of the incremental run above) put fox's
     # near-duplicate views 0073 / 0074 and 0089 52 deg off, which the silhouettes do not
