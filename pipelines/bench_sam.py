@@ -122,7 +122,8 @@ def bench_hot(data: Path) -> dict:
                            "person_boxes": nb, "components": nc}}}
 
 
-def bench_calibrate(out: Path, weights: list[Path], data: Path, device: str) -> dict:
+def bench_calibrate(out: Path, weights: list[Path], data: Path, device: str,
+                    wide: bool = False) -> dict:
     """Threshold / minimum area of each ``weights`` chosen on the training infrared images
     (``datasets.msrs_seg.calibrate``); writes ``out/<name>`` with them set."""
     import dataclasses
@@ -139,8 +140,8 @@ def bench_calibrate(out: Path, weights: list[Path], data: Path, device: str) -> 
     train = split_names(list_names(data))[0]
     for w in weights:
         model = load_sam(w)
-        cal = calibrate(model, data, train, device, CALIBRATION_THRESHOLDS,
-                        CALIBRATION_MIN_AREAS)
+        cal = (calibrate(model, data, train, device, CALIBRATION_THRESHOLDS,
+                         CALIBRATION_MIN_AREAS) if wide else calibrate(model, data, train, device))
         model.conf = dataclasses.replace(model.conf, threshold=cal["threshold"],
                                          min_area=cal["min_area"])
         dst = out / w.name
@@ -228,6 +229,9 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--label-cache", type=Path, default=None,
                     help="validate: pseudo-label cache (.npz) of the images scored")
+    ap.add_argument("--wide-grid", action="store_true",
+                    help="calibrate: thresholds up to 0.9, areas up to 320 px (train_sam's grid "
+                         "for --loss *+dice)")
     ap.add_argument("--split", choices=["validation", "train"], default="validation",
                     help="validate: the msrs_seg part scored (train: to compare fit with "
                          "generalisation)")
@@ -246,7 +250,8 @@ def main() -> None:
                                  args.label_cache, args.split)
     elif args.what == "calibrate":
         res = bench_calibrate(args.out, args.weights,
-                              args.data or SHARED / "ir_vis" / "msrs_seg", args.device)
+                              args.data or SHARED / "ir_vis" / "msrs_seg", args.device,
+                              args.wide_grid)
     else:
         if len(args.weights) != 1:
             sys.exit("error: matching needs exactly one --weights W.pt")

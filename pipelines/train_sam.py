@@ -12,23 +12,21 @@ the paper's head) adds skips from the backbone's 1/4 (/ 1/2) features before the
 object: a random labelled pixel, or with ``--sample objects`` each object equally likely,
 so small people count as much as large ones)
 with scale 0.8-1.25, horizontal flips and contrast 0.8-1.25 / brightness +-0.1; targets
-are the labels averaged over each output cell; loss: the paper's weighted BCE (w = 0.7)
-plus a soft Dice per labelled object (default ``--loss bce+dice``; ``--loss bce``: the
-BCE alone, the previous recipe; ``focal*``: its focal form), Adam with cosine
+are the labels averaged over each output cell; weighted BCE (w = 0.7; ``--loss`` focal /
++dice: its focal form, plus a soft Dice per labelled object), Adam with cosine
 decay. At the end the decision threshold
 and minimum component area are chosen on the training infrared images (best person box
-F1; thresholds 0.2-0.9 x minimum areas 0-320 px, ``--calibrate-thresholds`` /
-``--calibrate-min-areas``) and stored in the weights (``--no-calibrate``: 0.5 / none).
+F1; thresholds 0.2-0.7 x minimum areas 0-160 px, with a +dice loss 0.2-0.9 x 0-320 px;
+``--calibrate-thresholds`` / ``--calibrate-min-areas``) and stored in the weights
+(``--no-calibrate``: 0.5 / none).
 Checkpoints every ``--checkpoint-every`` steps to ``OUT.ckpt`` (``--resume`` continues from it;
 ``--snapshots`` also writes ``OUT.stepN.pt``), the loss every ``--log-every`` steps to
 ``OUT.log.jsonl``.
 
     python pipelines/train_sam.py --data ../shared/data/ir_vis/msrs_seg --out W.pt \
         [--classes person,car] [--attention both|lws|aesp]
-    # the previous recipe (weighted BCE alone, the narrower calibration grid)
-    python pipelines/train_sam.py ... --loss bce \
-        --calibrate-thresholds 0.2,0.25,0.3,0.35,0.4,0.45,0.5,0.55,0.6,0.7 \
-        --calibrate-min-areas 0,40,80,160
+    # weighted BCE plus a soft Dice per labelled object (not better on box recall)
+    python pipelines/train_sam.py ... --loss bce+dice
     sadnet-sfm register IR VIS --out OUT --roi sam --sam-weights W.pt
 """
 
@@ -51,6 +49,8 @@ import cv2  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from datasets.msrs_seg import CALIBRATION_MIN_AREAS as DATASET_MIN_AREAS  # noqa: E402
+from datasets.msrs_seg import CALIBRATION_THRESHOLDS as DATASET_THRESHOLDS  # noqa: E402
 from datasets.msrs_seg import (  # noqa: E402
     cached_labels,
     calibrate,
@@ -147,10 +147,9 @@ def main() -> None:
     ap.add_argument("--crop", default="256,256", help="crop height,width (multiples of 8)")
     ap.add_argument("--lr", type=float, default=2e-3, help="Adam learning rate (paper: 1e-3)")
     ap.add_argument("--w", type=float, default=0.7, help="positive weight of the BCE")
-    ap.add_argument("--loss", choices=LOSSES, default="bce+dice",
-                    help="bce: the paper's weighted BCE alone (the previous recipe); focal: its "
-                         "focal form; +dice: plus a soft Dice per labelled object (every "
-                         "person counts the same)")
+    ap.add_argument("--loss", choices=LOSSES, default="bce",
+                    help="bce: the paper's weighted BCE; focal: its focal form; +dice: plus a "
+                         "soft Dice per labelled object (every person counts the same)")
     ap.add_argument("--gamma", type=float, default=2.0, help="focal exponent (--loss focal*)")
     ap.add_argument("--dice-weight", type=float, default=1.0,
                     help="weight of the per-object Dice term (--loss *+dice)")
@@ -172,10 +171,12 @@ def main() -> None:
     ap.add_argument("--no-calibrate", action="store_true",
                     help="keep threshold 0.5 / no minimum area instead of choosing them on "
                          "the training infrared images (person box F1)")
-    ap.add_argument("--calibrate-thresholds", default=",".join(map(str, THRESHOLDS)),
-                    help="comma separated thresholds tried by the calibration")
-    ap.add_argument("--calibrate-min-areas", default=",".join(map(str, MIN_AREAS)),
-                    help="comma separated minimum component areas tried by the calibration")
+    ap.add_argument("--calibrate-thresholds", default=None,
+                    help="comma separated thresholds tried by the calibration (default: "
+                         "0.2-0.7, with a +dice loss 0.2-0.9)")
+    ap.add_argument("--calibrate-min-areas", default=None,
+                    help="comma separated minimum component areas tried by the calibration "
+                         "(default: 0-160 px, with a +dice loss 0-320 px)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args()
@@ -187,8 +188,12 @@ def main() -> None:
         conf = SamConfig(in_channels=args.in_channels, width=args.width, dim=args.dim,
                          attention=args.attention, classes=classes,
                          input_scale=args.input_scale, out_stride=args.out_stride)
-        cal_t = tuple(float(v) for v in args.calibrate_thresholds.split(","))
-        cal_a = tuple(int(v) for v in args.calibrate_min_areas.split(","))
+        dice = args.loss.endswith("+dice")
+        cal_t = (tuple(float(v) for v in args.calibrate_thresholds.split(","))
+                 if args.calibrate_thresholds else
+                 (THRESHOLDS if dice else DATASET_THRESHOLDS))
+        cal_a = (tuple(int(v) for v in args.calibrate_min_areas.split(","))
+                 if args.calibrate_min_areas else (MIN_AREAS if dice else DATASET_MIN_AREAS))
         if not all(0 < t < 1 for t in cal_t) or min(cal_a) < 0:
             raise ValueError("--calibrate-thresholds must lie in (0, 1) and "
                              "--calibrate-min-areas be >= 0")

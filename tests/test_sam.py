@@ -390,7 +390,7 @@ def test_train_sam_script_checkpoints_resumes_and_logs(tmp_path: Path):
     conf = load_sam(out).conf
     assert conf.threshold in mod.THRESHOLDS and conf.min_area in mod.MIN_AREAS
     assert "calibrated on the training images" in run.stdout
-    assert '"loss": "bce+dice"' in run.stdout  # the default recipe
+    assert '"loss": "bce"' in run.stdout  # the default recipe: the paper's loss
     log = [json.loads(line) for line in (tmp_path / "w.pt.log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3, 4]
     again = subprocess.run(base, capture_output=True, text=True, timeout=300)

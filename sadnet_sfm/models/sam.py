@@ -57,7 +57,8 @@ OUT_STRIDES = (8, 4, 2)
 #: default threshold of the upsampled sROI probability R (``SamConfig.threshold``)
 DECISION_THRESHOLD = 0.5
 #: grid searched for ``SamConfig.threshold`` x ``min_area`` (original pixels) on training
-#: images (``pipelines/train_sam.py``, ``bench_sam.py calibrate``)
+#: images for maps trained with the object Dice (``train_sam.py --loss *+dice``,
+#: ``bench_sam.py calibrate --wide-grid``)
 CALIBRATION_THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.7, 0.8, 0.9)
 CALIBRATION_MIN_AREAS = (0, 40, 80, 160, 320)
 
