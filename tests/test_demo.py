@@ -57,7 +57,7 @@ def test_demo_outputs(demo_dir: Path) -> None:
     verts = np.concatenate([g.vertices for g in glb.geometry.values()])
     assert len(verts) == rec.num_points3D()
     conf = json.loads((obj / "config.json").read_text())
-    assert conf["matcher"] == "hdm" and "hdm" in conf
+    assert conf["matcher"] == "hdm" and "hdm" in conf["matching"]
 
 
 def test_reconstruct_refuses_non_empty_out(demo_dir: Path, tmp_path: Path, capsys) -> None:
