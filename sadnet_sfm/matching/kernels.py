@@ -1,23 +1,19 @@
 """Compiled CPU kernels of the HDM shortlist search (numba), with a torch fallback.
 
-``shortlist_rows`` returns, for each row of an S_deep chunk, its k best columns and their
-S (eq. 13) in one pass over the chunk: the top-k by insertion into a k-slot buffer (each
-element costs one comparison against the k-th best so far) and the exact chi^2 (eq. 11)
-of the row's HOL against its k candidates. torch's ``topk`` costs a fixed ~2.4 us a row on
-the CPU and the gathered (R, k, B) temporaries of the chi^2 another pass; this kernel does
-both without temporaries (BENCHMARKS.md, *HDM shortlist kernel*). Without numba the same
-results come from torch (``kernel="torch"``), up to float rounding of the chi^2 sum.
+``shortlist_rows`` returns the k best columns of each row of an S_deep chunk in one pass
+(insertion into a k-slot buffer: each element costs one comparison against the k-th best
+so far); ``chi2_candidate_scores`` the S (eq. 13) of each row against its k candidates, the
+exact chi^2 (eq. 11) without the gathered (R, k, B) temporaries. torch's ``topk`` costs a
+fixed ~2.4 us a row on the CPU (BENCHMARKS.md, *HDM shortlist kernel*). Without numba the
+same results come from torch (``kernel="torch"``), up to float rounding of the chi^2 sum.
 """
 
 from __future__ import annotations
 
-import logging
 import threading
 
 import numpy as np
 import torch
-
-log = logging.getLogger("sadnet_sfm")
 
 try:  # numba is a dependency; the torch path stays for platforms without its wheels
     import numba

@@ -26,7 +26,7 @@ import torch
 from sadnet_sfm.features.sift import detect_rootsift
 from sadnet_sfm.io.images import read_grey
 from sadnet_sfm.io.masks import resize_mask
-from sadnet_sfm.matching.kernels import have_numba, topk_rows
+from sadnet_sfm.matching.kernels import resolve_kernel, shortlist_rows
 from sadnet_sfm.sfm.database import read_database, write_database
 from sadnet_sfm.sfm.mapping import MappingConfig, final_bundle_adjustment, incremental_options
 from sadnet_sfm.utils import parallel_map
@@ -110,12 +110,8 @@ def guided_matches(x0: np.ndarray, d0: np.ndarray, x1: np.ndarray, d1: np.ndarra
     d0 = np.ascontiguousarray(d0, np.float32)
     d1 = np.ascontiguousarray(d1, np.float32)
     sim = np.matmul(d0, d1.T)  # (N0, N1); squared distance = 2 - 2 sim for unit descriptors
-    if have_numba():
-        vals, idx = topk_rows(sim, 2)
-    else:  # pragma: no cover - the torch path of matching.kernels
-        top = torch.topk(torch.from_numpy(sim), 2, dim=1)
-        vals, idx = top.values.numpy(), top.indices.numpy()
-    arg = idx[:, 0]
+    top_vals, top_idx = shortlist_rows(torch.from_numpy(sim), 2, resolve_kernel("auto"))
+    vals, arg = top_vals.numpy(), top_idx.numpy()[:, 0]
     dist = np.maximum(2.0 - 2.0 * vals, 0.0)
     ok = dist[:, 0] < ratio**2 * dist[:, 1]
     ok &= vals[:, 0] >= sim.max(axis=0)[arg]  # mutual: the best of its column too
